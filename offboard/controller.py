@@ -1,0 +1,108 @@
+"""The gain-scheduled LQI control law (Eqs. 23, 26-29), pure: no I/O, no clock of its own.
+
+u = u_ss - K1(psi) (x - x_ref) - K2(psi) sigma,  sigma' = C x - r  (Eqs. 27, 29)
+
+with the psi error wrapped to (-pi, pi] in both the feedback and the integrator. In the paper's
+mode x_ref holds only the (x, y, z, psi) reference and u_ss = (g, 0, 0, 0); with feedforward the
+full reference state and thrust come from the trajectory by differential flatness. The
+integrator is frozen while the command saturates (conditional-integration anti-windup) and is
+reset by reset() (the app does so whenever the autopilot is not in OFFBOARD).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from offboard.design import Design
+from offboard.schedule import GainSchedule
+from quadmodel import state as S
+from quadmodel.dynamics import hover_state
+from quadmodel.flatness import reference_state
+from quadmodel.frames import wrap_pi
+from quadmodel.mixer import Mixer
+from trajectories import RefSample
+
+FloatArray = NDArray[np.float64]
+#: A limiter maps a requested u to (the u that will really act, saturated?).
+Limiter = Callable[[FloatArray], tuple[FloatArray, bool]]
+ScheduleOn = Literal["state", "reference"]
+
+
+def mixer_limiter(mixer: Mixer) -> Limiter:
+    """The paper model's limits: rotor saturation through the mixer (Eqs. 10-13)."""
+    def limit(u: FloatArray) -> tuple[FloatArray, bool]:
+        out = mixer.allocate(u)
+        return out.u_achieved, out.saturated
+    return limit
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    """One controller step: the command and what it was made of (for logs)."""
+
+    u: FloatArray  #: (u1..u4) to command, after the limiter
+    u_unlimited: FloatArray  #: the control law's value before the limiter
+    saturated: bool
+    x_ref: FloatArray  #: the reference state used, (12,)
+    sigma: FloatArray  #: integrator state (sigma_x, sigma_y, sigma_z, sigma_psi)
+    psi_sched_rad: float  #: the heading the gain was scheduled on
+
+
+class LqiController:
+    """Gain-scheduled LQR (integral=False) or LQI (integral=True) controller."""
+
+    def __init__(self, design: Design, schedule: GainSchedule, limiter: Limiter, *,
+                 feedforward: bool = False, schedule_on: ScheduleOn = "state") -> None:
+        if schedule_on not in ("state", "reference"):
+            raise ValueError(f"schedule_on must be 'state' or 'reference', got {schedule_on!r}")
+        self.design = design
+        self.schedule = schedule
+        self.limiter = limiter
+        self.feedforward = feedforward
+        self.schedule_on = schedule_on
+        self.sigma = np.zeros(4)
+        self._t_last: float | None = None
+
+    def reset(self) -> None:
+        """Zero the integrator and forget the last step time."""
+        self.sigma = np.zeros(4)
+        self._t_last = None
+
+    def reference(self, ref: RefSample) -> tuple[FloatArray, FloatArray]:
+        """x_ref and u_ss for a (scalar-time) reference sample."""
+        vehicle = self.design.model.vehicle
+        if self.feedforward:
+            x_ref, u1 = reference_state(ref.pos_enu_m, ref.vel_enu_m_s, ref.acc_enu_m_s2,
+                                        ref.jerk_enu_m_s3, ref.yaw_rad, ref.yaw_rate_rad_s,
+                                        vehicle)
+            u1_ref = float(u1)
+        else:
+            x_ref = hover_state(ref.pos_enu_m, float(ref.yaw_rad))
+            u1_ref = vehicle.gravity_m_s2
+        return x_ref, self.design.model.trim_input(x_ref, u1_ref)
+
+    def update(self, t_s: float, x: FloatArray, ref: RefSample) -> ControlOutput:
+        """The control for state x at time t_s (s, any monotonic clock) and reference ref."""
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"state must be finite, got {np.asarray(x).tolist()}")
+        x_ref, u_ss = self.reference(ref)
+        dx = x - x_ref
+        dx[S.PSI] = float(wrap_pi(dx[S.PSI]))
+        psi_sched = float(x[S.PSI] if self.schedule_on == "state" else x_ref[S.PSI])
+        k = self.schedule.gain(psi_sched)
+        u = u_ss - k[:, :S.N_STATES] @ dx
+        if self.design.integral:
+            u -= k[:, S.N_STATES:] @ self.sigma
+        u_lim, saturated = self.limiter(u)
+        if self.design.integral and self._t_last is not None and not saturated:
+            dt = t_s - self._t_last
+            if dt > 0.0 and math.isfinite(dt):
+                self.sigma = self.sigma + dt * dx[list(S.TRACKED)]  # Eq. 27, psi wrapped
+        self._t_last = t_s
+        return ControlOutput(u_lim, u, saturated, x_ref, self.sigma.copy(), psi_sched)

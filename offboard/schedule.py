@@ -1,0 +1,111 @@
+"""Gain scheduling on the heading psi (Eq. 25 and the paper's continuous gain).
+
+``discrete``: 12 gains designed at psi_k = pi/12 + k pi/6, gain k used while the wrapped heading
+is in [k pi/6, (k+1) pi/6) (Eq. 25, with its last design point read as 23 pi/12).
+``continuous``: K(psi) = K(0) T(psi), exact when Ktx = Kty and the x/y weights are equal
+(docs/controller.md); otherwise a periodic cubic spline through a fine table of Riccati solutions.
+All three meet one interface, so the controller does not care which it has.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.interpolate import CubicSpline
+
+from offboard.design import Design
+from quadmodel import state as S
+from quadmodel.frames import wrap_2pi
+
+FloatArray = NDArray[np.float64]
+ScheduleKind = Literal["discrete", "continuous"]
+SCHEDULE_KINDS: tuple[ScheduleKind, ...] = ("discrete", "continuous")
+
+N_DISCRETE = 12
+SECTOR_RAD = 2.0 * math.pi / N_DISCRETE
+
+
+class GainSchedule(Protocol):
+    """K(psi): 4 x 12 (LQR) or 4 x 16 (LQI)."""
+
+    kind: ScheduleKind
+
+    def gain(self, psi_rad: float) -> FloatArray:
+        """The gain to use at heading psi (any real value: it is wrapped here)."""
+        ...
+
+
+class DiscreteSchedule:
+    """Eq. 25: 12 gains at sector centres, switched by the wrapped heading."""
+
+    kind: ScheduleKind = "discrete"
+
+    def __init__(self, design: Design) -> None:
+        self.points_rad = SECTOR_RAD * (np.arange(N_DISCRETE) + 0.5)
+        self.gains = np.stack([design.gain(float(p)) for p in self.points_rad])
+
+    def sector(self, psi_rad: float) -> int:
+        return int(float(wrap_2pi(psi_rad)) // SECTOR_RAD) % N_DISCRETE
+
+    def gain(self, psi_rad: float) -> FloatArray:
+        return self.gains[self.sector(psi_rad)]
+
+
+class RotationSchedule:
+    """Continuous gain K(psi) = K(0) T(psi): rotate three column pairs of K(0)."""
+
+    kind: ScheduleKind = "continuous"
+
+    def __init__(self, design: Design) -> None:
+        if not design.rotation_exact:
+            raise ValueError("the rotation identity needs Ktx = Kty and x/y-symmetric weights")
+        self.k0 = design.gain(0.0)
+        n = self.k0.shape[1]
+        self._pairs = [(S.X, S.Y), (S.VX, S.VY)] + ([(12, 13)] if n == 16 else [])
+
+    def gain(self, psi_rad: float) -> FloatArray:
+        c, s = math.cos(psi_rad), math.sin(psi_rad)
+        k = self.k0.copy()
+        for i, j in self._pairs:
+            ki, kj = self.k0[:, i], self.k0[:, j]
+            k[:, i] = c * ki - s * kj
+            k[:, j] = s * ki + c * kj
+        return k
+
+
+class TableSchedule:
+    """Continuous gain from a periodic cubic spline through Riccati solutions every 360/n deg."""
+
+    kind: ScheduleKind = "continuous"
+
+    def __init__(self, design: Design, n_points: int = 72) -> None:
+        psi = np.linspace(0.0, 2.0 * math.pi, n_points + 1)
+        gains = [design.gain(float(p)) for p in psi[:-1]]
+        gains.append(gains[0])
+        self._spline = CubicSpline(psi, np.stack(gains), axis=0, bc_type="periodic")
+
+    def gain(self, psi_rad: float) -> FloatArray:
+        return np.asarray(self._spline(float(wrap_2pi(psi_rad))), dtype=float)
+
+
+def make_schedule(design: Design, kind: ScheduleKind) -> GainSchedule:
+    """The schedule of the given kind; ``continuous`` is exact where the symmetry holds."""
+    if kind == "discrete":
+        return DiscreteSchedule(design)
+    if kind == "continuous":
+        return RotationSchedule(design) if design.rotation_exact else TableSchedule(design)
+    raise ValueError(f"schedule must be one of {', '.join(SCHEDULE_KINDS)}, got {kind!r}")
+
+
+def max_rel_error_vs_care(design: Design, schedule: GainSchedule,
+                          headings_rad: FloatArray) -> float:
+    """max over headings of max|K_sched - K_care| / max|K_care| (a fresh CARE at each)."""
+    worst = 0.0
+    for psi in headings_rad:
+        k_care = design.gain(float(psi))
+        err = np.abs(schedule.gain(float(psi)) - k_care).max() / np.abs(k_care).max()
+        worst = max(worst, float(err))
+    return worst

@@ -1,0 +1,82 @@
+"""The paper's nonlinear 6-DOF model (Eqs. 1-9) and its input map f(x, u) (Eq. 14).
+
+Written once and used by the in-process simulation, the mock autopilot's plant and, through
+finite differences in the tests, to check the analytic linearization.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from quadmodel.mixer import Mixer
+from quadmodel.params import VehicleParams
+
+FloatArray = NDArray[np.float64]
+
+
+def derivative(x: FloatArray, u: ArrayLike, rotor_speed_net_rad_s: float,
+               params: VehicleParams, force_ext_enu_n: ArrayLike = (0.0, 0.0, 0.0),
+               wind_enu_m_s: ArrayLike = (0.0, 0.0, 0.0)) -> FloatArray:
+    """State derivative of Eqs. 1-9.
+
+    Args:
+        x: the 12-state vector of Eq. 15 (quadmodel.state).
+        u: (u1..u4) of Eqs. 10-13 as achieved by the rotors.
+        rotor_speed_net_rad_s: w_r = w1 - w2 + w3 - w4 for the gyroscopic term (Eqs. 7-8).
+        params: vehicle parameters.
+        force_ext_enu_n: an external force on the body (disturbance), ENU [N].
+        wind_enu_m_s: air velocity; the drag of Eqs. 1-3 acts on the airspeed v - wind.
+    """
+    _, _, _, vx, vy, vz, phi, theta, psi, p, q, r = (float(v) for v in x)
+    u1, u2, u3, u4 = (float(v) for v in u)
+    m = params.mass_kg
+    ktx, kty, ktz = params.trans_drag_n_s_m
+    krx, kry, krz = params.rot_drag_n_m_s
+    ix, iy, iz = params.inertia_kg_m2
+    ir_wr = params.rotor_inertia_kg_m2 * rotor_speed_net_rad_s
+    fx, fy, fz = (float(v) for v in force_ext_enu_n)
+    wx, wy, wz = (float(v) for v in wind_enu_m_s)
+    sf, cf = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    sp, cp = math.sin(psi), math.cos(psi)
+    tt = st / ct
+    return np.array([
+        vx,
+        vy,
+        vz,
+        u1 * (sf * sp + cf * st * cp) - (ktx * (vx - wx) - fx) / m,   # Eq. 1
+        -u1 * (sf * cp - cf * st * sp) - (kty * (vy - wy) - fy) / m,  # Eq. 2
+        u1 * ct * cf - params.gravity_m_s2 - (ktz * (vz - wz) - fz) / m,  # Eq. 3
+        p + r * cf * tt + q * sf * tt,  # Eq. 4
+        q * cf - r * sf,  # Eq. 5
+        (r * cf + q * sf) / ct,  # Eq. 6
+        u2 + (-krx * p + (iy - iz) * q * r - ir_wr * q) / ix,  # Eq. 7
+        u3 + (-kry * q + (iz - ix) * p * r + ir_wr * p) / iy,  # Eq. 8
+        u4 + (-krz * r + (ix - iy) * p * q) / iz,  # Eq. 9
+    ])
+
+
+def f(x: FloatArray, u: ArrayLike, params: VehicleParams,
+      mixer: Mixer | None = None) -> FloatArray:
+    """x' = f(x, u) of Eq. 14, with w_r from the rotor speeds that realise u (no saturation)."""
+    mixer = mixer or Mixer(params)
+    forces = mixer.forces_from_u(u)
+    if np.any(forces < 0.0):
+        raise ValueError(f"u = {np.asarray(u).tolist()} needs negative rotor forces")
+    return derivative(x, u, mixer.rotor_speed_net(forces), params)
+
+
+def hover_state(pos_enu_m: ArrayLike = (0.0, 0.0, 0.0), psi_rad: float = 0.0) -> FloatArray:
+    """The trim state x_ss of Eq. 18 (with all 12 entries): at rest at a position and heading."""
+    x = np.zeros(12)
+    x[0:3] = np.asarray(pos_enu_m, dtype=float)
+    x[8] = psi_rad
+    return x
+
+
+def hover_input(params: VehicleParams) -> FloatArray:
+    """The trim input u_ss = (g, 0, 0, 0) of Eq. 19."""
+    return np.array([params.gravity_m_s2, 0.0, 0.0, 0.0])

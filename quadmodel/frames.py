@@ -1,0 +1,124 @@
+"""Frames and angle conventions: the only place where frames are converted.
+
+Paper/world frame: ENU (x east, y north, z up); body frame FLU (x forward, y left, z up); attitude
+as ZYX Euler angles (phi roll, theta pitch, psi yaw) with R_enu_from_flu = Rz(psi) Ry(theta) Rx(phi),
+which is the rotation behind Eqs. 1-3. MAVLink side: local NED, body FRD, quaternions
+(w, x, y, z) rotating FRD vectors into NED. NED yaw = pi/2 - ENU yaw. See docs/frames.md.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+# ENU <-> NED swaps x and y and flips z; FLU <-> FRD flips y and z. Both are involutions.
+_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_FLU_FRD = np.diag([1.0, -1.0, -1.0])
+
+
+def wrap_pi(angle_rad: ArrayLike) -> FloatArray:
+    """Wrap an angle to (-pi, pi]."""
+    a = np.asarray(angle_rad, dtype=float)
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def wrap_2pi(angle_rad: ArrayLike) -> FloatArray:
+    """Wrap an angle to [0, 2 pi)."""
+    return np.mod(np.asarray(angle_rad, dtype=float), 2.0 * np.pi)
+
+
+def enu_to_ned(v_enu: ArrayLike) -> FloatArray:
+    """A vector (or (N, 3) stack) from ENU to NED."""
+    return np.asarray(v_enu, dtype=float) @ _ENU_NED.T
+
+
+def ned_to_enu(v_ned: ArrayLike) -> FloatArray:
+    """A vector (or (N, 3) stack) from NED to ENU."""
+    return np.asarray(v_ned, dtype=float) @ _ENU_NED.T
+
+
+def flu_to_frd(v_flu: ArrayLike) -> FloatArray:
+    """A body vector (or (N, 3) stack) from FLU to FRD."""
+    return np.asarray(v_flu, dtype=float) @ _FLU_FRD.T
+
+
+frd_to_flu = flu_to_frd
+
+
+def yaw_enu_to_ned(yaw_enu_rad: ArrayLike) -> FloatArray:
+    """ENU yaw (from east, counter-clockwise) to NED yaw (from north, clockwise)."""
+    return np.pi / 2.0 - np.asarray(yaw_enu_rad, dtype=float)
+
+
+yaw_ned_to_enu = yaw_enu_to_ned
+
+
+def rot_enu_from_flu(phi_rad: float, theta_rad: float, psi_rad: float) -> FloatArray:
+    """R_enu_from_flu = Rz(psi) Ry(theta) Rx(phi) (ZYX Euler, the paper's Eqs. 1-3)."""
+    cf, sf = math.cos(phi_rad), math.sin(phi_rad)
+    ct, st = math.cos(theta_rad), math.sin(theta_rad)
+    cp, sp = math.cos(psi_rad), math.sin(psi_rad)
+    return np.array([
+        [ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp],
+        [ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp],
+        [-st, sf * ct, cf * ct],
+    ])
+
+
+def euler_from_rot(rot: FloatArray) -> tuple[float, float, float]:
+    """ZYX Euler angles (phi, theta, psi) of a rotation matrix; psi in (-pi, pi]."""
+    theta = -math.asin(max(-1.0, min(1.0, float(rot[2, 0]))))
+    phi = math.atan2(float(rot[2, 1]), float(rot[2, 2]))
+    psi = math.atan2(float(rot[1, 0]), float(rot[0, 0]))
+    return phi, theta, psi
+
+
+def quat_from_rot(rot: FloatArray) -> FloatArray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method)."""
+    m = np.asarray(rot, dtype=float)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s,
+                      (m[1, 0] - m[0, 1]) / s])
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = np.empty(4)
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0.0 else -q
+
+
+def rot_from_quat(q_wxyz: ArrayLike) -> FloatArray:
+    """Rotation matrix of a quaternion (w, x, y, z); the quaternion is normalized first."""
+    q = np.asarray(q_wxyz, dtype=float)
+    n = float(np.linalg.norm(q))
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"quaternion must be finite and non-zero, got {q.tolist()}")
+    w, x, y, z = q / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quat_ned_frd_from_euler_enu(phi_rad: float, theta_rad: float, psi_rad: float) -> FloatArray:
+    """Quaternion (w, x, y, z) FRD -> NED of the paper's ZYX Euler attitude (ENU/FLU)."""
+    r_ned_frd = _ENU_NED @ rot_enu_from_flu(phi_rad, theta_rad, psi_rad) @ _FLU_FRD
+    return quat_from_rot(r_ned_frd)
+
+
+def euler_enu_from_quat_ned_frd(q_wxyz: ArrayLike) -> tuple[float, float, float]:
+    """The paper's ZYX Euler attitude (ENU/FLU) of a quaternion FRD -> NED."""
+    r_enu_flu = _ENU_NED @ rot_from_quat(q_wxyz) @ _FLU_FRD
+    return euler_from_rot(r_enu_flu)

@@ -1,0 +1,99 @@
+"""X-configuration mixer (Eqs. 10-13): rotor forces <-> (u1..u4), with rotor saturation.
+
+Rotor layout implied by Eqs. 11-13 (body FLU, seen from above): 1 front-right, 2 front-left,
+3 rear-left, 4 rear-right, each at moment arm l from the roll and pitch axes; rotors 1 and 3
+spin clockwise (their reaction torque T_i = (d/b) F_i yaws the body counter-clockwise).
+
+Rotor forces are limited to [0, F_max] after the mixer, so the limits of u1..u4 follow from the
+mixer and are never clamped separately; the achieved u is reported. When a request does not fit,
+the allocation gives up what matters least first, as PX4's allocator does: yaw torque, then
+collective thrust (shifted so the roll/pitch differential fits), then roll/pitch (scaled down).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from quadmodel.params import VehicleParams
+
+FloatArray = NDArray[np.float64]
+
+#: Sign pattern of Eqs. 11-13 for rotors 1..4: roll (u2), pitch (u3), yaw (u4).
+_ROLL = np.array([-1.0, 1.0, 1.0, -1.0])
+_PITCH = np.array([-1.0, -1.0, 1.0, 1.0])
+_YAW = np.array([1.0, -1.0, 1.0, -1.0])
+
+
+@dataclass(frozen=True, slots=True)
+class MixerOutput:
+    """Result of allocating a requested input u."""
+
+    forces_n: FloatArray  #: rotor forces after saturation, (4,)
+    u_achieved: FloatArray  #: (u1..u4) the saturated forces produce, (4,)
+    saturated: bool  #: any rotor force was clipped
+    rotor_speed_net_rad_s: float  #: w_r = w1 - w2 + w3 - w4 (Eqs. 7-8)
+
+
+class Mixer:
+    """Linear map u = M F of Eqs. 10-13 and its inverse, for one vehicle."""
+
+    def __init__(self, params: VehicleParams) -> None:
+        ix, iy, iz = params.inertia_kg_m2
+        yaw_arm_m = params.torque_coeff_n_m_s2 / params.thrust_coeff_n_s2
+        self.params = params
+        self.matrix = np.vstack([
+            np.full(4, 1.0 / params.mass_kg),
+            _ROLL * params.arm_m / ix,
+            _PITCH * params.arm_m / iy,
+            _YAW * yaw_arm_m / iz,
+        ])
+        self.inverse = np.linalg.inv(self.matrix)
+        self.force_max_n = params.rotor_force_max_n
+
+    def u_from_forces(self, forces_n: ArrayLike) -> FloatArray:
+        """(u1..u4) produced by rotor forces F1..F4 (Eqs. 10-13)."""
+        return self.matrix @ np.asarray(forces_n, dtype=float)
+
+    def forces_from_u(self, u: ArrayLike) -> FloatArray:
+        """Rotor forces that produce u exactly, before saturation (may be negative)."""
+        return self.inverse @ np.asarray(u, dtype=float)
+
+    def rotor_speed_net(self, forces_n: FloatArray) -> float:
+        """w_r = w1 - w2 + w3 - w4 with w_i = sqrt(F_i / b)."""
+        w = np.sqrt(np.maximum(forces_n, 0.0) / self.params.thrust_coeff_n_s2)
+        return float(w[0] - w[1] + w[2] - w[3])
+
+    def allocate(self, u: ArrayLike) -> MixerOutput:
+        """Rotor forces in [0, F_max] for u, with the u they really produce (see module doc)."""
+        u = np.asarray(u, dtype=float)
+        raw = self.inverse @ u
+        fmax = self.force_max_n
+        if np.all(raw >= 0.0) and np.all(raw <= fmax):
+            return MixerOutput(raw, u, False, self.rotor_speed_net(raw))
+        f_rp = self.inverse[:, 1:3] @ u[1:3]
+        f_yaw = self.inverse[:, 3] * u[3]
+        span_rp = float(f_rp.max() - f_rp.min())
+        if span_rp > fmax:
+            diff = f_rp * (fmax / span_rp)
+        else:
+            diff = f_rp + _max_scale(f_rp, f_yaw, fmax) * f_yaw
+        collective = float(np.clip(self.inverse[0, 0] * u[0], -diff.min(), fmax - diff.max()))
+        forces = np.clip(collective + diff, 0.0, fmax)
+        return MixerOutput(forces, self.matrix @ forces, True, self.rotor_speed_net(forces))
+
+    def input_range(self) -> FloatArray:
+        """Span (max - min) of each u channel over the admissible rotor forces, (4,)."""
+        return self.force_max_n * np.abs(self.matrix).sum(axis=1)
+
+
+def _max_scale(a: FloatArray, b: FloatArray, span_max: float) -> float:
+    """Largest k in [0, 1] with max(a + k b) - min(a + k b) <= span_max (given span(a) <= it)."""
+    da = a[:, None] - a[None, :]
+    db = b[:, None] - b[None, :]
+    grows = db > 1e-12
+    if not np.any(grows):
+        return 1.0
+    return float(np.clip(((span_max - da[grows]) / db[grows]).min(), 0.0, 1.0))

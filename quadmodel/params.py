@@ -1,0 +1,171 @@
+"""Vehicle parameters of the paper's model (Eqs. 1-13): one frozen dataclass, TOML in and out.
+
+The paper takes its parameters from its Ref. [10], which is not available; the default set
+(``quadmodel/data/default.toml``) is the widely used Mokhtari/Benallegue set that matches the
+paper's equation form (linear translational drag Kt, rotational drag Kr, rotor inertia Ir), with
+a thrust-to-weight ratio of 2 (F_max = m g / 2 per rotor). See docs/model.md.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+Vec3 = tuple[float, float, float]
+
+
+class ParamsError(ValueError):
+    """A parameter file or value is invalid; the message names the field and the source."""
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    """Physical parameters of an X-configuration quadcopter (paper notation in brackets).
+
+    Attributes:
+        mass_kg: vehicle mass [m].
+        arm_m: moment arm of each rotor about the roll and pitch axes [l] (Eqs. 11-12).
+        inertia_kg_m2: principal moments of inertia (Ix, Iy, Iz).
+        rotor_inertia_kg_m2: inertia of one rotor about its axis [Ir] (Eqs. 7-8).
+        thrust_coeff_n_s2: rotor thrust coefficient b, F_i = b w_i^2.
+        torque_coeff_n_m_s2: rotor drag-torque coefficient d, T_i = d w_i^2 (Eq. 13).
+        trans_drag_n_s_m: translational drag (Ktx, Kty, Ktz) (Eqs. 1-3).
+        rot_drag_n_m_s: rotational drag (Krx, Kry, Krz) (Eqs. 7-9).
+        rotor_force_max_n: per-rotor thrust limit; rotor forces are saturated in [0, F_max].
+        gravity_m_s2: gravitational acceleration [g].
+        motor_time_constant_s: first-order motor lag; 0 means ideal rotors (the paper's model).
+    """
+
+    mass_kg: float
+    arm_m: float
+    inertia_kg_m2: Vec3
+    rotor_inertia_kg_m2: float
+    thrust_coeff_n_s2: float
+    torque_coeff_n_m_s2: float
+    trans_drag_n_s_m: Vec3
+    rot_drag_n_m_s: Vec3
+    rotor_force_max_n: float
+    gravity_m_s2: float
+    motor_time_constant_s: float
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            if isinstance(value, tuple) and len(value) != 3:
+                raise ParamsError(f"{f.name} must have 3 entries, got {len(value)}")
+            for v in values:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise ParamsError(f"{f.name} must be a finite number, got {value!r}")
+        positive = ("mass_kg", "arm_m", "inertia_kg_m2", "thrust_coeff_n_s2",
+                    "torque_coeff_n_m_s2", "gravity_m_s2")
+        non_negative = ("rotor_inertia_kg_m2", "trans_drag_n_s_m", "rot_drag_n_m_s",
+                        "motor_time_constant_s")
+        for name in positive + non_negative:
+            value = getattr(self, name)
+            values = value if isinstance(value, tuple) else (value,)
+            if any(v <= 0 for v in values) if name in positive else any(v < 0 for v in values):
+                rule = "> 0" if name in positive else ">= 0"
+                raise ParamsError(f"{name} must be {rule}, got {value!r}")
+        hover_force_n = self.mass_kg * self.gravity_m_s2 / 4.0
+        if self.rotor_force_max_n <= hover_force_n:
+            raise ParamsError(
+                f"rotor_force_max_n must exceed m g / 4 = {hover_force_n:.4g} N (the vehicle "
+                f"must be able to hover), got {self.rotor_force_max_n!r}")
+
+    @property
+    def hover_rotor_speed_rad_s(self) -> float:
+        """Rotor speed at hover, sqrt(m g / (4 b))."""
+        return math.sqrt(self.mass_kg * self.gravity_m_s2 / (4.0 * self.thrust_coeff_n_s2))
+
+    def scaled(self, *, mass: float = 1.0, inertia: float = 1.0) -> VehicleParams:
+        """A copy with mass and inertia scaled (a plant that differs from the design model)."""
+        return replace(self, mass_kg=self.mass_kg * mass,
+                       inertia_kg_m2=tuple(i * inertia for i in self.inertia_kg_m2))  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True, slots=True)
+class InnerLoopParams:
+    """The autopilot's attitude and rate loops as the ``attitude``/``rates`` design models see them.
+
+    Each axis is modelled as p' = kr (ka (phi_sp - phi) - p) (DESIGN.md section 5): ka is the
+    attitude P gain (PX4 MC_ROLL_P, MC_PITCH_P, MC_YAW_P) and kr the rate-loop bandwidth.
+    """
+
+    attitude_p_1_s: Vec3
+    rate_bandwidth_rad_s: Vec3
+
+    def __post_init__(self) -> None:
+        for name in ("attitude_p_1_s", "rate_bandwidth_rad_s"):
+            value = getattr(self, name)
+            if (not isinstance(value, tuple) or len(value) != 3
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                               and math.isfinite(v) and v > 0 for v in value)):
+                raise ParamsError(f"inner_loop.{name} must be 3 finite numbers > 0, got {value!r}")
+
+
+def _build(cls: type, table: dict[str, Any], where: str) -> Any:
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ParamsError(f"{where}: unknown field(s) {', '.join(unknown)}; "
+                          f"known: {', '.join(sorted(known))}")
+    missing = sorted(known - set(table))
+    if missing:
+        raise ParamsError(f"{where}: missing field(s) {', '.join(missing)}")
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    try:
+        return cls(**kwargs)
+    except ParamsError as exc:
+        raise ParamsError(f"{where}: {exc}") from None
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleFile:
+    """A parsed vehicle file: the ``[vehicle]`` and ``[inner_loop]`` tables."""
+
+    vehicle: VehicleParams
+    inner_loop: InnerLoopParams
+    source: str
+
+
+def load_vehicle(path: str | Path | None = None) -> VehicleFile:
+    """Load and validate a vehicle TOML file; ``None`` loads the shipped default set."""
+    if path is None:
+        text = resources.files("quadmodel").joinpath("data/default.toml").read_text("utf-8")
+        where = "quadmodel/data/default.toml"
+    else:
+        where = str(path)
+        try:
+            text = Path(path).read_text("utf-8")
+        except OSError as exc:
+            raise ParamsError(f"{where}: cannot read vehicle file ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamsError(f"{where}: not valid TOML ({exc})") from None
+    unknown = sorted(set(data) - {"vehicle", "inner_loop", "source"})
+    if unknown:
+        raise ParamsError(f"{where}: unknown table(s) {', '.join(unknown)}")
+    vehicle = _build(VehicleParams, data.get("vehicle", {}), f"{where} [vehicle]")
+    inner = _build(InnerLoopParams, data.get("inner_loop", {}), f"{where} [inner_loop]")
+    return VehicleFile(vehicle, inner, str(data.get("source", where)))
+
+
+def bundled_vehicle(name: str) -> VehicleFile:
+    """One of the shipped vehicle files by name (``default``, ``sih_1kg``)."""
+    files = resources.files("quadmodel").joinpath("data")
+    names = sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+    if name not in names:
+        raise ParamsError(f"unknown vehicle {name!r}; shipped: {', '.join(names)}")
+    with resources.as_file(files.joinpath(f"{name}.toml")) as p:
+        return load_vehicle(p)
+
+
+def default_vehicle() -> VehicleFile:
+    """The shipped default vehicle (quadmodel/data/default.toml)."""
+    return load_vehicle(None)

@@ -1,0 +1,61 @@
+"""Time shaping of a reference: a smooth start from rest.
+
+``SmoothStart(base, ramp_s)`` plays ``base`` on a warped clock s(t) whose rate s'(t) rises from 0
+to 1 over ``ramp_s`` seconds (smoothstep 3 tau^2 - 2 tau^3) and is 1 afterwards, so the reference
+leaves its start point at rest with zero acceleration and then runs exactly as ``base``, delayed
+by ramp_s / 2. Derivatives follow by the chain rule (jerk needs only the base's jerk).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from trajectories.base import RefSample, Trajectory, as_time
+
+
+@dataclass(frozen=True, slots=True)
+class SmoothStart:
+    """``base`` with its clock ramped in over ``ramp_s`` seconds."""
+
+    base: Trajectory
+    ramp_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.ramp_s, (int, float)) and np.isfinite(self.ramp_s)
+                and self.ramp_s > 0):
+            raise ValueError(f"SmoothStart.ramp_s must be a finite number > 0, got {self.ramp_s!r}")
+
+    @property
+    def name(self) -> str:
+        return self.base.name
+
+    def clock(self, t_s: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """s(t) and its first three derivatives."""
+        t = as_time(t_s)
+        T = float(self.ramp_s)
+        tau = np.clip(t / T, 0.0, 1.0)
+        inside = (t > 0.0) & (t < T)
+        s = np.where(t >= T, t - T / 2.0, T * (tau**3 - tau**4 / 2.0))
+        s1 = 3 * tau**2 - 2 * tau**3
+        s2 = np.where(inside, (6 * tau - 6 * tau**2) / T, 0.0)
+        s3 = np.where(inside, (6 - 12 * tau) / T**2, 0.0)
+        return s, s1, s2, s3
+
+    def sample(self, t_s: ArrayLike) -> RefSample:
+        t = as_time(t_s)
+        s, s1, s2, s3 = self.clock(t)
+        b = self.base.sample(s)
+        v1, v2, v3 = (np.asarray(k)[..., None] for k in (s1, s2, s3))
+        return RefSample(
+            t_s=t,
+            pos_enu_m=b.pos_enu_m,
+            vel_enu_m_s=b.vel_enu_m_s * v1,
+            acc_enu_m_s2=b.acc_enu_m_s2 * v1**2 + b.vel_enu_m_s * v2,
+            jerk_enu_m_s3=(b.jerk_enu_m_s3 * v1**3 + 3 * b.acc_enu_m_s2 * v1 * v2
+                           + b.vel_enu_m_s * v3),
+            yaw_rad=b.yaw_rad,
+            yaw_rate_rad_s=np.asarray(b.yaw_rate_rad_s * s1, dtype=float),
+        )
