@@ -23,12 +23,14 @@ _FLU_FRD = np.diag([1.0, -1.0, -1.0])
 def wrap_pi(angle_rad: ArrayLike) -> FloatArray:
     """Wrap an angle to (-pi, pi]."""
     a = np.asarray(angle_rad, dtype=float)
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    return w + 2.0 * np.pi * (w <= -np.pi)  # mod may round up to 2 pi: keep -pi out
 
 
 def wrap_2pi(angle_rad: ArrayLike) -> FloatArray:
     """Wrap an angle to [0, 2 pi)."""
-    return np.mod(np.asarray(angle_rad, dtype=float), 2.0 * np.pi)
+    w = np.mod(np.asarray(angle_rad, dtype=float), 2.0 * np.pi)
+    return w - 2.0 * np.pi * (w >= 2.0 * np.pi)  # tiny negatives round up to 2 pi
 
 
 def enu_to_ned(v_enu: ArrayLike) -> FloatArray:

@@ -78,10 +78,13 @@ class Mixer:
         span_rp = float(f_rp.max() - f_rp.min())
         if span_rp > fmax:
             diff = f_rp * (fmax / span_rp)
+            collective = float(np.clip(self.inverse[0, 0] * u[0], -diff.min(), fmax - diff.max()))
+            forces = np.clip(collective + diff, 0.0, fmax)
         else:
-            diff = f_rp + _max_scale(f_rp, f_yaw, fmax) * f_yaw
-        collective = float(np.clip(self.inverse[0, 0] * u[0], -diff.min(), fmax - diff.max()))
-        forces = np.clip(collective + diff, 0.0, fmax)
+            # Thrust is shifted only as far as roll/pitch need; yaw gets what room is left.
+            collective = float(np.clip(self.inverse[0, 0] * u[0], -f_rp.min(), fmax - f_rp.max()))
+            base = collective + f_rp
+            forces = np.clip(base + _max_scale(base, f_yaw, fmax) * f_yaw, 0.0, fmax)
         return MixerOutput(forces, self.matrix @ forces, True, self.rotor_speed_net(forces))
 
     def input_range(self) -> FloatArray:
@@ -89,11 +92,10 @@ class Mixer:
         return self.force_max_n * np.abs(self.matrix).sum(axis=1)
 
 
-def _max_scale(a: FloatArray, b: FloatArray, span_max: float) -> float:
-    """Largest k in [0, 1] with max(a + k b) - min(a + k b) <= span_max (given span(a) <= it)."""
-    da = a[:, None] - a[None, :]
-    db = b[:, None] - b[None, :]
-    grows = db > 1e-12
-    if not np.any(grows):
+def _max_scale(a: FloatArray, b: FloatArray, upper: float) -> float:
+    """Largest k in [0, 1] with 0 <= a + k b <= upper (given 0 <= a <= upper)."""
+    room = np.where(b > 0.0, upper - a, a)
+    moves = np.abs(b) > 1e-12
+    if not np.any(moves):
         return 1.0
-    return float(np.clip(((span_max - da[grows]) / db[grows]).min(), 0.0, 1.0))
+    return float(np.clip((room[moves] / np.abs(b[moves])).min(), 0.0, 1.0))
