@@ -32,6 +32,9 @@ PAPER_SS_ERROR = {
     "helix": {"psi": (4.3854, 0.222), "z": (0.1155, 0.0059)},
     "lissajous": {"psi": (0.0865, 0.0376), "z": (0.00, 0.04)},
 }
+#: The reductions as the paper prints them (they do not all follow from its values).
+PAPER_PRINTED_REDUCTION = {("helix", "psi"): "95.6 %", ("helix", "z"): "94.8 %",
+                           ("lissajous", "psi"): "56.5 %", ("lissajous", "z"): "4 % increase"}
 LAWS = ("lqr", "lqi")
 
 
@@ -165,8 +168,8 @@ def results_markdown(results: dict[str, Any]) -> str:
              "Steady-state error = mean |error| over the last 25 % of the run (m; psi in rad). "
              "See docs/results.md for definitions and why our numbers differ from the paper's.", "",
              "## Integral term: gain-scheduled LQR vs LQI (discrete gain, paper mode)", "",
-             "| trajectory | output | paper LQR | paper LQI | paper reduction | ours LQR | ours LQI "
-             "| ours reduction |",
+             "| trajectory | output | paper LQR | paper LQI | paper reduction (printed; from its values) "
+             "| ours LQR | ours LQI | ours reduction |",
              "|---|---|---|---|---|---|---|---|"]
     for traj, axes in PAPER_SS_ERROR.items():
         for axis, (p_lqr, p_lqi) in axes.items():
@@ -174,7 +177,9 @@ def results_markdown(results: dict[str, Any]) -> str:
             o_lqi = cases[f"{traj}_lqi_discrete"]["ss_error"][axis]
             p_red = metrics.reduction_percent(p_lqr, p_lqi)
             o_red = metrics.reduction_percent(o_lqr, o_lqi)
-            lines.append(f"| {traj} | {axis} | {p_lqr} | {p_lqi} | {_fmt(p_red, 3)} % "
+            from_values = "n/a" if p_red is None else f"{p_red:.3g} %"
+            lines.append(f"| {traj} | {axis} | {p_lqr} | {p_lqi} "
+                         f"| {PAPER_PRINTED_REDUCTION[(traj, axis)]}; {from_values} "
                          f"| {_fmt(o_lqr)} | {_fmt(o_lqi)} | {_fmt(o_red, 3)} % |")
     lines += ["", "## All cases", "",
               "| case | ss x | ss y | ss z | ss psi | rmse x | rmse y | rmse z | rmse psi "
