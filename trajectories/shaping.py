@@ -59,3 +59,70 @@ class SmoothStart:
             yaw_rad=b.yaw_rad,
             yaw_rate_rad_s=np.asarray(b.yaw_rate_rad_s * s1, dtype=float),
         )
+
+
+def _quintic(tau: np.ndarray, duration_s: float) -> tuple[np.ndarray, ...]:
+    """s = 10 tau^3 - 15 tau^4 + 6 tau^5 on [0, 1] and its first three time derivatives."""
+    inside = (tau > 0.0) & (tau < 1.0)
+    t1, t2, t3 = duration_s, duration_s**2, duration_s**3
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    s1 = np.where(inside, (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / t1, 0.0)
+    s2 = np.where(inside, (60 * tau - 180 * tau**2 + 120 * tau**3) / t2, 0.0)
+    s3 = np.where(inside, (60 - 360 * tau + 360 * tau**2) / t3, 0.0)
+    return s, s1, s2, s3
+
+
+@dataclass(frozen=True, slots=True)
+class Transfer:
+    """A rest-to-rest move of position and heading over ``duration_s`` (quintic profile).
+
+    Velocity and acceleration are zero at both ends, so it joins a hover or a SmoothStart
+    without a step; used for take-off and for the climb to a trajectory's start.
+    """
+
+    start_pos_enu_m: tuple[float, float, float]
+    end_pos_enu_m: tuple[float, float, float]
+    start_yaw_rad: float
+    end_yaw_rad: float
+    duration_s: float
+
+    name = "transfer"
+
+    def __post_init__(self) -> None:
+        values = (*self.start_pos_enu_m, *self.end_pos_enu_m, self.start_yaw_rad,
+                  self.end_yaw_rad, self.duration_s)
+        if len(self.start_pos_enu_m) != 3 or len(self.end_pos_enu_m) != 3:
+            raise ValueError("Transfer positions must be 3-vectors")
+        if not all(np.isfinite(values)) or self.duration_s <= 0:
+            raise ValueError(f"Transfer needs finite values and duration_s > 0, got {values}")
+
+    def sample(self, t_s: ArrayLike) -> RefSample:
+        t = as_time(t_s)
+        s, s1, s2, s3 = _quintic(np.clip(t / self.duration_s, 0.0, 1.0), self.duration_s)
+        p0 = np.asarray(self.start_pos_enu_m, dtype=float)
+        dp = np.asarray(self.end_pos_enu_m, dtype=float) - p0
+        dyaw = self.end_yaw_rad - self.start_yaw_rad
+        vs, v1, v2, v3 = (np.asarray(k)[..., None] for k in (s, s1, s2, s3))
+        return RefSample(t, p0 + vs * dp, v1 * dp, v2 * dp, v3 * dp,
+                         np.asarray(self.start_yaw_rad + s * dyaw, dtype=float),
+                         np.asarray(s1 * dyaw, dtype=float))
+
+
+@dataclass(frozen=True, slots=True)
+class Shifted:
+    """``base`` started at time ``t0_s`` and moved by ``offset_enu_m``: p(t) = base(t - t0) + o."""
+
+    base: Trajectory
+    offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    t0_s: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return self.base.name
+
+    def sample(self, t_s: ArrayLike) -> RefSample:
+        t = as_time(t_s)
+        b = self.base.sample(t - self.t0_s)
+        return RefSample(t, b.pos_enu_m + np.asarray(self.offset_enu_m, dtype=float),
+                         b.vel_enu_m_s, b.acc_enu_m_s2, b.jerk_enu_m_s3, b.yaw_rad,
+                         b.yaw_rate_rad_s)

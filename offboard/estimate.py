@@ -1,0 +1,94 @@
+"""The vehicle's state estimate from MAVLink telemetry, as the paper's 12-state vector (Eq. 15).
+
+ODOMETRY alone, or LOCAL_POSITION_NED with the latest ATTITUDE_QUATERNION, is converted through
+quadmodel.frames (NED/FRD/quaternion -> ENU/FLU/ZYX Euler). A new estimate is produced when a
+position-bearing message arrives, timestamped with the autopilot's clock, so the control loop
+runs at the telemetry rate on the autopilot's time (N times faster against a sped-up mock).
+Messages with non-finite fields are rejected and counted, never used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from quadmodel import state as S
+from quadmodel.frames import euler_enu_from_quat_ned_frd, frd_to_flu, ned_to_enu, rot_from_quat
+
+FloatArray = NDArray[np.float64]
+MAV_FRAME_BODY_FRD = 12
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """One state estimate."""
+
+    t_s: float  #: autopilot time (time_boot_ms or time_usec) in seconds
+    x: FloatArray  #: the paper's state: ENU position/velocity, ZYX Euler, FLU body rates
+    q_ned_frd: FloatArray  #: attitude as received (w, x, y, z)
+
+
+def _finite(*values: Any) -> bool:
+    return all(math.isfinite(float(v)) for v in np.ravel(np.asarray(values, dtype=float)))
+
+
+class EstimateTracker:
+    """Assembles estimates from telemetry; counts what it rejects."""
+
+    def __init__(self) -> None:
+        self.rejected = 0
+        self._att: tuple[float, FloatArray, FloatArray] | None = None  # t_s, q, rates_frd
+        self.last: Estimate | None = None
+
+    def update(self, msg: Any) -> Estimate | None:
+        """Feed one message; returns a new estimate when it completes one."""
+        kind = msg.get_type()
+        if kind == "ODOMETRY":
+            return self._odometry(msg)
+        if kind == "ATTITUDE_QUATERNION":
+            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
+            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+            if not _finite(q, rates) or np.linalg.norm(q) < 0.5:
+                self.rejected += 1
+                return None
+            self._att = (msg.time_boot_ms * 1e-3, q, rates)
+            return None
+        if kind == "LOCAL_POSITION_NED":
+            pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+            vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+            if not _finite(pos, vel):
+                self.rejected += 1
+                return None
+            if self._att is None:
+                return None
+            _, q, rates = self._att
+            return self._publish(msg.time_boot_ms * 1e-3, pos, vel, q, rates)
+        return None
+
+    def _odometry(self, msg: Any) -> Estimate | None:
+        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        q = np.array(msg.q, dtype=float)
+        rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+        if not _finite(pos, vel, q, rates) or np.linalg.norm(q) < 0.5:
+            self.rejected += 1
+            return None
+        if msg.child_frame_id == MAV_FRAME_BODY_FRD:  # velocity in body axes (PX4 <= 1.13)
+            vel = rot_from_quat(q) @ vel
+        return self._publish(msg.time_usec * 1e-6, pos, vel, q, rates)
+
+    def _publish(self, t_s: float, pos_ned: FloatArray, vel_ned: FloatArray, q: FloatArray,
+                 rates_frd: FloatArray) -> Estimate | None:
+        if self.last is not None and t_s <= self.last.t_s:
+            return None  # duplicate or out-of-order sample
+        x = np.empty(S.N_STATES)
+        x[S.POS] = ned_to_enu(pos_ned)
+        x[S.VEL] = ned_to_enu(vel_ned)
+        x[S.EULER] = euler_enu_from_quat_ned_frd(q)
+        x[S.RATES] = frd_to_flu(rates_frd)
+        self.last = Estimate(t_s, x, q / np.linalg.norm(q))
+        return self.last

@@ -1,0 +1,61 @@
+"""From the controller's u to PX4's SET_ATTITUDE_TARGET, never with a non-finite value.
+
+``attitude`` design model: u = (u1, phi_sp, theta_sp, psi_sp) -> quaternion FRD -> NED (w first)
+and thrust; body rates ignored (type_mask 7, as MAVSDK's set_attitude), because the design model
+has no rate feed-forward (its trim input carries it). ``rates`` model: u = (u1, p_sp, q_sp,
+r_sp) in FLU -> FRD body rates and thrust, attitude ignored (type_mask 128).
+Thrust: thrust_norm = hover_thrust * u1 / g (PX4 MPC_THR_HOVER semantics), clipped to [0, 1]; the
+z integrator absorbs a wrong hover-thrust value.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from quadmodel.frames import flu_to_frd, quat_ned_frd_from_euler_enu
+
+FloatArray = NDArray[np.float64]
+MASK_IGNORE_RATES = 1 | 2 | 4
+MASK_IGNORE_ATTITUDE = 128
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSetpoint:
+    """A SET_ATTITUDE_TARGET payload in PX4 frames."""
+
+    type_mask: int
+    q_ned_frd: FloatArray  #: (w, x, y, z); identity when ignored
+    rates_frd_rad_s: FloatArray  #: zeros when ignored
+    thrust_norm: float
+
+
+def thrust_norm(u1_m_s2: float, hover_thrust: float, gravity_m_s2: float) -> float:
+    """Collective command in [0, 1] for a specific thrust u1 (Eq. 10)."""
+    return float(np.clip(hover_thrust * u1_m_s2 / gravity_m_s2, 0.0, 1.0))
+
+
+def make_setpoint(kind: str, u: FloatArray, hover_thrust: float,
+                  gravity_m_s2: float) -> AttitudeSetpoint:
+    """The setpoint for the design model ``kind`` ('attitude' or 'rates'); raises on NaN."""
+    if not all(math.isfinite(float(v)) for v in u):
+        raise ValueError(f"non-finite control {np.asarray(u).tolist()}: no setpoint made")
+    thrust = thrust_norm(float(u[0]), hover_thrust, gravity_m_s2)
+    if kind == "attitude":
+        q = quat_ned_frd_from_euler_enu(float(u[1]), float(u[2]), float(u[3]))
+        return AttitudeSetpoint(MASK_IGNORE_RATES, q, np.zeros(3), thrust)
+    if kind == "rates":
+        rates = flu_to_frd(np.asarray(u[1:4], dtype=float))
+        return AttitudeSetpoint(MASK_IGNORE_ATTITUDE, np.array([1.0, 0.0, 0.0, 0.0]), rates,
+                                thrust)
+    raise ValueError(f"setpoint kind must be 'attitude' or 'rates', got {kind!r}")
+
+
+def hold_setpoint(q_ned_frd: FloatArray, hover_thrust: float, thrust_scale: float = 1.0
+                  ) -> AttitudeSetpoint:
+    """Hold an attitude (the current one before takeoff) at a fraction of hover thrust."""
+    return AttitudeSetpoint(MASK_IGNORE_RATES, np.asarray(q_ned_frd, dtype=float), np.zeros(3),
+                            float(np.clip(hover_thrust * thrust_scale, 0.0, 1.0)))
