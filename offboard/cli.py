@@ -1,36 +1,109 @@
-"""Command line: ``offboard study`` (the paper reproduced in-process).
+"""Command line: ``offboard [flight options]`` flies; ``offboard study`` reproduces the paper.
 
-Exit codes: 0 success, 1 run failure (reason on stderr), 2 bad usage or bad input.
+A flight connects with ``--udp PORT`` (listen, as a GCS or companion does), ``--connect URL``
+(udpin/udpout/tcp/tcpin/serial), or, with neither, starts the embedded mock autopilot and flies
+against it. Exit codes: 0 success, 1 flight or run failure (reason on stderr), 2 bad usage or
+bad input (the message names the input). See docs/cli.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
+import datetime as dt
 import math
+import signal
 import sys
-from dataclasses import replace
+import tomllib
+from dataclasses import fields, replace
 from pathlib import Path
+from typing import Any
 
+from mavio import TlogWriter, open_endpoint
+from mavio.cliargs import floats, link_url, number
+from mavio.endpoint import LinkError
+from offboard.app import Flight, FlightConfig
+from offboard.embedded import EmbeddedMock
+from offboard.flightlog import FlightLog, write_summary
 from offboard.simulate import SimConfig
 from offboard.study import StudyConfig, run_study
 from quadmodel.params import ParamsError, load_vehicle
+from trajectories import make_trajectory
+from trajectories.file import FileTrajectory, TrajectoryFileError
+
+TRAJECTORIES = ("helix", "lissajous", "hover", "line")
+#: Named trajectory options -> (trajectory field, applies to).
+TRAJ_OPTIONS = {
+    "radius": ("radius_m", ("helix",)),
+    "omega": ("omega_rad_s", ("helix",)),
+    "climb_rate": ("climb_rate_m_s", ("helix",)),
+    "yaw_rate": ("yaw_rate_rad_s", ("helix", "lissajous")),
+    "time_scale": ("time_scale", ("lissajous",)),
+    "amplitude_x": ("amplitude_x_m", ("lissajous",)),
+    "amplitude_y": ("amplitude_y_m", ("lissajous",)),
+    "line_speed": ("speed_m_s", ("line",)),
+}
+FLIGHT_FILE_TABLES = {"trajectory", "flight", "safety", "source"}
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
+class UsageError(ValueError):
+    """Bad input: exit 2 with the message."""
+
+
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="offboard",
-        description="Gain-scheduled integral LQR (LQI) control for quadcopters.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+        description="Fly a trajectory with the gain-scheduled LQI over MAVLink (PX4 offboard), "
+                    "or run the paper's study. With no --udp/--connect, flies against the "
+                    "embedded mock autopilot.")
+    link = parser.add_mutually_exclusive_group()
+    link.add_argument("--udp", metavar="PORT", type=number(0, 65535, integer=True),
+                      help="listen on UDP PORT, as a GCS does (PX4 SITL sends to 14540/14550)")
+    link.add_argument("--connect", metavar="URL", type=link_url,
+                      help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, "
+                           "or a serial device /dev/ttyXXX[:BAUD]")
+    parser.add_argument("--baud", metavar="N", type=number(50, 4_000_000, integer=True),
+                        help="serial baud rate (default 57600)")
+    parser.add_argument("--traj", default="helix", metavar="NAME|FILE",
+                        help="helix, lissajous, hover, line, a FILE.csv (t,x,y,z,yaw) or a "
+                             "flight FILE.toml (default: %(default)s)")
+    for opt, (fld, kinds) in TRAJ_OPTIONS.items():
+        parser.add_argument(f"--{opt.replace('_', '-')}", type=number(-1e4, 1e4),
+                            metavar="X", help=f"{'/'.join(kinds)}: {fld}")
+    parser.add_argument("--duration", type=number(0.0, 3600.0, open_lo=True), metavar="S",
+                        help="seconds of trajectory tracking (default 60)")
+    parser.add_argument("--setpoint", choices=("attitude", "rates"),
+                        help="SET_ATTITUDE_TARGET with attitude (default) or body rates")
+    parser.add_argument("--schedule", choices=("continuous", "discrete"),
+                        help="gain schedule on psi (default continuous)")
+    parser.add_argument("--no-integral", action="store_true", help="plain LQR (no sigma)")
+    parser.add_argument("--no-feedforward", action="store_true",
+                        help="the paper's mode: reference on x, y, z, psi only")
+    parser.add_argument("--takeoff-alt", type=number(0.3, 100.0), metavar="M",
+                        help="height of the trajectory's start above the take-off point (2)")
+    parser.add_argument("--hover-thrust", type=number(0.05, 0.95), metavar="T",
+                        help="normalized hover thrust (else MPC_THR_HOVER from the autopilot)")
+    parser.add_argument("--rate", type=number(1.0, 1000.0), metavar="HZ",
+                        help="telemetry (and control) rate requested (default 100)")
+    parser.add_argument("--vehicle", type=Path, metavar="FILE.toml",
+                        help="the controller's vehicle file (default: the shipped set)")
+    parser.add_argument("--summary", type=Path, metavar="FILE.json",
+                        help="also write the summary JSON here")
+    parser.add_argument("--log", type=Path, metavar="DIR",
+                        help="output folder (default flights/<time>-<traj>)")
+    parser.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
+                        help="write PNG plots (default on)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="print the phases")
+    mock = parser.add_argument_group("embedded mock (no --udp/--connect)")
+    mock.add_argument("--speed", type=number(0.0, 100.0, open_lo=True), default=1.0,
+                      metavar="N", help="simulated time N times faster (default 1)")
+    mock.add_argument("--wind", type=floats(3, "E,N,U in m/s"), metavar="E,N,U")
+    mock.add_argument("--mass-scale", type=number(0.2, 5.0), default=1.0, metavar="K",
+                      help="the mock's mass / the vehicle file's (default 1)")
+    sub = parser.add_subparsers(dest="command", metavar="study")
     study = sub.add_parser(
         "study", help="reproduce the paper's simulation cases and write results and figures",
         description="Run the paper's cases in-process (helix and Lissajous; LQR and LQI; "
@@ -38,10 +111,11 @@ def _parser() -> argparse.ArgumentParser:
                     "results.md and PNG figures.")
     study.add_argument("--out", type=Path, default=Path("study-out"),
                        help="output directory (default: %(default)s)")
-    study.add_argument("--duration", type=_positive, default=60.0, metavar="S",
-                       help="simulated seconds per case (default: %(default)s)")
-    study.add_argument("--control-rate", type=_positive, default=200.0, metavar="HZ",
-                       help="controller rate; the plant runs at 1 kHz (default: %(default)s)")
+    study.add_argument("--duration", type=number(0.0, 3600.0, open_lo=True), default=60.0,
+                       metavar="S", help="simulated seconds per case (default: %(default)s)")
+    study.add_argument("--control-rate", type=number(1.0, 1000.0), default=200.0,
+                       metavar="HZ", help="controller rate; the plant runs at 1 kHz "
+                                          "(default: %(default)s)")
     study.add_argument("--vehicle", type=Path, default=None, metavar="FILE.toml",
                        help="vehicle parameter file (default: the shipped default set)")
     study.add_argument("--no-plot", dest="plot", action="store_false",
@@ -51,11 +125,23 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``offboard`` console script."""
-    parser = _parser()
-    args = parser.parse_args(argv)
-    if args.command != "study":
-        parser.print_help(sys.stderr)
+    args = _parser().parse_args(argv)
+    if args.command == "study":
+        return _study(args)
+    try:
+        config, name = flight_config(args)
+    except (UsageError, ParamsError, TrajectoryFileError, ValueError) as exc:
+        print(f"offboard: {exc}", file=sys.stderr)
         return 2
+    log_dir = args.log or Path("flights") / f"{dt.datetime.now():%Y%m%d-%H%M%S}-{name}"
+    try:
+        return asyncio.run(_fly(args, config, log_dir))
+    except LinkError as exc:
+        print(f"offboard: {exc}", file=sys.stderr)
+        return 2
+
+
+def _study(args: argparse.Namespace) -> int:
     try:
         vehicle_file = load_vehicle(args.vehicle) if args.vehicle else None
         sim = SimConfig(duration_s=args.duration, control_rate_hz=args.control_rate)
@@ -69,6 +155,173 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wrote {args.out / 'results.json'}, results.md and figures "
           f"in {results['wall_time_s']:.1f} s")
     return 0
+
+
+def _load_flight_file(path: Path) -> dict[str, Any]:
+    try:
+        data = tomllib.loads(path.read_text("utf-8"))
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot read flight file ({exc.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: not valid TOML ({exc})") from None
+    if unknown := sorted(set(data) - FLIGHT_FILE_TABLES):
+        raise UsageError(f"{path}: unknown table(s) {', '.join(unknown)}; "
+                         f"known: trajectory, flight, safety")
+    return data
+
+
+def flight_config(args: argparse.Namespace) -> tuple[FlightConfig, str]:
+    """The FlightConfig from the arguments (and a flight file); raises on bad input."""
+    flight: dict[str, Any] = {}
+    safety: dict[str, Any] = {}
+    traj_table: dict[str, Any] = {}
+    source = args.traj
+    traj_name = args.traj
+    if args.traj.endswith(".toml"):
+        data = _load_flight_file(Path(args.traj))
+        traj_table = dict(data.get("trajectory", {}))
+        flight = dict(data.get("flight", {}))
+        safety = dict(data.get("safety", {}))
+        traj_name = traj_table.pop("name", None) or traj_table.pop("file", None)
+        if traj_name is None:
+            raise UsageError(f"{args.traj}: [trajectory] needs name = 'helix'|... or file = 'x.csv'")
+        if traj_name.endswith(".csv"):
+            traj_name = str(Path(args.traj).parent / traj_name)
+    if traj_name.endswith(".csv"):
+        trajectory: Any = FileTrajectory.load(traj_name)
+        name = Path(traj_name).stem
+    elif traj_name in TRAJECTORIES:
+        params = dict(traj_table)
+        for opt, (fld, kinds) in TRAJ_OPTIONS.items():
+            value = getattr(args, opt)
+            if value is None:
+                continue
+            if traj_name not in kinds:
+                raise UsageError(f"--{opt.replace('_', '-')} does not apply to --traj {traj_name}")
+            params[fld] = value
+        try:
+            trajectory = make_trajectory(traj_name, **params)
+        except ValueError as exc:
+            raise UsageError(f"trajectory {traj_name} ({source}): {exc}") from None
+        name = traj_name
+    else:
+        raise UsageError(f"--traj {args.traj!r}: not one of {', '.join(TRAJECTORIES)}, "
+                         "a .csv file or a .toml flight file")
+    vehicle = load_vehicle(args.vehicle)
+    known = {f.name for f in fields(FlightConfig)} - {"trajectory", "vehicle", "weights"}
+    if unknown := sorted(set(flight) - known):
+        raise UsageError(f"{args.traj} [flight]: unknown key(s) {', '.join(unknown)}")
+    kwargs: dict[str, Any] = dict(flight)
+    for key, value in (("geofence_min_enu_m", safety.get("geofence_min_enu_m")),
+                       ("geofence_max_enu_m", safety.get("geofence_max_enu_m"))):
+        if value is not None:
+            if not (isinstance(value, list) and len(value) == 3):
+                raise UsageError(f"{args.traj} [safety] {key} must be 3 numbers")
+            kwargs[key] = tuple(float(v) for v in value)
+    if "max_tilt_deg" in safety:
+        kwargs["max_tilt_rad"] = math.radians(float(safety["max_tilt_deg"]))
+    if unknown := sorted(set(safety) - {"geofence_min_enu_m", "geofence_max_enu_m",
+                                        "max_tilt_deg"}):
+        raise UsageError(f"{args.traj} [safety]: unknown key(s) {', '.join(unknown)}")
+    overrides = {"duration_s": args.duration, "setpoint": args.setpoint,
+                 "schedule": args.schedule, "takeoff_alt_m": args.takeoff_alt,
+                 "hover_thrust": args.hover_thrust, "telemetry_rate_hz": args.rate}
+    kwargs.update({k: v for k, v in overrides.items() if v is not None})
+    if args.no_integral:
+        kwargs["integral"] = False
+    if args.no_feedforward:
+        kwargs["feedforward"] = False
+    try:
+        config = FlightConfig(trajectory=trajectory, vehicle=vehicle, **kwargs)
+    except TypeError as exc:
+        raise UsageError(f"{args.traj}: {exc}") from None
+    _validate(config, args.traj)
+    return config, name
+
+
+def _validate(c: FlightConfig, source: str) -> None:
+    numbers = {"duration_s": c.duration_s, "takeoff_alt_m": c.takeoff_alt_m,
+               "telemetry_rate_hz": c.telemetry_rate_hz, "hold_s": c.hold_s,
+               "ramp_s": c.ramp_s, "max_tilt_rad": c.max_tilt_rad}
+    for key, v in numbers.items():
+        if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise UsageError(f"{source}: {key} must be a finite number > 0, got {v!r}")
+    if c.setpoint not in ("attitude", "rates"):
+        raise UsageError(f"{source}: setpoint must be attitude or rates, got {c.setpoint!r}")
+    if c.schedule not in ("continuous", "discrete"):
+        raise UsageError(f"{source}: schedule must be continuous or discrete, got {c.schedule!r}")
+
+
+async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) -> int:
+    log_dir.mkdir(parents=True, exist_ok=True)
+    tlog = TlogWriter(log_dir / "flight.tlog")
+    embedded = args.udp is None and args.connect is None
+    if embedded:
+        url = "udpin:127.0.0.1:0"
+    elif args.udp is not None:
+        url = f"udpin:0.0.0.0:{args.udp}"
+    else:
+        url = args.connect
+    ep = await open_endpoint(url, source_system=1, source_component=191, tlog=tlog,
+                             baud=args.baud)
+    flight = Flight(ep, config, FlightLog(log_dir), progress=sys.stderr.isatty())
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, flight.interrupt)
+    mock_cm: Any = contextlib.nullcontext()
+    if embedded:
+        assert ep.local_address is not None
+        mock_cm = EmbeddedMock(ep.local_address[1], speed=args.speed, wind_enu_m_s=args.wind,
+                               mass_scale=args.mass_scale, log_dir=log_dir)
+        if args.verbose:
+            print(f"offboard: embedded mock autopilot (speed {args.speed:g}) sending to "
+                  f"127.0.0.1:{ep.local_address[1]}", file=sys.stderr)
+    try:
+        async with mock_cm:
+            result = await flight.run()
+    finally:
+        ep.close()
+    summary = result.summary
+    write_summary(log_dir / "summary.json", summary)
+    if args.summary is not None:
+        write_summary(args.summary, summary)
+    if args.plot:
+        _plots(flight.log, log_dir)
+    _print_summary(summary, log_dir)
+    if not result.ok:
+        print(f"offboard: flight failed: {result.reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _plots(log: FlightLog, log_dir: Path) -> None:
+    from offboard.plots import inputs_figure, tracking_figure
+    t, x, x_ref, u = log.arrays(None)
+    if len(t) < 2:
+        return
+    tracking_figure(log_dir / "tracking.png", "Flight: states against references", t, x, x_ref)
+    inputs_figure(log_dir / "inputs.png", "Flight: controller output",
+                  {"u (u1 m/s^2; u2..u4 setpoints)": (t, u)},
+                  labels=("u1 [m/s^2]", "u2", "u3", "u4"))
+
+
+def _print_summary(s: dict[str, Any], log_dir: Path) -> None:
+    def f(v: Any, unit: str = "") -> str:
+        return "n/a" if v is None else (f"{v:.3f}{unit}" if isinstance(v, float) else f"{v}{unit}")
+    ss = s.get("ss_error", {})
+    loop = s.get("loop", {})
+    rows = [("ok", s["ok"]), ("landed", s["landed"]), ("tracked", f(s["duration_s"], " s")),
+            ("rmse", f(s["rmse_m"], " m")), ("max error", f(s["max_error_m"], " m")),
+            ("ss error x/y/z", "/".join(f(ss.get(a), "") for a in ("x", "y", "z")) + " m"),
+            ("ss error psi", f(ss.get("psi"), " rad")),
+            ("setpoints sent", s["setpoints_sent"]),
+            ("telemetry received", s["telemetry_received"]),
+            ("loop latency p50/p99", f"{f(loop.get('latency_us_p50'))}/"
+                                     f"{f(loop.get('latency_us_p99'))} us"),
+            ("missed cycles", loop.get("missed")), ("outputs", str(log_dir))]
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        print(f"{key:>{width}}  {value}")
 
 
 if __name__ == "__main__":

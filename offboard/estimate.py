@@ -9,7 +9,6 @@ Messages with non-finite fields are rejected and counted, never used.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,7 +32,7 @@ class Estimate:
 
 
 def _finite(*values: Any) -> bool:
-    return all(math.isfinite(float(v)) for v in np.ravel(np.asarray(values, dtype=float)))
+    return all(bool(np.all(np.isfinite(np.asarray(v, dtype=float)))) for v in values)
 
 
 class EstimateTracker:

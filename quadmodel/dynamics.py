@@ -1,12 +1,14 @@
 """The paper's nonlinear 6-DOF model (Eqs. 1-9) and its input map f(x, u) (Eq. 14).
 
-Written once and used by the in-process simulation, the mock autopilot's plant and, through
-finite differences in the tests, to check the analytic linearization.
+Written once (model_rates, on plain floats) and used by the in-process simulation, the mock
+autopilot's plant (through integrate.rk4_step_rigid) and, through finite differences in the
+tests, to check the analytic linearization.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -17,10 +19,55 @@ from quadmodel.params import VehicleParams
 FloatArray = NDArray[np.float64]
 
 
+RatesFn = Callable[..., tuple[float, ...]]
+
+
+def model_rates(params: VehicleParams, force_ext_enu_n: Sequence[float] = (0.0, 0.0, 0.0),
+                wind_enu_m_s: Sequence[float] = (0.0, 0.0, 0.0)) -> RatesFn:
+    """Eqs. 1-9 on plain floats, for one vehicle and disturbance: the one copy of the equations.
+
+    Returns ``rates(vx, vy, vz, phi, theta, psi, p, q, r, u) -> (vx', vy', vz', phi', theta',
+    psi', p', q', r')`` with ``u = (u1, u2, u3, u4, w_r)``; the position derivative is the
+    velocity. Floats and closures keep one evaluation near a microsecond (numpy's per-call
+    overhead on 12-element arrays would dominate).
+    """
+    m = float(params.mass_kg)
+    g = float(params.gravity_m_s2)
+    ktx, kty, ktz = (float(k) for k in params.trans_drag_n_s_m)
+    krx, kry, krz = (float(k) for k in params.rot_drag_n_m_s)
+    ix, iy, iz = (float(i) for i in params.inertia_kg_m2)
+    ir = float(params.rotor_inertia_kg_m2)
+    fx, fy, fz = (float(v) for v in force_ext_enu_n)
+    wx, wy, wz = (float(v) for v in wind_enu_m_s)
+    sin, cos = math.sin, math.cos
+
+    def rates(vx: float, vy: float, vz: float, phi: float, theta: float, psi: float,
+              p: float, q: float, r: float, u: Sequence[float]) -> tuple[float, ...]:
+        u1, u2, u3, u4, wr = u
+        ir_wr = ir * wr
+        sf, cf = sin(phi), cos(phi)
+        st, ct = sin(theta), cos(theta)
+        sp, cp = sin(psi), cos(psi)
+        tt = st / ct
+        return (
+            u1 * (sf * sp + cf * st * cp) - (ktx * (vx - wx) - fx) / m,   # Eq. 1
+            -u1 * (sf * cp - cf * st * sp) - (kty * (vy - wy) - fy) / m,  # Eq. 2
+            u1 * ct * cf - g - (ktz * (vz - wz) - fz) / m,  # Eq. 3
+            p + r * cf * tt + q * sf * tt,  # Eq. 4
+            q * cf - r * sf,  # Eq. 5
+            (r * cf + q * sf) / ct,  # Eq. 6
+            u2 + (-krx * p + (iy - iz) * q * r - ir_wr * q) / ix,  # Eq. 7
+            u3 + (-kry * q + (iz - ix) * p * r + ir_wr * p) / iy,  # Eq. 8
+            u4 + (-krz * r + (ix - iy) * p * q) / iz,  # Eq. 9
+        )
+
+    return rates
+
+
 def derivative(x: FloatArray, u: ArrayLike, rotor_speed_net_rad_s: float,
                params: VehicleParams, force_ext_enu_n: ArrayLike = (0.0, 0.0, 0.0),
                wind_enu_m_s: ArrayLike = (0.0, 0.0, 0.0)) -> FloatArray:
-    """State derivative of Eqs. 1-9.
+    """State derivative of Eqs. 1-9 (evaluated by model_rates).
 
     Args:
         x: the 12-state vector of Eq. 15 (quadmodel.state).
@@ -32,31 +79,11 @@ def derivative(x: FloatArray, u: ArrayLike, rotor_speed_net_rad_s: float,
     """
     _, _, _, vx, vy, vz, phi, theta, psi, p, q, r = (float(v) for v in x)
     u1, u2, u3, u4 = (float(v) for v in u)
-    m = params.mass_kg
-    ktx, kty, ktz = params.trans_drag_n_s_m
-    krx, kry, krz = params.rot_drag_n_m_s
-    ix, iy, iz = params.inertia_kg_m2
-    ir_wr = params.rotor_inertia_kg_m2 * rotor_speed_net_rad_s
-    fx, fy, fz = (float(v) for v in force_ext_enu_n)
-    wx, wy, wz = (float(v) for v in wind_enu_m_s)
-    sf, cf = math.sin(phi), math.cos(phi)
-    st, ct = math.sin(theta), math.cos(theta)
-    sp, cp = math.sin(psi), math.cos(psi)
-    tt = st / ct
-    return np.array([
-        vx,
-        vy,
-        vz,
-        u1 * (sf * sp + cf * st * cp) - (ktx * (vx - wx) - fx) / m,   # Eq. 1
-        -u1 * (sf * cp - cf * st * sp) - (kty * (vy - wy) - fy) / m,  # Eq. 2
-        u1 * ct * cf - params.gravity_m_s2 - (ktz * (vz - wz) - fz) / m,  # Eq. 3
-        p + r * cf * tt + q * sf * tt,  # Eq. 4
-        q * cf - r * sf,  # Eq. 5
-        (r * cf + q * sf) / ct,  # Eq. 6
-        u2 + (-krx * p + (iy - iz) * q * r - ir_wr * q) / ix,  # Eq. 7
-        u3 + (-kry * q + (iz - ix) * p * r + ir_wr * p) / iy,  # Eq. 8
-        u4 + (-krz * r + (ix - iy) * p * q) / iz,  # Eq. 9
-    ])
+    rates = model_rates(params, np.asarray(force_ext_enu_n, dtype=float).tolist(),
+                        np.asarray(wind_enu_m_s, dtype=float).tolist())
+    d = rates(vx, vy, vz, phi, theta, psi, p, q, r,
+              (u1, u2, u3, u4, float(rotor_speed_net_rad_s)))
+    return np.array((vx, vy, vz) + d)
 
 
 def f(x: FloatArray, u: ArrayLike, params: VehicleParams,

@@ -6,6 +6,16 @@ by default the plant's own): a plant whose mass or inertia differs from the desi
 feels the mismatch, as a real vehicle would. Rotor forces follow their command with a first-order
 lag (VehicleParams.motor_time_constant_s; 0 is the paper's ideal rotors) and are held over the
 step (zero-order hold), so the gyroscopic w_r and the achieved u are constant within it.
+
+Optionally the world has a ground plane at ``ground_z_enu_m``: the body cannot pass below it.
+Like PX4's SIH (sih.cpp: below ground and moving down -> v = 0, w = 0), a descending body that
+reaches it stops there; while the rotors cannot lift it (thrust below weight) it rests: no
+sliding, no rotation, roll and pitch settle level with GROUND_LEVEL_TIME_CONSTANT_S.
+
+step() runs on plain floats (dynamics.model_rates, integrate.rk4_step_rigid), about 8 us where
+numpy on 12-element arrays took about 30; advance() is step() without building the returned
+array. The numpy views ``x``, ``forces_n``, ``u_achieved``, ``force_cmd_n`` and ``u_allocated``
+are built on access and are read-only; set the state with set_state().
 """
 
 from __future__ import annotations
@@ -16,12 +26,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from quadmodel.dynamics import derivative
-from quadmodel.integrate import rk4_step
+from quadmodel.dynamics import model_rates
+from quadmodel.integrate import rk4_step_rigid
 from quadmodel.mixer import Mixer
 from quadmodel.params import VehicleParams
 
 FloatArray = NDArray[np.float64]
+
+#: Roll and pitch of a body resting on the ground decay to level with this time constant [s].
+GROUND_LEVEL_TIME_CONSTANT_S = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,45 +51,176 @@ class Disturbance:
                 raise ValueError(f"Disturbance.{name} must be 3 finite numbers, got {v!r}")
 
 
+def _read_only(values: list[float]) -> FloatArray:
+    a = np.array(values)
+    a.flags.writeable = False
+    return a
+
+
 class Plant:
     """State x (Eq. 15) and rotor forces of one vehicle, advanced by step()."""
 
     def __init__(self, params: VehicleParams, x0: ArrayLike,
                  disturbance: Disturbance = Disturbance(),
-                 command_mixer: Mixer | None = None) -> None:
+                 command_mixer: Mixer | None = None,
+                 ground_z_enu_m: float | None = None) -> None:
         self.params = params
         self.mixer = Mixer(params)
         #: turns a request into rotor forces: the controller's model of the vehicle
         self.command_mixer = command_mixer or self.mixer
         self.disturbance = disturbance
-        self.x = np.array(x0, dtype=float)
-        if self.x.shape != (12,) or not np.all(np.isfinite(self.x)):
-            raise ValueError(f"x0 must be 12 finite numbers, got {self.x.tolist()}")
+        if ground_z_enu_m is not None and not math.isfinite(ground_z_enu_m):
+            raise ValueError(f"ground_z_enu_m must be finite or None, got {ground_z_enu_m!r}")
+        #: height of the ground plane (ENU z), or None for no ground
+        self.ground_z_enu_m = ground_z_enu_m
+        self._rows = [[float(v) for v in row] for row in self.mixer.matrix]
+        self._cmd_inverse = [[float(v) for v in row] for row in self.command_mixer.inverse]
+        self._cmd_fmax = float(self.command_mixer.force_max_n)
+        self._b = float(params.thrust_coeff_n_s2)
+        self._rates = model_rates(params, disturbance.force_enu_n, disturbance.wind_enu_m_s)
+        self._rates_for = disturbance
+        self._lag_dt, self._lag_alpha = 0.0, 0.0
         hover = params.mass_kg * params.gravity_m_s2 / 4.0
-        self.forces_n = np.full(4, hover)
-        self.force_cmd_n = self.forces_n.copy()
-        self.u_achieved = self.mixer.u_from_forces(self.forces_n)
         self.saturated = False
+        self._set(x0, [hover] * 4, "x0")
+
+    def set_state(self, x: ArrayLike, forces_n: ArrayLike) -> None:
+        """Put the body in state x (Eq. 15) with the rotors at (and commanded to) forces_n."""
+        self._set(x, forces_n, "x")
+
+    def _set(self, x: ArrayLike, forces_n: ArrayLike, name: str) -> None:
+        xs = np.array(x, dtype=float)
+        if xs.shape != (12,) or not np.all(np.isfinite(xs)):
+            raise ValueError(f"{name} must be 12 finite numbers, got {xs.tolist()}")
+        f = np.array(forces_n, dtype=float)
+        if f.shape != (4,) or not np.all(np.isfinite(f)) or np.any(f < 0.0):
+            raise ValueError(f"forces_n must be 4 finite numbers >= 0, got {f.tolist()}")
+        self._x: list[float] = xs.tolist()
+        self._x_view: FloatArray | None = None
+        self._v_prev = self._x[3:6]
+        self._dt_prev = 0.0
+        self._f: list[float] = f.tolist()
+        self._fcmd = list(self._f)
+        self._update_u()
+        self._u_alloc = self._u[:4]
+        g = self.ground_z_enu_m
+        if g is not None and self._x[2] < g:
+            raise ValueError(f"{name} is below the ground (z {self._x[2]} < {g} m)")
+        self.ground_contact = g is not None and self._x[2] == g and self._x[5] <= 0.0
+
+    @property
+    def x(self) -> FloatArray:
+        """The state (Eq. 15), read-only; set it with set_state()."""
+        if self._x_view is None:
+            self._x_view = _read_only(self._x)
+        return self._x_view
+
+    @property
+    def x_tuple(self) -> tuple[float, ...]:
+        """The state (Eq. 15) as plain floats: the cheap read for per-step consumers."""
+        return tuple(self._x)
+
+    @property
+    def forces_n(self) -> FloatArray:
+        """Rotor forces F1..F4 in effect over the last step [N], read-only."""
+        return _read_only(self._f)
+
+    @property
+    def u_achieved(self) -> FloatArray:
+        """(u1..u4) the rotors produced over the last step, read-only."""
+        return _read_only(self._u[:4])
+
+    @property
+    def accel_enu_m_s2(self) -> tuple[float, float, float]:
+        """Mean acceleration over the last step (velocity change / dt), ENU; zero before any."""
+        if self._dt_prev <= 0.0:
+            return (0.0, 0.0, 0.0)
+        v, v0, k = self._x, self._v_prev, 1.0 / self._dt_prev
+        return ((v[3] - v0[0]) * k, (v[4] - v0[1]) * k, (v[5] - v0[2]) * k)
+
+    @property
+    def force_cmd_n(self) -> FloatArray:
+        """Rotor force commands of the last command() [N], read-only."""
+        return _read_only(self._fcmd)
+
+    @property
+    def u_allocated(self) -> FloatArray:
+        """The u the last command's allocation produces (after saturation), read-only."""
+        return _read_only(self._u_alloc)
 
     def command(self, u_cmd: ArrayLike) -> None:
         """Request (u1..u4); the mixer turns it into saturated rotor force commands."""
-        out = self.command_mixer.allocate(u_cmd)
-        self.force_cmd_n = out.forces_n
+        if isinstance(u_cmd, (tuple, list)) and len(u_cmd) == 4:
+            u = [float(v) for v in u_cmd]
+        else:
+            u = np.asarray(u_cmd, dtype=float).ravel().tolist()
+        if len(u) != 4 or not all(map(math.isfinite, u)):
+            raise ValueError(f"u_cmd must be 4 finite numbers, got {u}")
+        # The within-limits case of Mixer.allocate (forces = M^-1 u), on floats; everything
+        # else is the mixer's.
+        u1, u2, u3, u4 = u
+        fmax = self._cmd_fmax
+        forces = [a * u1 + b * u2 + c * u3 + d * u4 for a, b, c, d in self._cmd_inverse]
+        if min(forces) >= 0.0 and max(forces) <= fmax:
+            self._fcmd, self._u_alloc, self.saturated = forces, u, False
+            return
+        out = self.command_mixer.allocate(u)
+        self._fcmd = out.forces_n.tolist()
+        self._u_alloc = out.u_achieved.tolist()
         self.saturated = out.saturated
 
+    def _update_u(self) -> None:
+        """u = M F (Eqs. 10-13, the mixer's matrix) and w_r = w1 - w2 + w3 - w4, F_i = b w_i^2."""
+        f1, f2, f3, f4 = f = self._f
+        self._u = [r0 * f1 + r1 * f2 + r2 * f3 + r3 * f4 for r0, r1, r2, r3 in self._rows]
+        b, sqrt = self._b, math.sqrt
+        w1, w2, w3, w4 = (sqrt(fi / b) if fi > 0.0 else 0.0 for fi in f)
+        self._u.append(w1 - w2 + w3 - w4)
+
     def step(self, dt_s: float) -> FloatArray:
-        """Advance dt_s under the last command; returns the new state."""
+        """Advance dt_s under the last command; returns the new state (read-only)."""
+        self.advance(dt_s)
+        return self.x
+
+    def advance(self, dt_s: float) -> None:
+        """step() without building the returned array (for per-step loops)."""
         tau = self.params.motor_time_constant_s
         if tau > 0.0:
-            alpha = 1.0 - math.exp(-dt_s / tau)
-            self.forces_n = self.forces_n + alpha * (self.force_cmd_n - self.forces_n)
-        else:
-            self.forces_n = self.force_cmd_n
-        u = self.mixer.u_from_forces(self.forces_n)
-        wr = self.mixer.rotor_speed_net(self.forces_n)
+            if dt_s != self._lag_dt:
+                self._lag_dt, self._lag_alpha = dt_s, 1.0 - math.exp(-dt_s / tau)
+            alpha = self._lag_alpha
+            self._f = [f + alpha * (c - f) for f, c in zip(self._f, self._fcmd)]
+            self._update_u()
+        elif self._f is not self._fcmd:
+            self._f = self._fcmd
+            self._update_u()
         d = self.disturbance
-        self.x = rk4_step(
-            lambda x: derivative(x, u, wr, self.params, d.force_enu_n, d.wind_enu_m_s),
-            self.x, dt_s)
-        self.u_achieved = u
-        return self.x
+        if d is not self._rates_for:
+            self._rates = model_rates(self.params, d.force_enu_n, d.wind_enu_m_s)
+            self._rates_for = d
+        x_old = self._x
+        x = rk4_step_rigid(self._rates, x_old, self._u, dt_s)
+        if not math.isfinite(sum(x)):
+            raise FloatingPointError(f"the state became non-finite: {x} (from {x_old})")
+        ground = self.ground_z_enu_m
+        self.ground_contact = False
+        if ground is not None and x[2] <= ground:
+            self._ground(x, ground, dt_s)
+        self._v_prev = x_old[3:6]
+        self._dt_prev = dt_s
+        self._x = x
+        self._x_view = None
+
+    def _ground(self, x: list[float], ground: float, dt_s: float) -> None:
+        """The ground plane: no passing below it; resting while the rotors cannot lift."""
+        x[2] = ground
+        if x[5] > 0.0:
+            return  # climbing out (the plane only pushes up)
+        self.ground_contact = True
+        x[5] = 0.0
+        if self._u[0] < self.params.gravity_m_s2:  # thrust below weight: resting on the ground
+            k = math.exp(-dt_s / GROUND_LEVEL_TIME_CONSTANT_S)
+            x[3] = x[4] = 0.0
+            x[6] *= k
+            x[7] *= k
+            x[9] = x[10] = x[11] = 0.0

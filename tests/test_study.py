@@ -80,7 +80,7 @@ def test_negative_duration_is_a_usage_error(capsys: pytest.CaptureFixture[str],
         cli.main(["study", "--out", str(tmp_path), "--duration", "-1"])
     assert info.value.code == 2
     err = capsys.readouterr().err
-    assert "--duration" in err and "> 0" in err
+    assert "--duration" in err and "must be in (0" in err
     assert not (tmp_path / "results.json").exists()
 
 
@@ -117,6 +117,8 @@ def test_rate_that_does_not_divide_the_plant_rate(capsys: pytest.CaptureFixture[
     assert "whole multiple" in capsys.readouterr().err
 
 
-def test_no_command_prints_help(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main([]) == 2
-    assert "study" in capsys.readouterr().err
+def test_help_lists_the_study(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--help"])
+    assert exc.value.code == 0
+    assert "study" in capsys.readouterr().out

@@ -110,11 +110,13 @@ class Transfer:
 
 @dataclass(frozen=True, slots=True)
 class Shifted:
-    """``base`` started at time ``t0_s`` and moved by ``offset_enu_m``: p(t) = base(t - t0) + o."""
+    """``base`` started at ``t0_s``, moved by ``offset_enu_m`` and turned by ``yaw_offset_rad``
+    (heading only): p(t) = base(t - t0) + offset, yaw(t) = base_yaw(t - t0) + yaw_offset."""
 
     base: Trajectory
     offset_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     t0_s: float = 0.0
+    yaw_offset_rad: float = 0.0
 
     @property
     def name(self) -> str:
@@ -124,5 +126,5 @@ class Shifted:
         t = as_time(t_s)
         b = self.base.sample(t - self.t0_s)
         return RefSample(t, b.pos_enu_m + np.asarray(self.offset_enu_m, dtype=float),
-                         b.vel_enu_m_s, b.acc_enu_m_s2, b.jerk_enu_m_s3, b.yaw_rad,
-                         b.yaw_rate_rad_s)
+                         b.vel_enu_m_s, b.acc_enu_m_s2, b.jerk_enu_m_s3,
+                         b.yaw_rad + self.yaw_offset_rad, b.yaw_rate_rad_s)

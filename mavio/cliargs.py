@@ -1,0 +1,49 @@
+"""argparse types shared by the project's command lines: bounded numbers, comma vectors and link
+URLs. Each raises argparse.ArgumentTypeError, so argparse names the argument and exits 2."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+from mavio.endpoint import LinkError, parse_url
+
+
+def number(lo: float, hi: float, *, integer: bool = False,
+           open_lo: bool = False) -> Callable[[str], float]:
+    """A finite number in [lo, hi] (or (lo, hi] with open_lo); an int if integer."""
+    def parse(text: str) -> float:
+        try:
+            value: float = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {'an integer' if integer else 'a number'}, got {text!r}") from None
+        ok = math.isfinite(value) and (lo < value if open_lo else lo <= value) and value <= hi
+        if not ok:
+            left = "(" if open_lo else "["
+            raise argparse.ArgumentTypeError(f"must be in {left}{lo:g}, {hi:g}], got {text!r}")
+        return value
+    return parse
+
+
+def floats(n: int, what: str) -> Callable[[str], tuple[float, ...]]:
+    """n finite comma-separated numbers, e.g. a wind vector 'E,N,U'."""
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(p) for p in text.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != n or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return values
+    return parse
+
+
+def link_url(text: str) -> str:
+    """A mavio link URL (udpin/udpout/tcp/tcpin/serial)."""
+    try:
+        parse_url(text)
+    except LinkError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text

@@ -1,0 +1,330 @@
+"""An asyncio MAVLink endpoint on pymavlink's generated codec (MAVLink 2, common dialect).
+
+Transports, named by pymavlink-style URLs (also accepted with ``://``):
+
+- ``udpin:HOST:PORT`` (``udp:`` too): bind HOST:PORT and reply to whoever last sent to it (what a
+  GCS or companion does);
+- ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral port. With ``lock_peer=True`` the
+  first peer that answers becomes the destination, as PX4 SITL does;
+- ``tcp:HOST:PORT`` connects; ``tcpin:HOST:PORT`` listens and serves the first client;
+- ``serial:DEVICE[:BAUD]`` or a ``/dev/...`` path: a serial port in raw mode (termios).
+
+The transport feeds bytes to the codec. Undecodable input (garbage, bad CRC, truncated frames) is
+counted in ``stats`` and dropped, never raised. Each message carries ``arrival_ns``
+(time.perf_counter_ns() when its bytes arrived) for latency measurements. A datagram is a unit: a frame cut short at the
+end of a datagram is discarded with it. Frames in and out can be logged to a .tlog.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import re
+import termios
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavio.tlog import TlogWriter
+
+Kind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
+_QUEUE_MAX = 20000
+
+
+class LinkError(ValueError):
+    """A link URL is malformed or its transport cannot be opened."""
+
+
+@dataclass(frozen=True, slots=True)
+class LinkUrl:
+    """A parsed link URL."""
+
+    kind: Kind
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 57600
+
+    def __str__(self) -> str:
+        if self.kind == "serial":
+            return f"serial:{self.device}:{self.baud}"
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+_NET = re.compile(r"^(udpin|udpout|udp|tcpin|tcp):(?://)?(\[[^\]]*\]|[^:/]*):(\d+)$")
+
+
+def parse_url(url: str, baud: int | None = None) -> LinkUrl:
+    """Parse a link URL (see the module doc); errors name the URL."""
+    text = url.strip()
+    m = _NET.match(text)
+    if m:
+        kind = "udpin" if m.group(1) == "udp" else m.group(1)
+        host = m.group(2).strip("[]") or "0.0.0.0"
+        port = int(m.group(3))
+        if not 0 <= port <= 65535:
+            raise LinkError(f"link URL {url!r}: port {port} out of range 0-65535")
+        if kind in ("udpout", "tcp") and port == 0:
+            raise LinkError(f"link URL {url!r}: a destination port cannot be 0")
+        return LinkUrl(kind, host, port)  # type: ignore[arg-type]
+    serial = re.match(r"^(?:serial:(?://)?)?(/dev/[^:]+)(?::(\d+))?$", text)
+    if serial:
+        rate = int(serial.group(2)) if serial.group(2) else (baud or 57600)
+        if _baud_constant(rate) is None:
+            raise LinkError(f"link URL {url!r}: unsupported baud rate {rate}")
+        return LinkUrl("serial", device=serial.group(1), baud=rate)
+    raise LinkError(
+        f"link URL {url!r} not understood; use udpin:HOST:PORT, udpout:HOST:PORT, "
+        "tcp:HOST:PORT, tcpin:HOST:PORT or a serial device such as /dev/ttyACM0[:BAUD]")
+
+
+def _baud_constant(baud: int) -> int | None:
+    return getattr(termios, f"B{baud}", None)
+
+
+@dataclass(slots=True)
+class EndpointStats:
+    """Counters of what crossed the link."""
+
+    received: int = 0
+    sent: int = 0
+    bad_frames: int = 0  #: garbage, bad CRC, bad flags, or truncated at a datagram end
+    dropped_queue_full: int = 0
+    send_without_peer: int = 0
+    by_type: dict[str, int] = field(default_factory=dict)
+
+
+class Endpoint:
+    """A MAVLink link: send() messages, recv() or iterate over what arrives."""
+
+    def __init__(self, url: LinkUrl, *, source_system: int, source_component: int,
+                 lock_peer: bool = False, tlog: TlogWriter | None = None) -> None:
+        self.url = url
+        self.mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        self.mav.robust_parsing = True
+        self.stats = EndpointStats()
+        self.lock_peer = lock_peer
+        self.tlog = tlog
+        self.peer: tuple[str, int] | None = None
+        self.local_address: tuple[str, int] | None = None
+        self._queue: asyncio.Queue[Any] = asyncio.Queue(_QUEUE_MAX)
+        self._transport: Any = None
+        self._writer: asyncio.StreamWriter | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._server: asyncio.AbstractServer | None = None
+        self._serial_fd: int | None = None
+        self._closed = asyncio.Event()
+        self._peer_locked = False
+
+    # -- opening and closing ------------------------------------------------------------------
+
+    async def open(self) -> Endpoint:
+        loop = asyncio.get_running_loop()
+        u = self.url
+        try:
+            if u.kind in ("udpin", "udpout"):
+                local = (u.host, u.port) if u.kind == "udpin" else ("0.0.0.0", 0)
+                if u.kind == "udpout":
+                    self.peer = (u.host, u.port)
+                    local = ("127.0.0.1" if u.host.startswith("127.") else "0.0.0.0", 0)
+                self._transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Datagrams(self), local_addr=local)
+                self.local_address = self._transport.get_extra_info("sockname")[:2]
+            elif u.kind == "tcp":
+                reader, self._writer = await asyncio.open_connection(u.host, u.port)
+                self.local_address = self._writer.get_extra_info("sockname")[:2]
+                self.peer = self._writer.get_extra_info("peername")[:2]
+                self._tasks.append(asyncio.create_task(self._read_stream(reader)))
+            elif u.kind == "tcpin":
+                self._server = await asyncio.start_server(self._accept, u.host, u.port)
+                self.local_address = self._server.sockets[0].getsockname()[:2]
+            else:
+                self._open_serial(loop)
+        except OSError as exc:
+            raise LinkError(f"cannot open {u}: {exc.strerror or exc}") from None
+        return self
+
+    def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
+        fd = os.open(self.url.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        attrs = termios.tcgetattr(fd)
+        speed = _baud_constant(self.url.baud)
+        attrs[0] = 0  # iflag: raw
+        attrs[1] = 0  # oflag
+        attrs[2] = termios.CS8 | termios.CREAD | termios.CLOCAL
+        attrs[3] = 0  # lflag
+        attrs[4] = attrs[5] = speed
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        self._serial_fd = fd
+        self.peer = (self.url.device, 0)
+        loop.add_reader(fd, self._serial_readable)
+
+    def _serial_readable(self) -> None:
+        assert self._serial_fd is not None
+        try:
+            data = os.read(self._serial_fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError:
+            self.close()
+            return
+        self._feed(data, datagram=False)
+
+    async def _accept(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self._writer is not None:  # serve the first client only
+            writer.close()
+            return
+        self._writer = writer
+        self.peer = writer.get_extra_info("peername")[:2]
+        await self._read_stream(reader)
+
+    async def _read_stream(self, reader: asyncio.StreamReader) -> None:
+        with contextlib.suppress(ConnectionError, asyncio.IncompleteReadError):
+            while data := await reader.read(4096):
+                self._feed(data, datagram=False)
+        self._writer = None
+
+    def close(self) -> None:
+        """Close the transport and the tlog; pending recv() calls end."""
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+        if self._serial_fd is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(self._serial_fd)
+            os.close(self._serial_fd)
+            self._serial_fd = None
+        for task in self._tasks:
+            task.cancel()
+        if self.tlog is not None:
+            self.tlog.close()
+        self._closed.set()
+        with contextlib.suppress(asyncio.QueueFull):
+            self._queue.put_nowait(None)
+
+    async def __aenter__(self) -> Endpoint:
+        return await self.open()
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- receiving ----------------------------------------------------------------------------
+
+    def _feed(self, data: bytes, *, datagram: bool) -> None:
+        arrival_ns = time.perf_counter_ns()
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # hostile input must never escape the codec
+            msgs = []
+            self.stats.bad_frames += 1
+            self._reset_parser()
+        if datagram and self.mav.buf_len() > 0:
+            self.stats.bad_frames += 1  # a frame cut short at the end of the datagram
+            self._reset_parser()
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                self.stats.bad_frames += 1
+                continue
+            self.stats.received += 1
+            msg.arrival_ns = arrival_ns  # for latency measurements
+            name = msg.get_type()
+            self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
+            if self.tlog is not None:
+                self.tlog.write(msg.get_msgbuf())
+            if self._queue.full():
+                self._queue.get_nowait()
+                self.stats.dropped_queue_full += 1
+            self._queue.put_nowait(msg)
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+    def _datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self.url.kind == "udpin" or (self.lock_peer and not self._peer_locked):
+            self.peer = addr[:2]
+            self._peer_locked = True
+        self._feed(data, datagram=True)
+
+    async def recv(self, timeout_s: float | None = None) -> Any:
+        """The next message (None once closed); TimeoutError after timeout_s."""
+        if self._closed.is_set() and self._queue.empty():
+            return None
+        async with asyncio.timeout(timeout_s):
+            return await self._queue.get()
+
+    def recv_nowait(self) -> Any:
+        """A queued message or None."""
+        try:
+            return self._queue.get_nowait()
+        except asyncio.QueueEmpty:
+            return None
+
+    async def __aiter__(self) -> AsyncIterator[Any]:
+        while (msg := await self.recv()) is not None:
+            yield msg
+
+    # -- sending ------------------------------------------------------------------------------
+
+    def send(self, msg: Any) -> bool:
+        """Encode and send one message; False if there is nowhere to send it yet."""
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        sent = self._write(buf)
+        if sent:
+            self.stats.sent += 1
+            if self.tlog is not None:
+                self.tlog.write(buf)
+        else:
+            self.stats.send_without_peer += 1
+        return sent
+
+    def send_raw(self, data: bytes) -> bool:
+        """Send bytes as they are (tests use this for malformed input)."""
+        return self._write(data)
+
+    def _write(self, buf: bytes) -> bool:
+        if self._transport is not None:
+            if self.peer is None:
+                return False
+            self._transport.sendto(bytes(buf), self.peer)
+            return True
+        if self._writer is not None:
+            self._writer.write(bytes(buf))
+            return True
+        if self._serial_fd is not None:
+            with contextlib.suppress(BlockingIOError):
+                os.write(self._serial_fd, bytes(buf))
+            return True
+        return False
+
+
+class _Datagrams(asyncio.DatagramProtocol):
+    def __init__(self, endpoint: Endpoint) -> None:
+        self.endpoint = endpoint
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.endpoint._datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable
+        pass
+
+
+async def open_endpoint(url: str | LinkUrl, *, source_system: int, source_component: int,
+                        lock_peer: bool = False, tlog: TlogWriter | None = None,
+                        baud: int | None = None) -> Endpoint:
+    """Parse (if needed) and open an endpoint."""
+    link = url if isinstance(url, LinkUrl) else parse_url(url, baud)
+    ep = Endpoint(link, source_system=source_system, source_component=source_component,
+                  lock_peer=lock_peer, tlog=tlog)
+    return await ep.open()

@@ -1,0 +1,57 @@
+"""PX4's flight modes on the wire: custom_mode = (sub_mode << 24) | (main_mode << 16).
+
+Main modes: 1 MANUAL, 2 ALTCTL, 3 POSCTL, 4 AUTO (subs 1 READY, 2 TAKEOFF, 3 LOITER, 4 MISSION,
+5 RTL, 6 LAND), 5 ACRO, 6 OFFBOARD, 7 STABILIZED (PX4 src/modules/commander/px4_custom_mode.h).
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = range(1, 8)
+SUB_AUTO_READY, SUB_AUTO_TAKEOFF, SUB_AUTO_LOITER, SUB_AUTO_MISSION, SUB_AUTO_RTL, SUB_AUTO_LAND = range(1, 7)
+
+
+class Px4Mode(Enum):
+    """The PX4 modes this project uses, valued by (main, sub)."""
+
+    MANUAL = (MAIN_MANUAL, 0)
+    ALTCTL = (MAIN_ALTCTL, 0)
+    POSCTL = (MAIN_POSCTL, 0)
+    READY = (MAIN_AUTO, SUB_AUTO_READY)
+    TAKEOFF = (MAIN_AUTO, SUB_AUTO_TAKEOFF)
+    HOLD = (MAIN_AUTO, SUB_AUTO_LOITER)
+    MISSION = (MAIN_AUTO, SUB_AUTO_MISSION)
+    RTL = (MAIN_AUTO, SUB_AUTO_RTL)
+    LAND = (MAIN_AUTO, SUB_AUTO_LAND)
+    ACRO = (MAIN_ACRO, 0)
+    OFFBOARD = (MAIN_OFFBOARD, 0)
+    STABILIZED = (MAIN_STABILIZED, 0)
+
+    @property
+    def main(self) -> int:
+        return self.value[0]
+
+    @property
+    def sub(self) -> int:
+        return self.value[1]
+
+    @property
+    def custom_mode(self) -> int:
+        return px4_custom_mode(self.main, self.sub)
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """HEARTBEAT.custom_mode for a PX4 (main, sub) mode."""
+    return ((sub & 0xFF) << 24) | ((main & 0xFF) << 16)
+
+
+def decode_px4_mode(custom_mode: int) -> Px4Mode | None:
+    """The mode of a PX4 custom_mode, or None if it is not one of Px4Mode."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    if main == MAIN_AUTO and sub == 0:
+        sub = SUB_AUTO_MISSION  # PX4 reads AUTO with sub 0 as MISSION
+    for mode in Px4Mode:
+        if mode.value == (main, sub if main == MAIN_AUTO else 0):
+            return mode
+    return None

@@ -1,0 +1,212 @@
+"""``mock-autopilot``: the command line of the PX4 stand-in (DESIGN.md 9, docs/mock_autopilot.md).
+
+Parses and validates the arguments (a bad one exits 2 with a message naming it), loads the
+params file, runs a MockAutopilot until SIGINT/SIGTERM (or --duration of sim time) and prints a
+one-line summary on exit. Exit codes: 0 clean exit, 1 run failure, 2 bad usage or input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+import sys
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import quadmodel
+from mavio.cliargs import floats, link_url, number
+from mavio.endpoint import LinkError
+from mock_autopilot.params import ParamError, ParamStore
+from mock_autopilot.runner import MockAutopilot, MockConfig
+from mock_autopilot.telemetry import GeoOrigin
+
+PROG = "mock-autopilot"
+DEFAULT_UDP_PORT = 14540  #: PX4 SITL's offboard/API link destination
+
+
+@dataclass(frozen=True, slots=True)
+class ParamsFile:
+    """A --params file: an optional vehicle and PX4 parameter overrides."""
+
+    vehicle: quadmodel.VehicleParams | None
+    autopilot: dict[str, object]
+    source: str
+
+
+def load_params_file(path: str | Path) -> ParamsFile:
+    """Read and validate a params TOML file (format in docs/mock_autopilot.md)."""
+    where = str(path)
+    try:
+        data = tomllib.loads(Path(path).read_text("utf-8"))
+    except OSError as exc:
+        raise quadmodel.ParamsError(f"{where}: cannot read params file ({exc.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise quadmodel.ParamsError(f"{where}: not valid TOML ({exc})") from None
+    unknown = sorted(set(data) - {"vehicle", "inner_loop", "autopilot", "source"})
+    if unknown:
+        raise quadmodel.ParamsError(f"{where}: unknown table(s) {', '.join(unknown)}; "
+                                    "known: vehicle, inner_loop, autopilot")
+    vehicle = None
+    if "vehicle" in data:
+        vehicle = _vehicle_from_table(data["vehicle"], f"{where} [vehicle]")
+    elif "inner_loop" in data:
+        raise quadmodel.ParamsError(f"{where}: [inner_loop] given without [vehicle]")
+    autopilot = data.get("autopilot", {})
+    if not isinstance(autopilot, dict):
+        raise quadmodel.ParamsError(f"{where}: [autopilot] must be a table")
+    ParamStore(autopilot, f"{where} [autopilot]")  # validates names and values
+    return ParamsFile(vehicle, dict(autopilot), where)
+
+
+def _vehicle_from_table(table: Any, where: str) -> quadmodel.VehicleParams:
+    if not isinstance(table, dict):
+        raise quadmodel.ParamsError(f"{where}: must be a table")
+    known = {f.name for f in fields(quadmodel.VehicleParams)}
+    if unknown := sorted(set(table) - known):
+        raise quadmodel.ParamsError(f"{where}: unknown field(s) {', '.join(unknown)}")
+    if missing := sorted(known - set(table)):
+        raise quadmodel.ParamsError(f"{where}: missing field(s) {', '.join(missing)}")
+    kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    try:
+        return quadmodel.VehicleParams(**kwargs)
+    except quadmodel.ParamsError as exc:
+        raise quadmodel.ParamsError(f"{where}: {exc}") from None
+
+
+# -- argument types (argparse names the argument in its error) ----------------------------------
+
+
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG, description="A PX4 stand-in over MAVLink: heartbeat, modes, arming, offboard, "
+        "telemetry at PX4 rates, flying the paper's nonlinear model at 1 kHz.")
+    link = p.add_mutually_exclusive_group()
+    link.add_argument("--udp", metavar="PORT", type=number(1, 65535, integer=True),
+                      help="send to 127.0.0.1:PORT like PX4 SITL and serve the peer that answers "
+                      f"(default {DEFAULT_UDP_PORT})")
+    link.add_argument("--connect", metavar="URL", type=link_url,
+                      help="any link URL: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                      "tcpin:HOST:PORT, /dev/ttyX[:BAUD]")
+    p.add_argument("--speed", metavar="N", type=number(0.0, 1000.0, open_lo=True), default=1.0,
+                   help="simulated time runs N times faster than wall time (default 1)")
+    p.add_argument("--params", metavar="FILE.toml", help="[vehicle] and [autopilot] parameters")
+    p.add_argument("--vehicle", metavar="NAME|FILE",
+                   help="a shipped vehicle name or a vehicle TOML file (default: the default "
+                   "vehicle with a 20 ms motor lag)")
+    p.add_argument("--wind", metavar="E,N,U", type=floats(3, "E,N,U in m/s"),
+                   default=(0.0, 0.0, 0.0), help="constant wind, m/s")
+    p.add_argument("--mass-scale", metavar="K", type=number(0.2, 5.0), default=1.0,
+                   help="plant mass = K x the vehicle file's mass")
+    p.add_argument("--seed", metavar="N", type=number(0, 2 ** 32 - 1, integer=True), default=0,
+                   help="seed of the sensor noise")
+    p.add_argument("--sysid", metavar="N", type=number(1, 250, integer=True),
+                   help="MAVLink system id (overrides MAV_SYS_ID; default 1)")
+    p.add_argument("--home", metavar="LAT,LON,ALT", type=floats(3, "LAT,LON,ALT (deg, deg, m)"),
+                   help="origin of the local frame (default 47.397742,8.545594,488)")
+    p.add_argument("--log", metavar="DIR", help="write a .tlog of all traffic into DIR")
+    p.add_argument("--sensor-noise", action="store_true", help="seeded sensor noise")
+    p.add_argument("--duration", metavar="S", type=number(0.0, 1e7, open_lo=True),
+                   help="exit after S seconds of simulated time")
+    return p
+
+
+def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> MockConfig:
+    """A MockConfig from parsed arguments; bad files or values exit 2 through parser.error."""
+    params = None
+    if args.params is not None:
+        try:
+            params = load_params_file(args.params)
+        except (quadmodel.ParamsError, ParamError) as exc:
+            parser.error(f"argument --params: {exc}")
+    vehicle = params.vehicle if params else None
+    if args.vehicle is not None:
+        if vehicle is not None:
+            parser.error("argument --vehicle: the --params file already has a [vehicle] table")
+        try:
+            path = Path(args.vehicle)
+            vehicle = (quadmodel.load_vehicle(path) if path.suffix == ".toml" or path.exists()
+                       else quadmodel.bundled_vehicle(args.vehicle)).vehicle
+        except quadmodel.ParamsError as exc:
+            parser.error(f"argument --vehicle: {exc}")
+    try:
+        home = GeoOrigin(*args.home) if args.home else GeoOrigin()
+    except ValueError as exc:
+        parser.error(f"argument --home: {exc}")
+    if args.connect:
+        link, lock = args.connect, False
+    else:
+        link, lock = f"udpout:127.0.0.1:{args.udp or DEFAULT_UDP_PORT}", True
+    try:
+        return MockConfig(link=link, lock_peer=lock, speed=args.speed,
+                          vehicle=vehicle,
+                          autopilot_params=params.autopilot if params else {},
+                          params_source=params.source if params else "",
+                          wind_enu_m_s=tuple(args.wind),  # type: ignore[arg-type]
+                          mass_scale=args.mass_scale, seed=args.seed, sysid=args.sysid,
+                          home=home, log_dir=Path(args.log) if args.log else None,
+                          sensor_noise=args.sensor_noise)
+    except (ValueError, ParamError) as exc:
+        parser.error(str(exc))
+    raise AssertionError("unreachable")
+
+
+async def serve(config: MockConfig, duration_s: float | None = None) -> int:
+    """Run a mock until SIGINT/SIGTERM or duration_s of sim time; returns the exit code."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    mock = MockAutopilot(config)
+    try:
+        await mock.start()
+    except LinkError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"{PROG}: PX4 mock sysid {mock.sysid} on {config.link} (local port {mock.port}), "
+          f"speed {config.speed:g}x", file=sys.stderr, flush=True)
+    code = 0
+    try:
+        waiter = asyncio.create_task(stop.wait())
+        runner = asyncio.create_task(mock.wait())
+        tasks = {waiter, runner}
+        if duration_s is not None:
+            tasks.add(asyncio.create_task(_until_sim(mock, duration_s)))
+        done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for task in pending:
+            task.cancel()
+        if runner in done and runner.exception() is not None:
+            print(f"{PROG}: error: the simulation failed: {runner.exception()!r}",
+                  file=sys.stderr)
+            code = 1
+    finally:
+        await mock.stop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+    c = mock.counters()
+    print(f"{PROG}: stopped at sim {c['sim_time_s']:.1f} s, speed achieved "
+          f"{c['achieved_speed']:.2f}x, step {c['step_cost_us']:.1f} us, rx {c.get('received', 0)}"
+          f" tx {c.get('sent', 0)} bad {c.get('bad_frames', 0)} rejected "
+          f"{c.get('rejected_setpoints', 0)} foreign {c.get('foreign_target', 0)}"
+          + (f", log {mock.tlog_path}" if mock.tlog_path else ""), file=sys.stderr, flush=True)
+    return code
+
+
+async def _until_sim(mock: MockAutopilot, duration_s: float) -> None:
+    while mock.sim_time_s < duration_s:
+        await asyncio.sleep(0.01)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    config = build_config(args, parser)
+    return asyncio.run(serve(config, args.duration))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

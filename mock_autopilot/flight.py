@@ -1,0 +1,912 @@
+"""The flying part of the mock: plant, PX4-like inner loops and the mode controllers. Pure.
+
+INTERFACE CONTRACT (implemented by this module; used by mock_autopilot.vehicle/runner):
+
+    core = FlightCore(vehicle: quadmodel.VehicleParams, gains: FlightGains,
+                      disturbance: quadmodel.Disturbance, rng: numpy.random.Generator,
+                      home_pos_ned_m=(0, 0, 0), sensor_noise: bool = False)
+    core.step(dt_s: float, request: ControlRequest) -> None   # called at 1 kHz of sim time
+    core.state -> FlightState                                  # latest ground truth + sensors
+    core.landed, core.t_s                                      # cheap per-step reads
+    core.hover_thrust_norm                                     # MPC_THR_HOVER's natural value
+    core.gains = FlightGains(...)                              # PX4 parameters, changeable
+    core.disturbance = quadmodel.Disturbance(...)              # wind / force, changeable
+    core.reset_integrators(); core.set_pose(pos_ned_m, yaw_rad, vel_ned_m_s)
+Helpers: hold_target / takeoff_target / land_target (the mode controllers' PositionTargets),
+hover_thrust_norm(vehicle), mock_plant_params(vehicle, ...), yaw_of(q).
+
+ControlRequest is one of:
+    Idle()                      disarmed or motors off: rotors at zero, vehicle rests on ground
+    AttitudeTarget(...)         offboard SET_ATTITUDE_TARGET (attitude or body rates + thrust)
+    PositionTarget(...)         offboard SET_POSITION_TARGET_LOCAL_NED, and what HOLD, TAKEOFF,
+                                LAND and POSCTL generate internally
+All vectors on this interface are PX4 frames: NED positions/velocities, FRD body rates,
+quaternions (w, x, y, z) FRD -> NED. NaN in a PositionTarget component means "not set"
+(PX4's ignore bits); a request never carries NaN where it is used (vehicle.py validates, and
+step() rejects such a request whole, with a ValueError naming the field, before integrating).
+
+What flies (PX4 behaviour from notes/px4-offboard.md sections 5 and 11):
+- Plant: quadmodel.Plant (the paper's Eqs. 1-13, RK4) at 1 kHz with motor lag, wind, an
+  external force and a ground plane at the home altitude.
+- Actuation as PX4's control allocation (ControlAllocationPseudoInverse normalization, linear
+  thrust model THR_MDL_FAC = 0 as in SIH): collective thrust t in [0, 1] puts every rotor at
+  t F_max; a normalized roll or pitch torque of 1 moves the rotors by +-F_max / sqrt(2), a
+  yaw torque of 1 by +-F_max. quadmodel.Mixer allocates (and desaturates) the result.
+- Inner loops (mock_autopilot.inner_loops): PX4 attitude P and rate PID at INNER_LOOP_HZ.
+- Position controller (PX4 PositionControl, mc_pos_control) at POSITION_LOOP_HZ for
+  PositionTargets: position P -> velocity PID -> acceleration -> tilt-limited thrust vector
+  with the hover thrust -> attitude setpoint.
+- Land detector (PX4 MulticopterLandDetector): ground contact -> maybe landed -> landed.
+The controllers see ground truth; sensor noise only affects what FlightState reports.
+
+Loop rates: the plant needs 1 kHz (RK4 on its fastest modes: the 20 ms rotor lag and a roll
+rate loop near 30 rad/s on the default vehicle); the controllers do not: PX4 runs attitude and rates at the gyro rate (250-400 Hz; SIH realtime
+builds at 250 Hz) and the position controller at the estimator rate. Running them at 250 Hz
+and 50 Hz keeps a FlightCore.step near the cost of the plant step (bench/bench_flight.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mock_autopilot.inner_loops import AttitudeControl, Quat, RateControl, Vec3, q_normalized
+from quadmodel import Disturbance, ParamsError, Plant, VehicleParams, frames
+from quadmodel.dynamics import hover_state
+
+FloatArray = NDArray[np.float64]
+
+#: The plant's fixed RK4 step [s] (larger step() calls are split into steps of at most this).
+PLANT_DT_S = 1e-3
+#: Attitude and rate loops, and the mixer [Hz].
+INNER_LOOP_HZ = 250.0
+#: Position controller [Hz].
+POSITION_LOOP_HZ = 50.0
+#: Largest dt_s one step() accepts [s].
+MAX_STEP_S = 1.0
+#: Motor time constant of the mock's plant when the vehicle file has ideal rotors [s].
+MOCK_MOTOR_TIME_CONSTANT_S = 0.02
+#: Sensor noise (1 sigma, white, per sample) when enabled: gyro [rad/s], accelerometer [m/s^2].
+GYRO_NOISE_RAD_S = 0.003
+ACCEL_NOISE_M_S2 = 0.03
+#: PX4 IMU_DGYRO_CUTOFF: low-pass on the angular acceleration of the rate D term [Hz].
+DGYRO_CUTOFF_HZ = 30.0
+
+# PX4 MulticopterLandDetector constants and parameter defaults.
+LNDMC_Z_VEL_MAX_M_S = 0.25
+LNDMC_XY_VEL_MAX_M_S = 1.5
+LNDMC_ROT_MAX_RAD_S = math.radians(20.0)
+LNDMC_TRIG_TIME_S = 1.0  #: each of the three stages holds a third of it
+CLOSE_TO_GROUND_M = 1.0  #: distance sensor reading below which the vehicle may be landed
+DESCENT_VZ_M_S = 0.3  #: a velocity setpoint down faster than this counts as a commanded descent
+FREEFALL_ACCEL_M_S2 = 2.0
+FREEFALL_TIME_S = 0.3
+TAKEOFF_MIN_ALT_M = 0.2  #: PX4 FlightTask::_checkTakeoff: a position this far up wants takeoff
+TAKEOFF_MIN_VZ_M_S = 0.3  #: ... and so does an upward velocity setpoint faster than this
+_NOISE_BLOCK = 1024
+_NO_SATURATION = (False, False, False)
+
+
+@dataclass(frozen=True, slots=True)
+class FlightGains:
+    """PX4 parameters the flight core uses (names as in PX4, SI units; degrees converted)."""
+
+    mc_roll_p: float = 6.5
+    mc_pitch_p: float = 6.5
+    mc_yaw_p: float = 2.8
+    mc_rollrate_p: float = 0.15
+    mc_rollrate_i: float = 0.2
+    mc_rollrate_d: float = 0.003
+    mc_pitchrate_p: float = 0.15
+    mc_pitchrate_i: float = 0.2
+    mc_pitchrate_d: float = 0.003
+    mc_yawrate_p: float = 0.2
+    mc_yawrate_i: float = 0.1
+    mc_yawrate_d: float = 0.0
+    mc_rr_int_lim: float = 0.3
+    mc_pr_int_lim: float = 0.3
+    mc_yr_int_lim: float = 0.3
+    mc_rollrate_max_rad_s: float = 3.84  # 220 deg/s
+    mc_pitchrate_max_rad_s: float = 3.84
+    mc_yawrate_max_rad_s: float = 3.49  # 200 deg/s
+    mpc_thr_hover: float = 0.5
+    mpc_xy_p: float = 0.95
+    mpc_z_p: float = 1.0
+    mpc_xy_vel_p_acc: float = 1.8
+    mpc_xy_vel_i_acc: float = 0.4
+    mpc_xy_vel_d_acc: float = 0.2
+    mpc_z_vel_p_acc: float = 4.0
+    mpc_z_vel_i_acc: float = 2.0
+    mpc_z_vel_d_acc: float = 0.0
+    mpc_tiltmax_air_rad: float = 0.785  # 45 deg
+    mpc_land_speed_m_s: float = 0.7
+    mpc_tko_speed_m_s: float = 1.5
+    mpc_xy_vel_max_m_s: float = 12.0
+    mpc_z_vel_max_up_m_s: float = 3.0
+    mpc_z_vel_max_dn_m_s: float = 1.5
+    mc_yaw_weight: float = 0.4
+    mpc_thr_min: float = 0.12
+    mpc_thr_max: float = 1.0
+    mpc_thr_xy_marg: float = 0.3
+    mpc_manthr_min: float = 0.08
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v < 0.0:
+                raise ValueError(f"FlightGains.{f.name} must be a finite number >= 0, got {v!r}")
+        if not 0.0 < self.mpc_thr_hover < 1.0:
+            raise ValueError(f"FlightGains.mpc_thr_hover must be in (0, 1), got "
+                             f"{self.mpc_thr_hover!r}")
+        if not 0.0 < self.mpc_tiltmax_air_rad <= math.pi / 2:
+            raise ValueError(f"FlightGains.mpc_tiltmax_air_rad must be in (0, pi/2], got "
+                             f"{self.mpc_tiltmax_air_rad!r}")
+        if not self.mpc_thr_min < self.mpc_thr_max <= 1.0:
+            raise ValueError(f"FlightGains.mpc_thr_max must be in (mpc_thr_min, 1], got "
+                             f"{self.mpc_thr_max!r}")
+        for name in ("mc_rollrate_max_rad_s", "mc_pitchrate_max_rad_s", "mc_yawrate_max_rad_s",
+                     "mpc_land_speed_m_s", "mpc_tko_speed_m_s", "mpc_xy_vel_max_m_s",
+                     "mpc_z_vel_max_up_m_s", "mpc_z_vel_max_dn_m_s"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"FlightGains.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class Idle:
+    """Motors off (disarmed)."""
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeTarget:
+    """SET_ATTITUDE_TARGET in PX4's semantics (after type_mask decoding).
+
+    In attitude mode only the yaw rate is used, as PX4 does: a feed-forward about the earth
+    (NED) z axis. In rates mode a NaN axis holds its current rate (PX4 mc_rate_control).
+    """
+
+    q_ned_frd: FloatArray | None  #: attitude setpoint (w, x, y, z); None = rates mode
+    rates_frd_rad_s: FloatArray  #: body-rate setpoint (rates mode) or feed-forward (attitude)
+    thrust_norm: float  #: collective thrust in [0, 1] along body -z
+
+
+@dataclass(frozen=True, slots=True)
+class PositionTarget:
+    """Position/velocity/acceleration setpoint in local NED; NaN components are unset.
+
+    On an axis with a position the velocity is a feed-forward, without one it is the
+    setpoint; the acceleration is always a feed-forward (PX4 PositionControl). An axis with
+    nothing set holds zero velocity. The speed limits default to MPC_Z_VEL_MAX_UP/_DN.
+    """
+
+    pos_ned_m: FloatArray
+    vel_ned_m_s: FloatArray
+    acc_ned_m_s2: FloatArray
+    yaw_rad: float  #: NED yaw; NaN keeps the current heading
+    yaw_rate_rad_s: float  #: NaN = none
+    climb_rate_max_m_s: float | None = None  #: upward speed limit (TAKEOFF: MPC_TKO_SPEED)
+    descent_rate_max_m_s: float | None = None  #: downward speed limit
+
+
+ControlRequest = Idle | AttitudeTarget | PositionTarget
+
+
+@dataclass(frozen=True, slots=True)
+class FlightState:
+    """What telemetry reports. Ground truth, plus sensor noise where noted."""
+
+    t_s: float
+    pos_ned_m: FloatArray
+    vel_ned_m_s: FloatArray
+    q_ned_frd: FloatArray
+    rates_frd_rad_s: FloatArray  #: gyro (noisy if sensor noise is on)
+    specific_force_frd_m_s2: FloatArray  #: accelerometer (about (0, 0, -g) at rest)
+    thrust_norm: float  #: collective actually commanded
+    motor_cmd: FloatArray  #: four motor commands in [0, 1] (PX4 order is not needed)
+    landed: bool  #: PX4-like land detector
+    ground_contact: bool  #: the body touches the ground plane (physical contact)
+    height_agl_m: float = math.nan  #: height above the ground plane (a distance sensor)
+
+
+# --- helpers ----------------------------------------------------------------------------------
+
+
+def hover_thrust_norm(vehicle: VehicleParams) -> float:
+    """The collective thrust in [0, 1] that hovers ``vehicle``: m g / (4 F_max)."""
+    return vehicle.mass_kg * vehicle.gravity_m_s2 / (4.0 * vehicle.rotor_force_max_n)
+
+
+def mock_plant_params(vehicle: VehicleParams, motor_time_constant_s: float | None = None,
+                      mass_scale: float = 1.0) -> VehicleParams:
+    """The mock's plant: ``vehicle`` with its mass scaled and a motor lag.
+
+    ``motor_time_constant_s`` None keeps the vehicle's own lag, or MOCK_MOTOR_TIME_CONSTANT_S
+    where the vehicle file has ideal rotors (the paper's model).
+    """
+    if not math.isfinite(mass_scale) or mass_scale <= 0.0:
+        raise ValueError(f"mass_scale must be a finite number > 0, got {mass_scale!r}")
+    tau = motor_time_constant_s
+    if tau is None:
+        tau = vehicle.motor_time_constant_s or MOCK_MOTOR_TIME_CONSTANT_S
+    if not math.isfinite(tau) or tau < 0.0:
+        raise ValueError(f"motor_time_constant_s must be finite and >= 0, got {tau!r}")
+    try:
+        return replace(vehicle.scaled(mass=mass_scale), motor_time_constant_s=tau)
+    except ParamsError as exc:
+        raise ValueError(f"mass_scale {mass_scale!r}: {exc}") from None
+
+
+def yaw_of(q_ned_frd: FloatArray) -> float:
+    """NED yaw of an attitude quaternion, in (-pi, pi]."""
+    return frames.euler_from_rot(frames.rot_from_quat(q_ned_frd))[2]
+
+
+def _nan3() -> FloatArray:
+    return np.full(3, math.nan)
+
+
+def hold_target(state: FlightState, gains: FlightGains = FlightGains()) -> PositionTarget:
+    """HOLD: stop and hold. The point is where the position loop's P brings the current
+    velocity to rest (pos + vel / MPC_*_P), so entering HOLD while moving does not jerk."""
+    pos = np.asarray(state.pos_ned_m, dtype=float)
+    vel = np.asarray(state.vel_ned_m_s, dtype=float)
+    if state.landed:
+        target = pos.copy()
+    else:
+        target = pos + vel / np.array([gains.mpc_xy_p, gains.mpc_xy_p, gains.mpc_z_p])
+    return PositionTarget(target, _nan3(), _nan3(), yaw_of(state.q_ned_frd), math.nan)
+
+
+def takeoff_target(state: FlightState, alt_m: float, gains: FlightGains = FlightGains(),
+                   home_down_m: float = 0.0) -> PositionTarget:
+    """TAKEOFF: climb at MPC_TKO_SPEED to ``alt_m`` above home (NED down ``home_down_m``)
+    over the current position, keeping the heading."""
+    if not math.isfinite(alt_m) or alt_m <= 0.0:
+        raise ValueError(f"takeoff altitude must be a finite number > 0 m, got {alt_m!r}")
+    pos = np.asarray(state.pos_ned_m, dtype=float)
+    target = np.array([pos[0], pos[1], home_down_m - alt_m])
+    return PositionTarget(target, _nan3(), _nan3(), yaw_of(state.q_ned_frd), math.nan,
+                          climb_rate_max_m_s=gains.mpc_tko_speed_m_s)
+
+
+def land_target(state: FlightState, gains: FlightGains = FlightGains()) -> PositionTarget:
+    """LAND: descend at MPC_LAND_SPEED over the current position, keeping the heading."""
+    pos = np.asarray(state.pos_ned_m, dtype=float)
+    return PositionTarget(np.array([pos[0], pos[1], math.nan]),
+                          np.array([math.nan, math.nan, gains.mpc_land_speed_m_s]), _nan3(),
+                          yaw_of(state.q_ned_frd), math.nan,
+                          descent_rate_max_m_s=gains.mpc_land_speed_m_s)
+
+
+# --- setpoint parsing -------------------------------------------------------------------------
+
+
+def _vec3(value: object, name: str, allow_nan: bool) -> tuple[float, float, float]:
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"{name} must have 3 components, got shape {a.shape}")
+    bad = np.isinf(a) if allow_nan else ~np.isfinite(a)
+    if np.any(bad):
+        raise ValueError(f"{name} must be finite{' or NaN' if allow_nan else ''}, "
+                         f"got {a.tolist()}")
+    x, y, z = a.tolist()
+    return (x, y, z)
+
+
+def _scalar(value: object, name: str, allow_nan: bool) -> float:
+    v = float(value)  # type: ignore[arg-type]
+    if math.isinf(v) or (math.isnan(v) and not allow_nan):
+        raise ValueError(f"{name} must be finite{' or NaN' if allow_nan else ''}, got {v!r}")
+    return v
+
+
+@dataclass(frozen=True, slots=True)
+class _AttSp:
+    """An attitude (or rates) setpoint as the inner loops use it."""
+
+    q: Quat | None
+    rates: Vec3
+    yawspeed: float
+    thrust: float
+
+
+def _parse_attitude(t: AttitudeTarget) -> _AttSp:
+    rates = _vec3(t.rates_frd_rad_s, "AttitudeTarget.rates_frd_rad_s", allow_nan=True)
+    thrust = _scalar(t.thrust_norm, "AttitudeTarget.thrust_norm", allow_nan=False)
+    q = None
+    if t.q_ned_frd is not None:
+        a = np.asarray(t.q_ned_frd, dtype=float)
+        if a.shape != (4,):
+            raise ValueError(f"AttitudeTarget.q_ned_frd must have 4 components, got {a.shape}")
+        w, x, y, z = a.tolist()
+        q = q_normalized((w, x, y, z), "AttitudeTarget.q_ned_frd")
+    return _AttSp(q, rates, rates[2], min(max(thrust, 0.0), 1.0))
+
+
+@dataclass(frozen=True, slots=True)
+class _PosSp:
+    pos: Vec3
+    vel: Vec3
+    acc: Vec3
+    yaw: float
+    yawspeed: float
+    lim_up: float
+    lim_down: float
+
+
+def _parse_position(t: PositionTarget, gains: FlightGains) -> _PosSp:
+    pos = _vec3(t.pos_ned_m, "PositionTarget.pos_ned_m", allow_nan=True)
+    vel = list(_vec3(t.vel_ned_m_s, "PositionTarget.vel_ned_m_s", allow_nan=True))
+    acc = _vec3(t.acc_ned_m_s2, "PositionTarget.acc_ned_m_s2", allow_nan=True)
+    for k in range(3):  # nothing set on an axis: hold zero velocity on it
+        if math.isnan(pos[k]) and math.isnan(vel[k]) and math.isnan(acc[k]):
+            vel[k] = 0.0
+    limits = []
+    for name, value, default in (("climb_rate_max_m_s", t.climb_rate_max_m_s,
+                                  gains.mpc_z_vel_max_up_m_s),
+                                 ("descent_rate_max_m_s", t.descent_rate_max_m_s,
+                                  gains.mpc_z_vel_max_dn_m_s)):
+        v = default if value is None else _scalar(value, f"PositionTarget.{name}", False)
+        if v <= 0.0:
+            raise ValueError(f"PositionTarget.{name} must be > 0, got {v!r}")
+        limits.append(v)
+    return _PosSp(pos, (vel[0], vel[1], vel[2]), acc,
+                  _scalar(t.yaw_rad, "PositionTarget.yaw_rad", True),
+                  _scalar(t.yaw_rate_rad_s, "PositionTarget.yaw_rate_rad_s", True),
+                  limits[0], limits[1])
+
+
+# --- position control -------------------------------------------------------------------------
+
+
+def _add_if_not_nan(setpoint: float, addition: float) -> float:
+    """PX4 ControlMath::addIfNotNan."""
+    if math.isfinite(setpoint) and math.isfinite(addition):
+        return setpoint + addition
+    return addition if not math.isfinite(setpoint) else setpoint
+
+
+def _constrain_xy(v0: tuple[float, float], v1: tuple[float, float],
+                  vmax: float) -> tuple[float, float]:
+    """PX4 ControlMath::constrainXY: |v0 + v1| <= vmax, giving v0 priority."""
+    sx, sy = v0[0] + v1[0], v0[1] + v1[1]
+    n0 = math.hypot(*v0)
+    if math.hypot(sx, sy) <= vmax:
+        return (sx, sy)
+    if n0 >= vmax:
+        return (v0[0] / n0 * vmax, v0[1] / n0 * vmax)
+    if math.hypot(v1[0] - v0[0], v1[1] - v0[1]) < 0.001:
+        return (v0[0] / n0 * vmax, v0[1] / n0 * vmax) if n0 > 0.0 else (0.0, 0.0)
+    n1 = math.hypot(*v1)
+    if n0 < 0.001:
+        return (v1[0] / n1 * vmax, v1[1] / n1 * vmax)
+    ux, uy = v1[0] / n1, v1[1] / n1
+    m = ux * v0[0] + uy * v0[1]
+    c = v0[0] * v0[0] + v0[1] * v0[1] - vmax * vmax
+    s = -m + math.sqrt(m * m - c)
+    return (v0[0] + ux * s, v0[1] + uy * s)
+
+
+def _limit_tilt(bz: Vec3, max_angle: float) -> Vec3:
+    """PX4 ControlMath::limitTilt about the world z axis (0, 0, 1)."""
+    dot = bz[2]
+    angle = math.acos(min(1.0, max(-1.0, dot)))
+    if angle <= max_angle:
+        return bz
+    rx, ry = bz[0], bz[1]
+    n = math.hypot(rx, ry)
+    if n * n < 1e-12:
+        rx, ry, n = 1.0, 0.0, 1.0
+    s = math.sin(max_angle)
+    return (s * rx / n, s * ry / n, math.cos(max_angle))
+
+
+def _body_z_to_attitude(body_z: Vec3, yaw_sp: float) -> Quat:
+    """PX4 ControlMath::bodyzToAttitude: attitude with body z along body_z and heading yaw_sp."""
+    zx, zy, zz = body_z
+    n = math.sqrt(zx * zx + zy * zy + zz * zz)
+    if n * n < 1e-12:
+        zx, zy, zz, n = 0.0, 0.0, 1.0, 1.0
+    zx, zy, zz = zx / n, zy / n, zz / n
+    yc = (-math.sin(yaw_sp), math.cos(yaw_sp), 0.0)  # desired yaw direction turned by pi/2
+    xx, xy, xz = yc[1] * zz - yc[2] * zy, yc[2] * zx - yc[0] * zz, yc[0] * zy - yc[1] * zx
+    if zz < 0.0:
+        xx, xy, xz = -xx, -xy, -xz
+    if abs(zz) < 1e-6:
+        xx, xy, xz = 0.0, 0.0, 1.0
+    nx = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / nx, xy / nx, xz / nx
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    rot = np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
+    w, x, y, z = frames.quat_from_rot(rot).tolist()
+    return (w, x, y, z)
+
+
+class PositionControl:
+    """PX4 PositionControl (mc_pos_control): local NED setpoint -> thrust vector.
+
+    The thrust vector is normalized (|thr| = collective in [0, 1]) and points where the
+    rotors push (up is -z).
+    """
+
+    def __init__(self, gains: FlightGains, gravity_m_s2: float) -> None:
+        self.g = gravity_m_s2
+        self.set_gains(gains)
+        self.reset_integral()
+
+    def set_gains(self, g: FlightGains) -> None:
+        self.gains = g
+        self._kp = (g.mpc_xy_p, g.mpc_xy_p, g.mpc_z_p)
+        self._kvp = (g.mpc_xy_vel_p_acc, g.mpc_xy_vel_p_acc, g.mpc_z_vel_p_acc)
+        self._kvi = (g.mpc_xy_vel_i_acc, g.mpc_xy_vel_i_acc, g.mpc_z_vel_i_acc)
+        self._kvd = (g.mpc_xy_vel_d_acc, g.mpc_xy_vel_d_acc, g.mpc_z_vel_d_acc)
+
+    def reset_integral(self) -> None:
+        self.vel_int = [0.0, 0.0, 0.0]
+
+    def velocity_setpoint(self, pos: Vec3, sp: _PosSp) -> Vec3:
+        """PositionControl::_positionControl: P on position plus the velocity feed-forward."""
+        vp = [(sp.pos[k] - pos[k]) * self._kp[k] for k in range(3)]  # NaN where unset
+        vsp = [_add_if_not_nan(sp.vel[k], vp[k]) for k in range(3)]
+        vp = [v if math.isfinite(v) else 0.0 for v in vp]
+        if math.isfinite(vsp[0]) and math.isfinite(vsp[1]):
+            vsp[0], vsp[1] = _constrain_xy((vp[0], vp[1]), (vsp[0] - vp[0], vsp[1] - vp[1]),
+                                           self.gains.mpc_xy_vel_max_m_s)
+        if math.isfinite(vsp[2]):
+            vsp[2] = min(max(vsp[2], -sp.lim_up), sp.lim_down)
+        return (vsp[0], vsp[1], vsp[2])
+
+    def thrust(self, vel_sp: Vec3, vel: Vec3, acc: Vec3, acc_ff: Vec3, dt_s: float,
+               hover: float, thr_min: float, integrate: bool) -> Vec3:
+        """PositionControl::_velocityControl and _accelerationControl."""
+        g, gn = self.gains, self.g
+        vi = self.vel_int
+        vi[2] = min(max(vi[2], -gn), gn)
+        err = [vel_sp[k] - vel[k] for k in range(3)]
+        acc_sp = []
+        for k in range(3):
+            a = _add_if_not_nan(acc_ff[k], err[k] * self._kvp[k] + vi[k] - acc[k] * self._kvd[k])
+            acc_sp.append(a if math.isfinite(a) else 0.0)
+        # acceleration -> tilt-limited body z and collective thrust (hover thrust makes g)
+        bz = (-acc_sp[0], -acc_sp[1], gn)
+        n = math.sqrt(bz[0] * bz[0] + bz[1] * bz[1] + bz[2] * bz[2])
+        bz = _limit_tilt((bz[0] / n, bz[1] / n, bz[2] / n), g.mpc_tiltmax_air_rad)
+        coll = acc_sp[2] * (hover / gn) - hover
+        coll = min(coll / bz[2], -thr_min)
+        thr = [bz[0] * coll, bz[1] * coll, bz[2] * coll]
+        # anti-windup in z
+        thr_max = g.mpc_thr_max
+        if (thr[2] >= -thr_min and err[2] >= 0.0) or (thr[2] <= -thr_max and err[2] <= 0.0):
+            err[2] = 0.0
+        # vertical first, keeping a horizontal margin
+        thr_xy = math.hypot(thr[0], thr[1])
+        margin = min(thr_xy, g.mpc_thr_xy_marg)
+        thr[2] = max(thr[2], -math.sqrt(thr_max * thr_max - margin * margin))
+        xy_left = thr_max * thr_max - thr[2] * thr[2]
+        thr_xy_max = math.sqrt(xy_left) if xy_left > 0.0 else 0.0
+        if thr_xy > thr_xy_max:
+            thr[0], thr[1] = thr[0] / thr_xy * thr_xy_max, thr[1] / thr_xy * thr_xy_max
+        # tracking anti-windup in xy (Rundqwist 1990, as PX4)
+        per_thrust = gn / hover
+        px, py = thr[0] * per_thrust, thr[1] * per_thrust
+        ax, ay = acc_sp[0], acc_sp[1]
+        lx, ly = (px, py) if ax * ax + ay * ay > px * px + py * py else (ax, ay)
+        arw = 2.0 / self._kvp[0] if self._kvp[0] > 0.0 else 0.0
+        err[0] -= arw * (ax - lx)
+        err[1] -= arw * (ay - ly)
+        if integrate:
+            for j in range(3):
+                if math.isfinite(err[j]):
+                    vi[j] += err[j] * self._kvi[j] * dt_s
+        return (thr[0], thr[1], thr[2])
+
+
+# --- land detector ----------------------------------------------------------------------------
+
+
+class _Hysteresis:
+    """PX4 systemlib::Hysteresis with a delay only from false to true."""
+
+    def __init__(self, delay_s: float, state: bool) -> None:
+        self.delay_s, self.state, self._since = delay_s, state, math.nan
+
+    def update(self, condition: bool, t_s: float) -> None:
+        if not condition:
+            self.state, self._since = False, math.nan
+        elif not self.state:
+            if math.isnan(self._since):
+                self._since = t_s
+            if t_s - self._since >= self.delay_s - 1e-9:
+                self.state = True
+
+    def force(self, state: bool) -> None:
+        self.state, self._since = state, math.nan
+
+
+class LandDetector:
+    """PX4 MulticopterLandDetector: ground contact -> maybe landed -> landed, each held for
+    LNDMC_TRIG_TIME / 3; leaving any stage is immediate. Disarmed means landed."""
+
+    def __init__(self) -> None:
+        stage = LNDMC_TRIG_TIME_S / 3.0
+        self.ground_contact = _Hysteresis(stage, True)
+        self.maybe_landed = _Hysteresis(stage, True)
+        self.landed = _Hysteresis(stage, True)
+        self.freefall = _Hysteresis(FREEFALL_TIME_S, False)
+
+    def force(self, landed: bool) -> None:
+        for h in (self.ground_contact, self.maybe_landed, self.landed):
+            h.force(landed)
+        self.freefall.force(False)
+
+    def update(self, t_s: float, armed: bool, thrust: float, gains: FlightGains,
+               climb_rate_control: bool, traj_vz: float, speed_z: float, speed_xy: float,
+               rate_xy: float, agl_m: float, specific_force: float) -> None:
+        """One detector cycle from the estimator's view (truth here) and the thrust command.
+
+        speed_z and speed_xy are the vertical and horizontal speeds, rate_xy the roll/pitch
+        rate magnitude, specific_force the accelerometer's magnitude; traj_vz is the velocity
+        setpoint's down component (NaN for none)."""
+        maybe, landed = self.maybe_landed.state, self.landed.state
+        freefall = specific_force < FREEFALL_ACCEL_M_S2
+        hover, thr_min = gains.mpc_thr_hover, gains.mpc_thr_min
+        # ground contact: low thrust, not moving, close to the ground (distance sensor)
+        vz_max = LNDMC_Z_VEL_MAX_M_S * (2.5 if maybe else 1.0)
+        still = speed_z <= vz_max and speed_xy <= LNDMC_XY_VEL_MAX_M_S
+        contact = thrust <= thr_min + (hover - thr_min) * 0.3
+        if climb_rate_control and not maybe and not landed:
+            contact = contact and math.isfinite(traj_vz) and traj_vz > DESCENT_VZ_M_S
+        contact = not armed or (contact and still and agl_m < CLOSE_TO_GROUND_M)
+        # maybe landed: minimal thrust, not rotating, ground contact held
+        if not armed:
+            maybe_c = True
+        else:
+            low = (thr_min + (hover - thr_min) * 0.1 if climb_rate_control
+                   else gains.mpc_manthr_min + 0.01)
+            rot_max = LNDMC_ROT_MAX_RAD_S * (2.5 if maybe else 1.0)
+            maybe_c = (thrust <= low and not self.freefall.state and rate_xy <= rot_max
+                       and self.ground_contact.state)
+        landed_c = not armed or maybe
+        self.freefall.update(freefall, t_s)
+        self.ground_contact.update(contact, t_s)
+        self.maybe_landed.update(maybe_c, t_s)
+        self.landed.update(landed_c, t_s)
+
+
+# --- the flight core --------------------------------------------------------------------------
+
+
+class FlightCore:
+    """One simulated PX4 multicopter: plant, controllers and land detector, stepped in sim time.
+
+    Starts at home, on the ground, level, facing north, disarmed (landed).
+    """
+
+    def __init__(self, vehicle: VehicleParams, gains: FlightGains, disturbance: Disturbance,
+                 rng: np.random.Generator, home_pos_ned_m: tuple[float, float, float]
+                 = (0.0, 0.0, 0.0), sensor_noise: bool = False) -> None:
+        if not isinstance(vehicle, VehicleParams):
+            raise TypeError(f"vehicle must be a quadmodel.VehicleParams, got {type(vehicle)}")
+        if not isinstance(gains, FlightGains):
+            raise TypeError(f"gains must be a FlightGains, got {type(gains)}")
+        if not isinstance(disturbance, Disturbance):
+            raise TypeError(f"disturbance must be a quadmodel.Disturbance, got "
+                            f"{type(disturbance)}")
+        self.vehicle = vehicle
+        self._rng = rng
+        self._noise = bool(sensor_noise)
+        self._home_ned = _vec3(home_pos_ned_m, "home_pos_ned_m", allow_nan=False)
+        home_enu = frames.ned_to_enu(self._home_ned)
+        at_home = hover_state(home_enu, float(frames.yaw_ned_to_enu(0.0)))
+        self._ground_z = float(home_enu[2])
+        self._plant = Plant(vehicle, at_home, disturbance, ground_z_enu_m=self._ground_z)
+        self._g = vehicle.gravity_m_s2
+        self._f_max = vehicle.rotor_force_max_n
+        self._u1_per_thrust = 4.0 * self._f_max / vehicle.mass_kg
+        # PX4 ControlAllocationPseudoInverse normalization (see module doc), per FLU axis
+        span = self._plant.mixer.input_range()
+        self._u_per_torque = (float(span[1]) / math.sqrt(2.0), float(span[2]) / math.sqrt(2.0),
+                              float(span[3]))
+        self._att = AttitudeControl((0.0, 0.0, 0.0), 1.0, (1.0, 1.0, 1.0))
+        zero = (0.0, 0.0, 0.0)
+        self._rate = RateControl(zero, zero, zero, zero)
+        self._pos = PositionControl(gains, self._g)
+        self.gains = gains
+        self._land = LandDetector()
+        self._inner_period = 1.0 / INNER_LOOP_HZ
+        self._pos_period = 1.0 / POSITION_LOOP_HZ
+        self._t = 0.0
+        self._k = 0
+        # Sensor noise is drawn per plant step in blocks, so the noise of a step does not
+        # depend on when or how often the state is read.
+        self._noise_block = self._rng.standard_normal((_NOISE_BLOCK, 6)) if self._noise else None
+        self._state: FlightState | None = None
+        self._place(at_home.tolist())
+
+    # --- public API ---------------------------------------------------------------------------
+
+    @property
+    def gains(self) -> FlightGains:
+        """The PX4 parameters in use; assign a new FlightGains to change them in flight."""
+        return self._gains
+
+    @gains.setter
+    def gains(self, g: FlightGains) -> None:
+        if not isinstance(g, FlightGains):
+            raise TypeError(f"gains must be a FlightGains, got {type(g)}")
+        self._gains = g
+        self._att.set_gains((g.mc_roll_p, g.mc_pitch_p, g.mc_yaw_p), g.mc_yaw_weight,
+                            (g.mc_rollrate_max_rad_s, g.mc_pitchrate_max_rad_s,
+                             g.mc_yawrate_max_rad_s))
+        self._rate.set_gains((g.mc_rollrate_p, g.mc_pitchrate_p, g.mc_yawrate_p),
+                             (g.mc_rollrate_i, g.mc_pitchrate_i, g.mc_yawrate_i),
+                             (g.mc_rollrate_d, g.mc_pitchrate_d, g.mc_yawrate_d),
+                             (g.mc_rr_int_lim, g.mc_pr_int_lim, g.mc_yr_int_lim))
+        self._pos.set_gains(g)
+
+    @property
+    def disturbance(self) -> Disturbance:
+        """Wind and external force on the plant; assign a new Disturbance to change them."""
+        return self._plant.disturbance
+
+    @disturbance.setter
+    def disturbance(self, d: Disturbance) -> None:
+        if not isinstance(d, Disturbance):
+            raise TypeError(f"disturbance must be a quadmodel.Disturbance, got {type(d)}")
+        self._plant.disturbance = d
+
+    @property
+    def hover_thrust_norm(self) -> float:
+        """The collective thrust that hovers this plant (MPC_THR_HOVER's natural default)."""
+        return hover_thrust_norm(self.vehicle)
+
+    @property
+    def t_s(self) -> float:
+        """Simulated time since start [s]."""
+        return self._t
+
+    @property
+    def landed(self) -> bool:
+        """The land detector's verdict (cheap; FlightState.landed is the same)."""
+        return self._land.landed.state
+
+    @property
+    def plant(self) -> Plant:
+        """The simulated vehicle (ENU/FLU, the paper's frames)."""
+        return self._plant
+
+    def reset_integrators(self) -> None:
+        """Zero the rate and velocity integrators (PX4 does on arming and before takeoff)."""
+        self._rate.reset_integral()
+        self._pos.reset_integral()
+
+    def set_pose(self, pos_ned_m: tuple[float, float, float], yaw_rad: float = 0.0,
+                 vel_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        """Put the vehicle level at a pose: airborne (rotors at hover, not landed) above the
+        ground, resting (rotors stopped, landed) on it. Controllers are reset."""
+        pos = _vec3(pos_ned_m, "pos_ned_m", allow_nan=False)
+        vel = _vec3(vel_ned_m_s, "vel_ned_m_s", allow_nan=False)
+        yaw = _scalar(yaw_rad, "yaw_rad", allow_nan=False)
+        if pos[2] > self._home_ned[2]:
+            raise ValueError(f"pos_ned_m {list(pos)} is below the ground "
+                             f"(down {self._home_ned[2]} m)")
+        x = list(hover_state(frames.ned_to_enu(pos), float(frames.yaw_ned_to_enu(yaw))))
+        x[3:6] = frames.ned_to_enu(vel).tolist()
+        self._place(x)
+
+    def step(self, dt_s: float, request: ControlRequest) -> None:
+        """Advance dt_s of simulated time under ``request`` (plant steps of PLANT_DT_S)."""
+        if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) \
+                or not math.isfinite(dt_s) or not 0.0 < dt_s <= MAX_STEP_S:
+            raise ValueError(f"dt_s must be a number in (0, {MAX_STEP_S}] s, got {dt_s!r}")
+        if not isinstance(request, (Idle, AttitudeTarget, PositionTarget)):
+            raise TypeError(f"request must be Idle, AttitudeTarget or PositionTarget, got "
+                            f"{type(request).__name__}")
+        n = max(1, math.ceil(dt_s / PLANT_DT_S - 1e-9))
+        h = dt_s / n
+        plant = self._plant
+        idle = isinstance(request, Idle)
+        # a new request is checked whole before anything moves
+        att_sp = pos_sp = None
+        if not idle and (self._idle or request is not self._req):
+            if isinstance(request, PositionTarget):
+                pos_sp = _parse_position(request, self._gains)
+            else:
+                att_sp = _parse_attitude(request)  # type: ignore[arg-type]
+        if idle:
+            if not self._idle:
+                self._go_idle()
+        elif self._idle:
+            self._arm()
+        if att_sp is not None or pos_sp is not None:
+            self._accept(request, att_sp, pos_sp)
+        due = self._inner_period - 1e-9
+        for _ in range(n):
+            if not idle:
+                self._since_inner += h
+                self._since_pos += h
+                if self._since_inner >= due:
+                    self._inner()
+            plant.advance(h)
+            self._t += h
+            self._k += 1
+            if self._noise and self._k % _NOISE_BLOCK == 0:
+                self._noise_block = self._rng.standard_normal((_NOISE_BLOCK, 6))
+        self._state = None
+
+    @property
+    def state(self) -> FlightState:
+        """The current state; built on first access after a step (tens of microseconds: read it
+        at telemetry rates, use ``landed``/``t_s`` for per-step checks)."""
+        if self._state is None:
+            self._state = self._build_state()
+        return self._state
+
+    # --- internals ----------------------------------------------------------------------------
+
+    def _place(self, x: list[float]) -> None:
+        airborne = x[2] > self._ground_z + 1e-9
+        hover_force = self.vehicle.mass_kg * self._g / 4.0
+        self._plant.set_state(x, [hover_force if airborne else 0.0] * 4)
+        self._idle = not airborne
+        self._thrust = self.hover_thrust_norm if airborne else 0.0
+        self._land.force(not airborne)
+        self._reset_controllers()
+        self._state = None
+
+    def _reset_controllers(self) -> None:
+        self.reset_integrators()
+        self._rate.set_saturation(_NO_SATURATION, _NO_SATURATION)
+        self._since_inner = self._inner_period  # the next armed step runs the loops at once
+        self._since_pos = self._pos_period
+        self._rates_prev: Vec3 | None = None
+        self._ang_acc: Vec3 = (0.0, 0.0, 0.0)
+        self._req: object = None
+        self._att_sp: _AttSp | None = None
+        self._pos_sp: _PosSp | None = None
+        self._traj_vz = math.nan
+
+    def _go_idle(self) -> None:
+        self._idle = True
+        self._thrust = 0.0
+        self._plant.command((0.0, 0.0, 0.0, 0.0))
+        self._land.force(True)
+        self._reset_controllers()
+
+    def _arm(self) -> None:
+        self._idle = False
+        self._reset_controllers()
+
+    def _accept(self, request: object, att_sp: _AttSp | None, pos_sp: _PosSp | None) -> None:
+        """Make a checked request current; entering position control resets its integrators
+        and runs it at once."""
+        if pos_sp is not None and self._pos_sp is None:
+            self._pos.reset_integral()
+            self._since_pos = self._pos_period
+        self._req = request
+        self._pos_sp = pos_sp
+        if att_sp is not None:
+            self._att_sp = att_sp
+
+    def _inner(self) -> None:
+        """One cycle of the inner loops (and the position loop when due)."""
+        dt = self._since_inner
+        self._since_inner = 0.0
+        x = self._plant.x_tuple
+        qw, qx, qy, qz = frames.quat_ned_frd_from_euler_enu(x[6], x[7], x[8]).tolist()
+        q_now = (qw, qx, qy, qz)
+        rx, ry, rz = frames.flu_to_frd(x[9:12]).tolist()
+        rates = (rx, ry, rz)
+        if self._rates_prev is not None:  # filtered derivative of the gyro (rate D term)
+            a = dt / (dt + 1.0 / (2.0 * math.pi * DGYRO_CUTOFF_HZ))
+            (px, py, pz), (ax, ay, az) = self._rates_prev, self._ang_acc
+            self._ang_acc = (ax + a * ((rx - px) / dt - ax), ay + a * ((ry - py) / dt - ay),
+                             az + a * ((rz - pz) / dt - az))
+        self._rates_prev = rates
+        position_mode = self._pos_sp is not None
+        if position_mode and self._since_pos >= self._pos_period - 1e-9:
+            self._att_sp = self._position_loop(x, q_now, self._since_pos)
+            self._since_pos = 0.0
+        sp = self._att_sp
+        assert sp is not None
+        landed = self._land.landed.state or self._land.maybe_landed.state
+        if sp.q is None:  # rates mode; a NaN axis holds its current rate
+            sx, sy, sz = sp.rates
+            rate_sp = (sx if math.isfinite(sx) else rx, sy if math.isfinite(sy) else ry,
+                       sz if math.isfinite(sz) else rz)
+        else:
+            rate_sp = self._att.update(q_now, sp.q, sp.yawspeed)
+        torque = self._rate.update(rates, rate_sp, self._ang_acc, dt, landed)
+        self._actuate(sp.thrust, torque)
+        self._detect_landing(x, rates, position_mode)
+
+    def _actuate(self, thrust: float, torque_frd: Vec3) -> None:
+        """Normalized thrust and torques -> u (Eqs. 10-13) -> the mixer; saturation feedback."""
+        self._thrust = thrust
+        tx, ty, tz = frames.frd_to_flu(torque_frd).tolist()
+        s0, s1, s2 = self._u_per_torque
+        u = (thrust * self._u1_per_thrust, tx * s0, ty * s1, tz * s2)
+        plant = self._plant
+        plant.command(u)
+        if not plant.saturated:
+            self._rate.set_saturation(_NO_SATURATION, _NO_SATURATION)
+            return
+        ach = plant.u_allocated
+        lx, ly, lz = frames.flu_to_frd([ach[1] - u[1], ach[2] - u[2], ach[3] - u[3]]).tolist()
+        ex, ey, ez = 1e-6 * s0, 1e-6 * s1, 1e-6 * s2
+        # achieved below the request: no more positive torque to give on that axis
+        self._rate.set_saturation((lx < -ex, ly < -ey, lz < -ez), (lx > ex, ly > ey, lz > ez))
+
+    def _position_loop(self, x: tuple[float, ...], q_now: Quat, dt: float) -> _AttSp:
+        """PX4 mc_pos_control: the setpoint -> an attitude setpoint and collective thrust."""
+        sp = self._pos_sp
+        assert sp is not None
+        g = self._gains
+        px, py, pz = frames.enu_to_ned(x[0:3]).tolist()
+        vx, vy, vz = frames.enu_to_ned(x[3:6]).tolist()
+        ax, ay, az = frames.enu_to_ned(self._plant.accel_enu_m_s2).tolist()
+        pos, vel, acc = (px, py, pz), (vx, vy, vz), (ax, ay, az)
+        yaw = float(frames.wrap_pi(frames.yaw_enu_to_ned(x[8])))
+        yaw_sp = sp.yaw if math.isfinite(sp.yaw) else yaw
+        yawspeed = sp.yawspeed if math.isfinite(sp.yawspeed) else 0.0
+        land = self._land
+        vel_sp = self._pos.velocity_setpoint(pos, sp)
+        self._traj_vz = sp.vel[2]
+        if land.landed.state:
+            want_takeoff = ((math.isfinite(sp.pos[2]) and sp.pos[2] < pos[2] - TAKEOFF_MIN_ALT_M)
+                            or (math.isfinite(sp.vel[2]) and sp.vel[2] < -TAKEOFF_MIN_VZ_M_S)
+                            or (math.isfinite(sp.acc[2]) and sp.acc[2] < -TAKEOFF_MIN_VZ_M_S))
+            if not want_takeoff:  # stay on the ground at idle (PX4: not taking off)
+                self._pos.reset_integral()
+                return _AttSp(_body_z_to_attitude((0.0, 0.0, 1.0), yaw), (0.0, 0.0, 0.0),
+                              math.nan, 0.0)
+        flying = not land.landed.state
+        thr = self._pos.thrust(vel_sp, vel, acc, sp.acc, dt, g.mpc_thr_hover,
+                               g.mpc_thr_min if flying else 0.0, integrate=flying)
+        if land.maybe_landed.state and flying:
+            thr = (0.0, 0.0, 0.0)  # maybe landed: thrust off, let the detector confirm
+        elif land.ground_contact.state and flying:
+            thr = (0.0, 0.0, thr[2])  # ground contact: no horizontal thrust (no tipping over)
+            self._pos.vel_int[0] = self._pos.vel_int[1] = 0.0
+        coll = math.sqrt(thr[0] * thr[0] + thr[1] * thr[1] + thr[2] * thr[2])
+        q_sp = _body_z_to_attitude((-thr[0], -thr[1], -thr[2]) if coll > 0.0
+                                   else (0.0, 0.0, 1.0), yaw_sp)
+        return _AttSp(q_sp, (0.0, 0.0, 0.0), yawspeed, min(coll, 1.0))
+
+    def _detect_landing(self, x: tuple[float, ...], rates: Vec3, position_mode: bool) -> None:
+        ax, ay, az = self._plant.accel_enu_m_s2
+        f = math.sqrt(ax * ax + ay * ay + (az + self._g) ** 2)
+        self._land.update(self._t, True, self._thrust, self._gains, position_mode,
+                          self._traj_vz if position_mode else math.nan, abs(x[5]),
+                          math.hypot(x[3], x[4]), math.hypot(rates[0], rates[1]),
+                          x[2] - self._ground_z, f)
+
+    def _build_state(self) -> FlightState:
+        plant = self._plant
+        x = plant.x_tuple
+        phi, theta, psi = x[6], x[7], x[8]
+        rates = frames.flu_to_frd(x[9:12])
+        a = plant.accel_enu_m_s2
+        f_enu = np.array([a[0], a[1], a[2] + self._g])
+        force = frames.flu_to_frd(frames.rot_enu_from_flu(phi, theta, psi).T @ f_enu)
+        if self._noise:
+            assert self._noise_block is not None
+            row = self._noise_block[self._k % _NOISE_BLOCK]
+            rates = rates + GYRO_NOISE_RAD_S * row[0:3]
+            force = force + ACCEL_NOISE_M_S2 * row[3:6]
+        return FlightState(
+            t_s=self._t,
+            pos_ned_m=frames.enu_to_ned(x[0:3]),
+            vel_ned_m_s=frames.enu_to_ned(x[3:6]),
+            q_ned_frd=frames.quat_ned_frd_from_euler_enu(phi, theta, psi),
+            rates_frd_rad_s=rates,
+            specific_force_frd_m_s2=force,
+            thrust_norm=self._thrust,
+            motor_cmd=plant.force_cmd_n / self._f_max,
+            landed=self._land.landed.state,
+            ground_contact=plant.ground_contact,
+            height_agl_m=x[2] - self._ground_z,
+        )

@@ -1,0 +1,289 @@
+"""The mock's main loop: a simulated clock, physics at 1 kHz, input between batches, telemetry.
+
+Simulated time drives everything. The loop runs physics steps (1 ms of sim time each) in batches
+paced to wall time x speed factor, drains and handles incoming messages between batches, and sends
+each telemetry message at the sim time it is due (so its timestamp is exact). If the machine
+cannot keep up, the clock slips (the deficit is dropped, not caught up in a burst) and the
+achieved speed factor shows it. ``MockAutopilot`` is the in-process API (tests, embedded mock);
+mock_autopilot.cli wraps it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import quadmodel
+from mavio import Endpoint, TlogWriter, open_endpoint, parse_url
+from mock_autopilot import flight
+from mock_autopilot.handlers import Handlers
+from mock_autopilot.params import ParamStore
+from mock_autopilot.telemetry import GeoOrigin, Telemetry
+from mock_autopilot.vehicle import Core, Vehicle
+
+STEP_S = 0.001  #: physics step (1 kHz of sim time)
+MAX_BATCH_STEPS = 50  #: physics steps between two looks at the input
+MAX_LAG_WALL_S = 0.1  #: behind by more than this, the clock slips instead of catching up
+DATAGRAM_MAX_BYTES = 1200  #: frames are packed into datagrams up to this size (one per batch)
+COMPID = 1  #: MAV_COMP_ID_AUTOPILOT1
+
+CoreFactory = Callable[..., Core]
+
+
+@dataclass(frozen=True, slots=True)
+class MockConfig:
+    """Everything a mock needs; defaults give PX4 SITL's behaviour on loopback."""
+
+    link: str = "udpin:127.0.0.1:0"  #: a mavio URL
+    lock_peer: bool = False  #: udpout: serve the first peer that answers (PX4 SITL)
+    speed: float = 1.0
+    vehicle: quadmodel.VehicleParams | None = None  #: None: quadmodel's default vehicle
+    autopilot_params: Mapping[str, object] = field(default_factory=dict)
+    params_source: str = ""
+    wind_enu_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mass_scale: float = 1.0
+    seed: int = 0
+    sysid: int | None = None  #: overrides MAV_SYS_ID
+    home: GeoOrigin = field(default_factory=GeoOrigin)
+    log_dir: Path | None = None
+    sensor_noise: bool = False
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speed) and 0.0 < self.speed <= 1000.0):
+            raise ValueError(f"speed must be in (0, 1000], got {self.speed!r}")
+        if not (math.isfinite(self.mass_scale) and 0.2 <= self.mass_scale <= 5.0):
+            raise ValueError(f"mass scale must be in [0.2, 5], got {self.mass_scale!r}")
+        if self.sysid is not None and not 1 <= self.sysid <= 250:
+            raise ValueError(f"sysid must be in 1-250, got {self.sysid!r}")
+        parse_url(self.link)
+
+
+@dataclass(slots=True)
+class RunnerStats:
+    steps: int = 0
+    batches: int = 0
+    slips: int = 0
+    messages_handled: int = 0
+    physics_wall_s: float = 0.0  #: wall time spent in the step batches
+
+
+class MockAutopilot:
+    """A PX4 stand-in on one MAVLink link. ``async with MockAutopilot(cfg) as mock: ...``"""
+
+    def __init__(self, config: MockConfig | None = None, *,
+                 core_factory: CoreFactory | None = None) -> None:
+        self.config = config or MockConfig()
+        cfg = self.config
+        nominal = cfg.vehicle or quadmodel.default_vehicle().vehicle
+        # MPC_THR_HOVER defaults to the vehicle file's hover thrust, as if PX4's hover-thrust
+        # estimator had converged on the nominal airframe (--mass-scale then makes it wrong)
+        overrides: dict[str, object] = {"MPC_THR_HOVER": round(min(max(
+            flight.hover_thrust_norm(nominal), 0.1), 0.8), 4)}
+        overrides.update(cfg.autopilot_params)
+        if cfg.sysid is not None:
+            overrides["MAV_SYS_ID"] = cfg.sysid
+        self.params = ParamStore(overrides, cfg.params_source)
+        self.sysid = int(self.params.get("MAV_SYS_ID"))
+        self.compid = int(self.params.get("MAV_COMP_ID"))
+        # the plant differs from the design model: a 20 ms motor lag unless the vehicle file
+        # has one, the mass scale, the PX4-like inner loops
+        plant = flight.mock_plant_params(nominal, mass_scale=cfg.mass_scale)
+        disturbance = quadmodel.Disturbance(wind_enu_m_s=cfg.wind_enu_m_s)
+        factory = core_factory or flight.FlightCore
+        self.core = factory(plant, self.params.flight_gains(), disturbance,
+                            np.random.default_rng(cfg.seed), home_pos_ned_m=(0.0, 0.0, 0.0),
+                            sensor_noise=cfg.sensor_noise)
+        self.plant = plant
+        self.vehicle = Vehicle(self.params, self.core)
+        self.telemetry = Telemetry(self.vehicle, cfg.home,
+                                   mav_type=int(self.params.get("MAV_TYPE")), sysid=self.sysid)
+        self.endpoint: Endpoint | None = None
+        self.handlers: Handlers | None = None
+        self.stats = RunnerStats()
+        self._task: asyncio.Task[None] | None = None
+        self._gains_version = self.params.version
+        self._wall_start = 0.0
+        self._sim_start = 0.0
+        self.tlog_path: Path | None = None
+        self._out = bytearray()
+        self._out_count = 0
+
+    # -- life cycle ---------------------------------------------------------------------------
+
+    async def start(self) -> MockAutopilot:
+        """Open the link and start the loop (returns at once)."""
+        cfg = self.config
+        tlog = None
+        if cfg.log_dir is not None:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            self.tlog_path = Path(cfg.log_dir) / f"mock-autopilot-{stamp}.tlog"
+            tlog = TlogWriter(self.tlog_path)
+        self.endpoint = await open_endpoint(cfg.link, source_system=self.sysid,
+                                            source_component=self.compid,
+                                            lock_peer=cfg.lock_peer, tlog=tlog)
+        self.handlers = Handlers(self.vehicle, self.params, self.telemetry, cfg.home,
+                                 sysid=self.sysid, compid=self.compid, send=self._send)
+        self._task = asyncio.create_task(self._run(), name="mock-autopilot")
+        return self
+
+    async def stop(self) -> None:
+        """Stop the loop and close the link; re-raises a failure of the loop."""
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        if self.endpoint is not None:
+            self.endpoint.close()
+
+    async def wait(self) -> None:
+        """Until the loop ends (it ends only on failure or stop())."""
+        if self._task is not None:
+            await self._task
+
+    async def __aenter__(self) -> MockAutopilot:
+        return await self.start()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    # -- where to reach it --------------------------------------------------------------------
+
+    @property
+    def port(self) -> int:
+        """The local port of the link (the one to send to when it listens)."""
+        assert self.endpoint is not None and self.endpoint.local_address is not None
+        return int(self.endpoint.local_address[1])
+
+    @property
+    def url(self) -> str:
+        """A URL a client can use to reach a listening mock (udpin/tcpin)."""
+        kind = self.endpoint.url.kind if self.endpoint is not None else "udpin"
+        client = {"udpin": "udpout", "tcpin": "tcp"}.get(kind, kind)
+        return f"{client}:127.0.0.1:{self.port}"
+
+    # -- measures -----------------------------------------------------------------------------
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.vehicle.t_s
+
+    @property
+    def achieved_speed(self) -> float:
+        """Simulated seconds per wall second since start."""
+        wall = time.perf_counter() - self._wall_start
+        return (self.vehicle.t_s - self._sim_start) / wall if wall > 0 else 0.0
+
+    @property
+    def step_cost_us(self) -> float:
+        """Mean wall time per 1 ms step inside the batches (commander, flight core, telemetry
+        building and sending), µs; 1000 / step_cost_us is the speed factor the loop can reach."""
+        return 1e6 * self.stats.physics_wall_s / self.stats.steps if self.stats.steps else 0.0
+
+    def counters(self) -> dict[str, Any]:
+        """Input/output counters: link, handlers and loop."""
+        out: dict[str, Any] = {}
+        if self.endpoint is not None:
+            s = self.endpoint.stats
+            out.update(received=s.received, sent=s.sent, bad_frames=s.bad_frames,
+                       dropped_queue_full=s.dropped_queue_full,
+                       send_without_peer=s.send_without_peer)
+        if self.handlers is not None:
+            h = self.handlers.stats
+            out.update(handled=h.handled, foreign_target=h.foreign_target,
+                       unknown_messages=h.unknown_messages,
+                       rejected_setpoints=h.rejected_setpoints,
+                       ignored_setpoints=h.ignored_setpoints,
+                       unsupported_commands=h.unsupported_commands, own_echo=h.own_echo,
+                       malformed=h.malformed,
+                       reasons=dict(h.reasons))
+        out.update(sim_time_s=self.vehicle.t_s, steps=self.stats.steps, slips=self.stats.slips,
+                   achieved_speed=self.achieved_speed, step_cost_us=self.step_cost_us)
+        return out
+
+    # -- the loop -----------------------------------------------------------------------------
+
+    def _drain_input(self) -> None:
+        assert self.endpoint is not None and self.handlers is not None
+        while (msg := self.endpoint.recv_nowait()) is not None:
+            self.handlers.handle(msg)
+            self.stats.messages_handled += 1
+
+    def _apply_params(self) -> None:
+        if self.params.version != self._gains_version:
+            self._gains_version = self.params.version
+            self.core.gains = self.params.flight_gains()
+
+    def _send(self, msg: Any) -> None:
+        """Queue one message; frames go out together at the next flush (or when a datagram is
+        full), in order. Several MAVLink frames per UDP datagram is what ArduPilot does and
+        every MAVLink parser accepts; it saves most of the per-datagram cost at high speed."""
+        ep = self.endpoint
+        assert ep is not None
+        frame = msg.pack(ep.mav)
+        ep.mav.seq = (ep.mav.seq + 1) % 256
+        if ep.tlog is not None:
+            ep.tlog.write(frame)
+        if len(self._out) + len(frame) > DATAGRAM_MAX_BYTES:
+            self._flush()
+        self._out += frame
+        self._out_count += 1
+
+    def _send_all(self, messages: list[Any]) -> None:
+        for msg in messages:
+            self._send(msg)
+
+    def _flush(self) -> None:
+        ep = self.endpoint
+        if ep is None or not self._out:
+            return
+        if ep.send_raw(bytes(self._out)):
+            ep.stats.sent += self._out_count
+        else:
+            ep.stats.send_without_peer += self._out_count
+        self._out.clear()
+        self._out_count = 0
+
+    async def _run(self) -> None:
+        speed = self.config.speed
+        vehicle, tel, stats = self.vehicle, self.telemetry, self.stats
+        clock = time.perf_counter
+        self._wall_start = wall0 = clock()
+        self._sim_start = sim0 = vehicle.t_s
+        self._send_all(tel.due(vehicle.t_s))  # PX4 streams from boot
+        self._flush()
+        while True:
+            self._drain_input()
+            self._apply_params()
+            self._send_all(tel.statustexts())
+            self._flush()
+            now = clock()
+            behind_s = sim0 + (now - wall0) * speed - vehicle.t_s
+            if behind_s < STEP_S:
+                await asyncio.sleep(max((STEP_S - behind_s) / speed, 0.0005))
+                continue
+            if behind_s > MAX_LAG_WALL_S * speed:  # cannot keep up: slip the clock
+                stats.slips += 1
+                wall0, sim0 = now, vehicle.t_s
+                behind_s = STEP_S
+            n = min(int(behind_s / STEP_S + 1e-9), MAX_BATCH_STEPS)
+            t0 = clock()
+            for _ in range(n):
+                vehicle.step(STEP_S)
+                if vehicle.outbox:
+                    self._send_all(tel.statustexts())
+                if vehicle.t_s >= tel.next_due_s:
+                    self._send_all(tel.due(vehicle.t_s))
+            self._flush()
+            stats.physics_wall_s += clock() - t0
+            stats.steps += n
+            stats.batches += 1
+            await asyncio.sleep(0)

@@ -1,0 +1,365 @@
+"""Telemetry: PX4's onboard-link streams, scheduled on simulated time, and on-request messages.
+
+Default rates are PX4's for a link in mode "onboard" (notes/px4-offboard.md section 3.1); each can
+be changed with SET_MESSAGE_INTERVAL (-1 disables, 0 restores the default). Fields are filled as
+PX4's streams/*.hpp fill them (section 3.2). Timestamps are simulated time since boot. Global
+positions come from a flat-earth projection of the local NED position about the --home origin
+(the EKF origin; PX4's map projection reduces to it over a few km).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mock_autopilot.flight import AttitudeTarget, FlightState
+from mock_autopilot.vehicle import ACCEPTED, DENIED, FAILED, Vehicle
+from quadmodel import frames
+
+M = mavlink2
+EARTH_RADIUS_M = 6371000.0  #: PX4 CONSTANTS_RADIUS_OF_EARTH
+MAG_NED_GAUSS = np.array([0.21, 0.01, 0.43])  #: about Zurich (SIH's default location)
+BATTERY_CELLS = 4
+BATTERY_CAPACITY_MAH = 5000.0
+
+#: message id -> default rate in Hz on an onboard link (PX4 configure_streams_to_default).
+DEFAULT_RATES_HZ: dict[int, float] = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 100.0,
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    M.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    M.MAVLINK_MSG_ID_ODOMETRY: 30.0,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 10.0,  # PX4: at the GPS rate
+    M.MAVLINK_MSG_ID_TIMESYNC: 10.0,
+    M.MAVLINK_MSG_ID_ALTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+}
+#: Messages that are not streamed by default but can be requested or given a rate.
+EXTRA_MESSAGES = (M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,)
+
+#: AUTOPILOT_VERSION.capabilities (what the mock accepts).
+CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  #: reported as PX4 v1.15.0 release
+
+#: SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR).
+SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+           | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+           | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+           | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY)
+PREARM = M.MAV_SYS_STATUS_PREARM_CHECK
+EXTENSION_USED = M.MAV_SYS_STATUS_EXTENSION_USED
+
+
+@dataclass(frozen=True, slots=True)
+class GeoOrigin:
+    """The local NED origin on the globe (--home LAT,LON,ALT; altitude AMSL)."""
+
+    lat_deg: float = 47.397742
+    lon_deg: float = 8.545594
+    alt_amsl_m: float = 488.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lat_deg) and -89.0 <= self.lat_deg <= 89.0):
+            raise ValueError(f"home latitude must be in [-89, 89] deg, got {self.lat_deg!r}")
+        if not (math.isfinite(self.lon_deg) and -180.0 <= self.lon_deg <= 180.0):
+            raise ValueError(f"home longitude must be in [-180, 180] deg, got {self.lon_deg!r}")
+        if not (math.isfinite(self.alt_amsl_m) and -500.0 <= self.alt_amsl_m <= 9000.0):
+            raise ValueError(f"home altitude must be in [-500, 9000] m, got {self.alt_amsl_m!r}")
+
+    def geodetic(self, pos_ned_m: np.ndarray) -> tuple[float, float, float]:
+        """(lat_deg, lon_deg, alt_amsl_m) of a local NED position (flat earth)."""
+        lat = self.lat_deg + math.degrees(float(pos_ned_m[0]) / EARTH_RADIUS_M)
+        lon = self.lon_deg + math.degrees(
+            float(pos_ned_m[1]) / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
+        return lat, lon, self.alt_amsl_m - float(pos_ned_m[2])
+
+
+@dataclass(slots=True)
+class _Stream:
+    msg_id: int
+    default_interval_s: float
+    interval_s: float | None  #: None = disabled
+    next_due_s: float
+
+
+def _clamp_int(value: float, lo: int, hi: int) -> int:
+    return int(min(max(round(value), lo), hi))
+
+
+class Telemetry:
+    """Builds the messages and says which are due; the runner sends them."""
+
+    def __init__(self, vehicle: Vehicle, origin: GeoOrigin, *, mav_type: int,
+                 sysid: int) -> None:
+        self.vehicle = vehicle
+        self.origin = origin
+        self.mav_type = mav_type
+        self.sysid = sysid
+        self.streams: dict[int, _Stream] = {
+            mid: _Stream(mid, 1.0 / hz, 1.0 / hz, 0.0) for mid, hz in DEFAULT_RATES_HZ.items()}
+        self.next_due_s = 0.0
+        self._builders: dict[int, Callable[[FlightState, float], Any]] = {
+            M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            M.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
+            M.MAVLINK_MSG_ID_HIGHRES_IMU: self._highres_imu,
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
+            M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
+            M.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int,
+            M.MAVLINK_MSG_ID_TIMESYNC: self._timesync_request,
+            M.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
+            M.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._attitude_target,
+            M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
+            M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+        }
+        self._consumed_mah = 0.0
+        self._battery_t_s = 0.0
+        self._att_of: FlightState | None = None
+        self._att: tuple[np.ndarray, float, float, float] = (np.eye(3), 0.0, 0.0, 0.0)
+
+    def _attitude_of(self, s: FlightState) -> tuple[np.ndarray, float, float, float]:
+        """(R_ned_frd, roll, pitch, yaw) of a state, computed once per state."""
+        if s is not self._att_of:
+            rot = frames.rot_from_quat(s.q_ned_frd)
+            self._att = (rot, *frames.euler_from_rot(rot))
+            self._att_of = s
+        return self._att
+
+    # -- rates ------------------------------------------------------------------------------
+
+    def set_interval(self, msg_id: int, interval_us: float) -> int:
+        """SET_MESSAGE_INTERVAL: -1 disables, 0 restores the default, > 0 sets (µs)."""
+        if not math.isfinite(interval_us) or interval_us < -1:
+            return DENIED
+        if msg_id not in self._builders:
+            return FAILED  # PX4: no such stream
+        t = self.vehicle.t_s
+        stream = self.streams.get(msg_id)
+        if stream is None:
+            stream = self.streams[msg_id] = _Stream(msg_id, math.inf, None, t)
+        if interval_us == -1:
+            stream.interval_s = None
+        elif interval_us == 0:
+            stream.interval_s = stream.default_interval_s if math.isfinite(
+                stream.default_interval_s) else None
+        else:
+            stream.interval_s = max(interval_us * 1e-6, 1e-3)
+        stream.next_due_s = t
+        self.next_due_s = t
+        return ACCEPTED
+
+    def interval_us(self, msg_id: int) -> int:
+        """MESSAGE_INTERVAL.interval_us: -1 disabled, 0 not available, else µs."""
+        stream = self.streams.get(msg_id)
+        if stream is None:
+            return 0 if msg_id not in self._builders else -1
+        return -1 if stream.interval_s is None else int(round(stream.interval_s * 1e6))
+
+    def rate_hz(self, msg_id: int) -> float:
+        stream = self.streams.get(msg_id)
+        return 0.0 if stream is None or stream.interval_s is None else 1.0 / stream.interval_s
+
+    # -- output -----------------------------------------------------------------------------
+
+    def due(self, t_s: float) -> list[Any]:
+        """The messages due at sim time t_s (at most one per stream per call)."""
+        out: list[Any] = []
+        state = self.vehicle.state
+        soonest = math.inf
+        for stream in self.streams.values():
+            if stream.interval_s is None:
+                continue
+            if stream.next_due_s <= t_s:
+                msg = self._builders[stream.msg_id](state, t_s)
+                if msg is not None:
+                    out.append(msg)
+                stream.next_due_s += stream.interval_s
+                if stream.next_due_s <= t_s:  # fell behind: do not burst to catch up
+                    stream.next_due_s = t_s + stream.interval_s
+            soonest = min(soonest, stream.next_due_s)
+        self.next_due_s = soonest
+        return out
+
+    def statustexts(self) -> list[Any]:
+        """STATUSTEXT for everything the vehicle has said since the last call."""
+        texts = self.vehicle.outbox
+        if not texts:
+            return []
+        self.vehicle.outbox = []
+        return [M.MAVLink_statustext_message(s.severity, s.text.encode("ascii", "replace"), 0, 0)
+                for s in texts]
+
+    def build(self, msg_id: int) -> Any | None:
+        """One message on request (REQUEST_MESSAGE); None if it cannot be produced."""
+        builder = self._builders.get(msg_id)
+        if builder is None:
+            return None
+        return builder(self.vehicle.state, self.vehicle.t_s)
+
+    # -- builders ---------------------------------------------------------------------------
+
+    def heartbeat(self) -> Any:
+        v = self.vehicle
+        return M.MAVLink_heartbeat_message(self.mav_type, M.MAV_AUTOPILOT_PX4, v.base_mode,
+                                           v.custom_mode, v.system_status, 3)
+
+    def _heartbeat(self, s: FlightState, t: float) -> Any:
+        return self.heartbeat()
+
+    def _sys_status(self, s: FlightState, t: float) -> Any:
+        sensors = SENSORS | PREARM | EXTENSION_USED
+        health = SENSORS | EXTENSION_USED | (PREARM if self.vehicle.armable else 0)
+        volts, current_a, remaining = self._battery(s, t)
+        return M.MAVLink_sys_status_message(
+            sensors, sensors, health, 250, int(volts * 1000), int(current_a * 100),
+            int(remaining), 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    def _extended_sys_state(self, s: FlightState, t: float) -> Any:
+        return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED,
+                                                    self.vehicle.landed_state)
+
+    def _attitude(self, s: FlightState, t: float) -> Any:
+        _, roll, pitch, yaw = self._attitude_of(s)
+        r = s.rates_frd_rad_s
+        return M.MAVLink_attitude_message(_ms(t), roll, pitch, yaw, r[0], r[1], r[2])
+
+    def _attitude_quaternion(self, s: FlightState, t: float) -> Any:
+        q, r = s.q_ned_frd, s.rates_frd_rad_s
+        return M.MAVLink_attitude_quaternion_message(
+            _ms(t), q[0], q[1], q[2], q[3], r[0], r[1], r[2], [0.0, 0.0, 0.0, 0.0])
+
+    def _highres_imu(self, s: FlightState, t: float) -> Any:
+        mag_frd = self._attitude_of(s)[0].T @ MAG_NED_GAUSS
+        alt = self.origin.alt_amsl_m - float(s.pos_ned_m[2])
+        pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+        a, g = s.specific_force_frd_m_s2, s.rates_frd_rad_s
+        return M.MAVLink_highres_imu_message(
+            _us(t), a[0], a[1], a[2], g[0], g[1], g[2], mag_frd[0], mag_frd[1], mag_frd[2],
+            pressure_hpa, 0.0, alt, 25.0, 0x1BFF, 0)
+
+    def _global_position_int(self, s: FlightState, t: float) -> Any:
+        lat, lon, alt = self.origin.geodetic(s.pos_ned_m)
+        rel = float(self.vehicle.home_pos_ned_m[2] - s.pos_ned_m[2])
+        v = s.vel_ned_m_s
+        hdg = _clamp_int((math.degrees(self._attitude_of(s)[3]) % 360.0) * 100.0, 0, 35999)
+        return M.MAVLink_global_position_int_message(
+            _ms(t), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            int(round(rel * 1000)), _clamp_int(v[0] * 100, -32768, 32767),
+            _clamp_int(v[1] * 100, -32768, 32767), _clamp_int(v[2] * 100, -32768, 32767), hdg)
+
+    def _local_position_ned(self, s: FlightState, t: float) -> Any:
+        p, v = s.pos_ned_m, s.vel_ned_m_s
+        return M.MAVLink_local_position_ned_message(_ms(t), p[0], p[1], p[2], v[0], v[1], v[2])
+
+    def _odometry(self, s: FlightState, t: float) -> Any:
+        p, v, q, r = s.pos_ned_m, s.vel_ned_m_s, s.q_ned_frd, s.rates_frd_rad_s
+        pose_cov = [math.nan] * 21
+        vel_cov = [math.nan] * 21
+        for i in (0, 6, 11, 15, 18, 20):
+            pose_cov[i] = 1e-4
+            vel_cov[i] = 1e-4
+        return M.MAVLink_odometry_message(
+            _us(t), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED, p[0], p[1], p[2],
+            [q[0], q[1], q[2], q[3]], v[0], v[1], v[2], r[0], r[1], r[2], pose_cov, vel_cov,
+            0, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
+
+    def _gps_raw_int(self, s: FlightState, t: float) -> Any:
+        lat, lon, alt = self.origin.geodetic(s.pos_ned_m)
+        v = s.vel_ned_m_s
+        speed = math.hypot(float(v[0]), float(v[1]))
+        cog = _clamp_int(math.degrees(math.atan2(float(v[1]), float(v[0])) % (2 * math.pi))
+                         * 100.0, 0, 35999) if speed > 0.2 else 65535
+        return M.MAVLink_gps_raw_int_message(
+            _us(t), M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1000)), 80, 120, _clamp_int(speed * 100, 0, 65534), cog, 12,
+            int(round(alt * 1000)), 500, 800, 200, 0, 0)
+
+    def _timesync_request(self, s: FlightState, t: float) -> Any:
+        return M.MAVLink_timesync_message(0, _ns(t))
+
+    def timesync_reply(self, ts1: int) -> Any:
+        return M.MAVLink_timesync_message(_ns(self.vehicle.t_s), ts1)
+
+    def _altitude(self, s: FlightState, t: float) -> Any:
+        z = float(s.pos_ned_m[2])
+        amsl = self.origin.alt_amsl_m - z
+        rel = float(self.vehicle.home_pos_ned_m[2]) - z
+        return M.MAVLink_altitude_message(_us(t), amsl, amsl, -z, rel, math.nan, max(-z, 0.0))
+
+    def _attitude_target(self, s: FlightState, t: float) -> Any:
+        target = self.vehicle.target
+        rates: tuple[float, ...]
+        if isinstance(target, AttitudeTarget) and target.q_ned_frd is not None:
+            q, mask = target.q_ned_frd, 0b111
+            rates = (0.0, 0.0, float(target.rates_frd_rad_s[2]))
+            thrust = target.thrust_norm
+        elif isinstance(target, AttitudeTarget):
+            q, mask = np.array([1.0, 0.0, 0.0, 0.0]), 0b10000000
+            rates = tuple(float(x) for x in target.rates_frd_rad_s)
+            thrust = target.thrust_norm
+        else:  # position modes: report the attitude flown and the thrust commanded
+            q, mask, rates, thrust = s.q_ned_frd, 0b111, (0.0, 0.0, 0.0), s.thrust_norm
+        return M.MAVLink_attitude_target_message(
+            _ms(t), mask, [float(x) for x in q], rates[0], rates[1], rates[2], float(thrust))
+
+    def _home_position(self, s: FlightState, t: float) -> Any:
+        home = self.vehicle.home_pos_ned_m
+        lat, lon, alt = self.origin.geodetic(home)
+        return M.MAVLink_home_position_message(
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            float(home[0]), float(home[1]), float(home[2]), [1.0, 0.0, 0.0, 0.0],
+            0.0, 0.0, 0.0, _us(t))
+
+    def _battery(self, s: FlightState, t: float) -> tuple[float, float, float]:
+        """(pack voltage V, current A, remaining %) of a simple 4S 5 Ah pack."""
+        current_a = 0.5 + 25.0 * float(np.mean(s.motor_cmd))
+        if t > self._battery_t_s:
+            self._consumed_mah += current_a * (t - self._battery_t_s) / 3.6
+            self._battery_t_s = t
+        remaining = max(0.0, 100.0 * (1.0 - self._consumed_mah / BATTERY_CAPACITY_MAH))
+        cell_v = 3.5 + 0.7 * remaining / 100.0 - 0.005 * current_a
+        return cell_v * BATTERY_CELLS, current_a, remaining
+
+    def _battery_status(self, s: FlightState, t: float) -> Any:
+        volts, current_a, remaining = self._battery(s, t)
+        cell_mv = int(volts * 1000 / BATTERY_CELLS)
+        voltages = [cell_mv] * BATTERY_CELLS + [65535] * (10 - BATTERY_CELLS)
+        return M.MAVLink_battery_status_message(
+            0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, voltages,
+            int(current_a * 100), int(self._consumed_mah), -1, int(remaining), 0,
+            M.MAV_BATTERY_CHARGE_STATE_OK, [0, 0, 0, 0], 0, 0)
+
+    def _autopilot_version(self, s: FlightState, t: float) -> Any:
+        return M.MAVLink_autopilot_version_message(
+            CAPABILITIES, FLIGHT_SW_VERSION, FLIGHT_SW_VERSION, 0, 0, [0] * 8, [0] * 8,
+            [0] * 8, 0, 0, 0x4D4F434B00000000 | self.sysid, [0] * 18)
+
+
+def _ms(t_s: float) -> int:
+    return int(t_s * 1000.0) & 0xFFFFFFFF
+
+
+def _us(t_s: float) -> int:
+    return int(t_s * 1e6)
+
+
+def _ns(t_s: float) -> int:
+    return int(t_s * 1e9)

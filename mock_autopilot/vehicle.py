@@ -1,0 +1,326 @@
+"""The PX4-like vehicle state machine: arming, modes, offboard signal and failsafe, auto-disarm.
+
+Owns what PX4's commander decides (notes/px4-offboard.md sections 2, 4.2-4.5, 6): the user's
+mode intention and the actual nav_state, arming and disarming with PX4's rules and STATUSTEXT
+reasons, the offboard keep-alive (fresh within COM_OF_LOSS_T), the offboard-loss fallback of
+COM_OBL_RC_ACT without RC (section 6.3) and the return to OFFBOARD when the signal comes back
+(section 6.4), TAKEOFF to MIS_TAKEOFF_ALT then HOLD, LAND at MPC_LAND_SPEED, auto-disarm after
+landing (COM_DISARM_LAND) and when there is no takeoff after arming (COM_DISARM_PRFLT). It turns
+the active mode into the flight core's request each step and resets the core's integrators when
+the mode changes. No I/O: handlers call in, telemetry reads out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+
+from mavio.px4 import Px4Mode
+from mock_autopilot.flight import (AttitudeTarget, ControlRequest, FlightGains, FlightState,
+                                   Idle, PositionTarget, hold_target, land_target,
+                                   takeoff_target)
+from mock_autopilot.params import ParamStore
+
+SetpointKind = Literal["position", "velocity", "acceleration", "attitude", "body_rate"]
+
+# MAV_RESULT, MAV_SEVERITY, MAV_STATE, MAV_LANDED_STATE, MAV_MODE_FLAG values (common.xml).
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+STATE_STANDBY, STATE_ACTIVE, STATE_CRITICAL = 3, 4, 5
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+FLAG_CUSTOM, FLAG_AUTO, FLAG_GUIDED, FLAG_STABILIZE, FLAG_MANUAL, FLAG_ARMED = 1, 4, 8, 16, 64, 128
+
+#: The modes the mock flies; PX4's others (MANUAL, ALTCTL, STABILIZED, ACRO need RC; MISSION,
+#: RTL, READY) are refused.
+SUPPORTED_MODES = (Px4Mode.OFFBOARD, Px4Mode.HOLD, Px4Mode.LAND, Px4Mode.TAKEOFF, Px4Mode.POSCTL)
+#: PX4's names in its "Switching to ... is currently not possible" messages.
+MODE_NAMES = {Px4Mode.MANUAL: "Manual", Px4Mode.ALTCTL: "Altitude", Px4Mode.POSCTL: "Position",
+              Px4Mode.READY: "Ready", Px4Mode.TAKEOFF: "Takeoff", Px4Mode.HOLD: "Hold",
+              Px4Mode.MISSION: "Mission", Px4Mode.RTL: "Return", Px4Mode.LAND: "Land",
+              Px4Mode.ACRO: "Acro", Px4Mode.OFFBOARD: "Offboard",
+              Px4Mode.STABILIZED: "Stabilized"}
+FORCE_MAGIC = 21196
+TAKEOFF_ACCEPT_M = 0.15  #: altitude error at which TAKEOFF is complete and HOLD takes over
+TAKEOFF_CHECK_STEPS = 10  #: steps between two looks at the altitude during TAKEOFF
+STATUSTEXT_REPEAT_S = 0.5  #: the same text is not repeated within this much sim time
+
+
+class Core(Protocol):
+    """What the vehicle and runner need of mock_autopilot.flight.FlightCore."""
+
+    gains: FlightGains  #: assigned when a parameter changes
+
+    @property
+    def state(self) -> FlightState: ...
+
+    @property
+    def landed(self) -> bool: ...
+
+    def step(self, dt_s: float, request: ControlRequest) -> None: ...
+
+    def reset_integrators(self) -> None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class StatusText:
+    severity: int
+    text: str
+
+
+class Vehicle:
+    """Commander state and the mode controllers' setpoints; ``step`` advances the core."""
+
+    def __init__(self, params: ParamStore, core: Core, t_s: float = 0.0) -> None:
+        self.params = params
+        self.core = core
+        self.t_s = t_s
+        self.armed = False
+        self.user_mode = Px4Mode.HOLD  # PX4 SITL without RC reports Hold after boot
+        self.nav_state = Px4Mode.HOLD
+        self.failsafe = False
+        self.home_pos_ned_m = np.array(core.state.pos_ned_m, dtype=float)
+        self.outbox: list[StatusText] = []
+        self._said: dict[str, float] = {}
+        self._sp_time_s = -math.inf
+        self._sp_kind: SetpointKind | None = None
+        self._sp_request: AttitudeTarget | PositionTarget | None = None
+        self._armed_at_s = 0.0
+        self._airborne = False
+        self._landed_since_s: float | None = None
+        self._target: ControlRequest = Idle()
+        self._mode_target: PositionTarget | None = None
+        self._takeoff_alt_m: float | None = None
+        self._steps = 0
+        self._enter(self.nav_state)
+
+    # -- queries (telemetry) ----------------------------------------------------------------
+
+    @property
+    def state(self) -> FlightState:
+        return self.core.state
+
+    @property
+    def offboard_signal_ok(self) -> bool:
+        """A setpoint arrived within COM_OF_LOSS_T (PX4 offboardCheck: freshness only)."""
+        return (self._sp_kind is not None
+                and self.t_s - self._sp_time_s < self.params.getf("COM_OF_LOSS_T"))
+
+    @property
+    def setpoint_kind(self) -> SetpointKind | None:
+        return self._sp_kind
+
+    @property
+    def offboard_request(self) -> AttitudeTarget | PositionTarget | None:
+        """The latest valid offboard setpoint (applied while nav_state is OFFBOARD)."""
+        return self._sp_request
+
+    @property
+    def armable(self) -> bool:
+        """Pre-arm checks pass in the current mode (SYS_STATUS PREARM_CHECK health)."""
+        return self.user_mode != Px4Mode.OFFBOARD or self.offboard_signal_ok
+
+    @property
+    def base_mode(self) -> int:
+        """HEARTBEAT base_mode from the actual nav_state (notes 2.2)."""
+        flags = FLAG_CUSTOM | (FLAG_ARMED if self.armed else 0)
+        mode = self.nav_state
+        if mode.main == Px4Mode.HOLD.main:  # AUTO.*
+            flags |= FLAG_AUTO | FLAG_GUIDED | FLAG_STABILIZE
+        elif mode == Px4Mode.POSCTL:
+            flags |= FLAG_MANUAL | FLAG_STABILIZE
+        elif mode == Px4Mode.OFFBOARD and self._sp_kind not in (None, "body_rate"):
+            flags |= FLAG_STABILIZE
+        return flags
+
+    @property
+    def custom_mode(self) -> int:
+        return self.nav_state.custom_mode
+
+    @property
+    def system_status(self) -> int:
+        if not self.armed:
+            return STATE_STANDBY
+        return STATE_CRITICAL if self.failsafe else STATE_ACTIVE
+
+    @property
+    def landed_state(self) -> int:
+        if self.core.landed:
+            return LANDED_ON_GROUND
+        if self.nav_state == Px4Mode.TAKEOFF:
+            return LANDED_TAKEOFF
+        if self.nav_state == Px4Mode.LAND:
+            return LANDED_LANDING
+        return LANDED_IN_AIR
+
+    @property
+    def target(self) -> ControlRequest:
+        """What the core is asked to follow now."""
+        return self._target
+
+    # -- inputs (handlers) ------------------------------------------------------------------
+
+    def say(self, severity: int, text: str) -> None:
+        """Queue a STATUSTEXT (identical texts within STATUSTEXT_REPEAT_S are merged)."""
+        last = self._said.get(text)
+        if last is not None and self.t_s - last < STATUSTEXT_REPEAT_S:
+            return
+        self._said[text] = self.t_s
+        self.outbox.append(StatusText(severity, text[:50]))
+
+    def offboard_setpoint(self, kind: SetpointKind,
+                          request: AttitudeTarget | PositionTarget) -> None:
+        """A valid setpoint message: the keep-alive; applied while nav_state is OFFBOARD."""
+        self._sp_time_s = self.t_s
+        self._sp_kind = kind
+        self._sp_request = request
+
+    def set_mode(self, mode: Px4Mode | None, label: str = "") -> int:
+        """DO_SET_MODE / SET_MODE (notes 4.2): any supported mode while disarmed; armed, the
+        mode must be able to run. LAND is always accepted."""
+        if mode is None or mode not in SUPPORTED_MODES:
+            name = MODE_NAMES.get(mode, label or "this mode") if mode is not None else (
+                label or "this mode")
+            self.say(SEV_CRITICAL, f"Switching to {name} is currently not possible")
+            return TEMPORARILY_REJECTED
+        if self.armed and mode == Px4Mode.OFFBOARD and not self.offboard_signal_ok:
+            self.say(SEV_CRITICAL, "Switching to Offboard is currently not possible")
+            self.say(SEV_CRITICAL, "No offboard signal")
+            return TEMPORARILY_REJECTED
+        if mode != self.user_mode or mode != self.nav_state:
+            self.user_mode = mode
+            self._update_nav()
+        return ACCEPTED
+
+    def takeoff(self, altitude_amsl_m: float | None, home_alt_amsl_m: float) -> int:
+        """NAV_TAKEOFF: AUTO TAKEOFF to param7 (AMSL) if given, else MIS_TAKEOFF_ALT."""
+        if altitude_amsl_m is not None:
+            rel = altitude_amsl_m - home_alt_amsl_m
+            if not 0.0 < rel <= 1000.0:
+                self.say(SEV_CRITICAL, "Takeoff denied: altitude below home or too high")
+                return DENIED
+            self._takeoff_alt_m = rel
+        else:
+            self._takeoff_alt_m = None
+        result = self.set_mode(Px4Mode.TAKEOFF)
+        if result == ACCEPTED and self.nav_state == Px4Mode.TAKEOFF:
+            self._enter(Px4Mode.TAKEOFF)  # a new altitude restarts the climb
+        return result
+
+    def arm(self, arm: bool, force: bool = False) -> int:
+        """COMPONENT_ARM_DISARM (notes 4.3): pre-arm checks always run for MAVLink commands;
+        force only allows disarming in the air."""
+        if arm:
+            if self.armed:
+                return ACCEPTED
+            if self.user_mode == Px4Mode.OFFBOARD and not self.offboard_signal_ok:
+                self.say(SEV_CRITICAL, "Arming denied: No offboard signal")
+                return TEMPORARILY_REJECTED
+            self.armed = True
+            self._armed_at_s = self.t_s
+            self._airborne = not self.core.landed
+            self._landed_since_s = None
+            self.home_pos_ned_m = np.array(self.core.state.pos_ned_m, dtype=float)
+            self.say(SEV_INFO, "Armed by external command")
+            self._update_nav(force_enter=True)
+            return ACCEPTED
+        if not self.armed:
+            return ACCEPTED
+        if not force and not self.core.landed:
+            self.say(SEV_CRITICAL, "Disarming denied: not landed")
+            return TEMPORARILY_REJECTED
+        self._disarm("Disarmed by external command")
+        return ACCEPTED
+
+    # -- time -------------------------------------------------------------------------------
+
+    def step(self, dt_s: float) -> None:
+        """Advance the commander logic and the flight core by dt_s."""
+        self.t_s += dt_s
+        self._steps += 1
+        if self.armed:
+            self._auto_disarm(self.core.landed)
+        self._update_nav()
+        if self.nav_state == Px4Mode.TAKEOFF and self._steps % TAKEOFF_CHECK_STEPS == 0:
+            self._check_takeoff_done()
+        self._target = self._request()
+        self.core.step(dt_s, self._target)
+
+    def _auto_disarm(self, landed: bool) -> None:
+        if not landed:
+            self._airborne = True
+            self._landed_since_s = None
+            return
+        if self._landed_since_s is None:
+            self._landed_since_s = self.t_s
+        if self._airborne:
+            limit = self.params.getf("COM_DISARM_LAND")
+            if limit > 0.0 and self.t_s - self._landed_since_s >= limit:
+                self._disarm("Disarmed by landing")
+        else:
+            limit = self.params.getf("COM_DISARM_PRFLT")
+            if limit > 0.0 and self.t_s - self._armed_at_s >= limit:
+                self._disarm("Disarmed by auto preflight disarming")
+
+    def _disarm(self, reason: str) -> None:
+        self.armed = False
+        self.say(SEV_INFO, reason)
+        self._update_nav()
+
+    def _update_nav(self, force_enter: bool = False) -> None:
+        """nav_state = user intention, unless armed in OFFBOARD without a signal (notes 6.4)."""
+        nav = self.user_mode
+        lost = self.armed and nav == Px4Mode.OFFBOARD and not self.offboard_signal_ok
+        if lost:
+            action = int(self.params.get("COM_OBL_RC_ACT"))
+            if action in (6, 7):  # Terminate, Disarm: motors off
+                self.failsafe = False
+                self._disarm("Offboard signal lost: disarming")
+                return
+            nav = Px4Mode.LAND if action in (3, 4) else Px4Mode.HOLD
+            if not self.failsafe:
+                self.say(SEV_CRITICAL,
+                         f"Failsafe: no offboard signal, switching to {MODE_NAMES[nav]}")
+        elif self.failsafe:
+            self.say(SEV_INFO, "Failsafe cleared: offboard signal regained")
+        self.failsafe = lost
+        if nav != self.nav_state or force_enter:
+            self.nav_state = nav
+            self._enter(nav)
+
+    # -- mode controllers -------------------------------------------------------------------
+
+    def _enter(self, mode: Px4Mode) -> None:
+        """Capture what a mode holds on entry and reset the core's integrators."""
+        s = self.core.state
+        gains = self.params.flight_gains()
+        if mode == Px4Mode.TAKEOFF:
+            alt = self._takeoff_alt_m if self._takeoff_alt_m is not None else (
+                self.params.getf("MIS_TAKEOFF_ALT"))
+            self._mode_target = takeoff_target(s, alt, gains, float(self.home_pos_ned_m[2]))
+        elif mode == Px4Mode.LAND:
+            self._mode_target = land_target(s, gains)
+        else:  # HOLD, POSCTL; OFFBOARD uses it until its first setpoint
+            self._mode_target = hold_target(s, gains)
+        self.core.reset_integrators()
+
+    def _check_takeoff_done(self) -> None:
+        """PX4 switches to loiter over the takeoff point once the altitude is reached."""
+        goal = self._mode_target
+        assert goal is not None
+        if abs(float(self.core.state.pos_ned_m[2]) - float(goal.pos_ned_m[2])) < TAKEOFF_ACCEPT_M:
+            self.user_mode = self.nav_state = Px4Mode.HOLD
+            self.core.reset_integrators()
+            self._mode_target = PositionTarget(goal.pos_ned_m, goal.vel_ned_m_s,
+                                               goal.acc_ned_m_s2, goal.yaw_rad, math.nan)
+            self.say(SEV_INFO, "Takeoff complete")
+
+    def _request(self) -> ControlRequest:
+        if not self.armed:
+            return Idle()
+        if self.nav_state == Px4Mode.OFFBOARD and self._sp_request is not None:
+            return self._sp_request
+        assert self._mode_target is not None
+        return self._mode_target

@@ -1,0 +1,52 @@
+"""The embedded mock: the mock autopilot started as a separate process that talks MAVLink only.
+
+``offboard`` with no --udp/--connect listens on a free loopback port and starts
+``python -m mock_autopilot --udp PORT`` to send to it, exactly as PX4 SITL would. The app never
+imports the mock; it only knows its command line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import sys
+from pathlib import Path
+
+
+class EmbeddedMock:
+    """Start and stop a mock-autopilot subprocess sending to 127.0.0.1:port."""
+
+    def __init__(self, port: int, *, speed: float = 1.0, wind_enu_m_s: tuple[float, ...] | None = None,
+                 mass_scale: float = 1.0, seed: int = 0, log_dir: Path | None = None) -> None:
+        self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
+                     "--speed", f"{speed:g}", "--mass-scale", f"{mass_scale:g}",
+                     "--seed", str(seed)]
+        if wind_enu_m_s is not None:
+            self.args += ["--wind", ",".join(f"{w:g}" for w in wind_enu_m_s)]
+        if log_dir is not None:
+            self.args += ["--log", str(log_dir / "mock")]
+        self.log_dir = log_dir
+        self.process: asyncio.subprocess.Process | None = None
+
+    async def __aenter__(self) -> EmbeddedMock:
+        out = asyncio.subprocess.DEVNULL
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            out = open(self.log_dir / "mock.log", "wb")  # type: ignore[assignment]  # noqa: SIM115
+        self.process = await asyncio.create_subprocess_exec(
+            *self.args, stdin=asyncio.subprocess.DEVNULL, stdout=out, stderr=out)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        p = self.process
+        if p is None or p.returncode is not None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            p.terminate()
+        try:
+            async with asyncio.timeout(5.0):
+                await p.wait()
+        except TimeoutError:
+            with contextlib.suppress(ProcessLookupError):
+                p.kill()
+            await p.wait()

@@ -1,0 +1,198 @@
+"""The offboard app's view of the autopilot over MAVLink: identity, mode, commands, parameters.
+
+Owns the conversation rules: learn the autopilot's sysid/compid from its HEARTBEAT (PX4 or
+ArduPilot), send our own HEARTBEAT as an onboard controller, COMMAND_LONG with COMMAND_ACK
+matching and retries (TEMPORARILY_REJECTED retried with backoff; DENIED, FAILED and
+UNSUPPORTED fail with the autopilot's last STATUSTEXT), PARAM_REQUEST_READ, and tracking of
+armed state, PX4 mode and landed state. Messages from other systems are ignored.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavio import Endpoint, Px4Mode, decode_px4_mode
+
+OUR_SYSID, OUR_COMPID = 1, 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+                4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
+
+
+class FlightError(RuntimeError):
+    """The flight cannot go on; the message says why (exit code 1)."""
+
+
+@dataclass(slots=True)
+class AutopilotState:
+    """What the autopilot's messages have told us."""
+
+    sysid: int = 0
+    compid: int = 0
+    autopilot: int = 0  #: MAV_AUTOPILOT (12 PX4, 3 ArduPilot)
+    armed: bool = False
+    custom_mode: int = 0
+    mode: Px4Mode | None = None
+    landed_state: int = 0  #: MAV_LANDED_STATE (1 on ground, 2 in air, ...)
+    last_heartbeat_wall_s: float = -math.inf
+    heartbeats: int = 0
+
+    @property
+    def is_px4(self) -> bool:
+        return self.autopilot == mavlink2.MAV_AUTOPILOT_PX4
+
+    @property
+    def is_ardupilot(self) -> bool:
+        return self.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+
+
+class AutopilotLink:
+    """Commands and state over one Endpoint; feed() every received message to it."""
+
+    def __init__(self, endpoint: Endpoint, target_sysid: int | None = None) -> None:
+        self.ep = endpoint
+        self.state = AutopilotState()
+        self._target_sysid = target_sysid
+        self.statustext: deque[str] = deque(maxlen=20)
+        self._acks: dict[int, asyncio.Future[Any]] = {}
+        self._params: dict[str, asyncio.Future[float]] = {}
+        self.heartbeat_event = asyncio.Event()
+
+    # -- incoming -----------------------------------------------------------------------------
+
+    def is_from_autopilot(self, msg: Any) -> bool:
+        return (self.state.sysid != 0 and msg.get_srcSystem() == self.state.sysid
+                and msg.get_srcComponent() == self.state.compid)
+
+    def feed(self, msg: Any) -> None:
+        """Update the state from one message (anything not from the autopilot is ignored)."""
+        kind = msg.get_type()
+        if kind == "HEARTBEAT" and self.state.sysid == 0:
+            if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID or msg.get_srcComponent() != 1:
+                return  # a GCS or another component, not an autopilot
+            if self._target_sysid not in (None, msg.get_srcSystem()):
+                return
+            self.state.sysid, self.state.compid = msg.get_srcSystem(), msg.get_srcComponent()
+            self.state.autopilot = msg.autopilot
+        if not self.is_from_autopilot(msg):
+            return
+        if kind == "HEARTBEAT":
+            s = self.state
+            s.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            s.custom_mode = msg.custom_mode
+            s.mode = decode_px4_mode(msg.custom_mode) if s.is_px4 else None
+            s.last_heartbeat_wall_s = time.monotonic()
+            s.heartbeats += 1
+            self.heartbeat_event.set()
+        elif kind == "EXTENDED_SYS_STATE":
+            self.state.landed_state = msg.landed_state
+        elif kind == "STATUSTEXT":
+            self.statustext.append(str(msg.text).rstrip("\x00"))
+        elif kind == "COMMAND_ACK":
+            fut = self._acks.get(msg.command)
+            if fut is not None and not fut.done():
+                fut.set_result(msg)
+        elif kind == "PARAM_VALUE":
+            name = str(msg.param_id).rstrip("\x00")
+            fut2 = self._params.get(name)
+            if fut2 is not None and not fut2.done():
+                fut2.set_result(float(msg.param_value))
+
+    async def wait_heartbeat(self, timeout_s: float) -> AutopilotState:
+        """Wait for the first autopilot HEARTBEAT."""
+        try:
+            async with asyncio.timeout(timeout_s):
+                while self.state.heartbeats == 0:
+                    self.heartbeat_event.clear()
+                    await self.heartbeat_event.wait()
+        except TimeoutError:
+            raise FlightError(f"no autopilot HEARTBEAT within {timeout_s:g} s on "
+                              f"{self.ep.url} (is the autopilot sending to this port?)") from None
+        return self.state
+
+    async def wait_for(self, predicate: Any, timeout_s: float, what: str) -> None:
+        """Wait until predicate() holds, re-checking on every autopilot heartbeat or 50 ms."""
+        try:
+            async with asyncio.timeout(timeout_s):
+                while not predicate():
+                    self.heartbeat_event.clear()
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(0.05):
+                            await self.heartbeat_event.wait()
+        except TimeoutError:
+            raise FlightError(f"timed out after {timeout_s:g} s waiting for {what}"
+                              + self._last_text()) from None
+
+    # -- outgoing -----------------------------------------------------------------------------
+
+    def send_heartbeat(self) -> None:
+        self.ep.send(mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+            mavlink2.MAV_STATE_ACTIVE, 3))
+
+    def _last_text(self) -> str:
+        return f" (autopilot said: {self.statustext[-1]!r})" if self.statustext else ""
+
+    async def command(self, command: int, *params: float, name: str, retries: int = 3,
+                      timeout_s: float = 1.0, backoff_s: float = 0.25) -> None:
+        """COMMAND_LONG until ACCEPTED; raises FlightError with the reason otherwise."""
+        p = list(params) + [math.nan] * (7 - len(params))
+        attempt = 0
+        while True:
+            fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+            self._acks[command] = fut
+            for confirmation in range(3):  # re-send on a lost ACK, like MAVSDK
+                self.ep.send(mavlink2.MAVLink_command_long_message(
+                    self.state.sysid, self.state.compid, command, confirmation, *p))
+                try:
+                    async with asyncio.timeout(timeout_s):
+                        ack = await asyncio.shield(fut)
+                    break
+                except TimeoutError:
+                    continue
+            else:
+                raise FlightError(f"{name}: no COMMAND_ACK after 3 tries")
+            result = ack.result
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                return
+            if result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED and attempt < retries:
+                attempt += 1
+                await asyncio.sleep(backoff_s * 2 ** (attempt - 1))  # backoff before retrying
+                continue
+            raise FlightError(f"{name} refused: {RESULT_NAMES.get(result, result)}"
+                              + self._last_text())
+
+    async def set_mode(self, mode: Px4Mode, *, retries: int = 3) -> None:
+        """DO_SET_MODE (base_mode custom-enabled, main, sub)."""
+        await self.command(mavlink2.MAV_CMD_DO_SET_MODE,
+                           mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub,
+                           name=f"set mode {mode.name}", retries=retries)
+
+    async def arm(self, arm: bool = True) -> None:
+        await self.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
+                           name="arm" if arm else "disarm")
+
+    async def set_message_interval(self, message_id: int, rate_hz: float) -> None:
+        await self.command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz,
+                           name=f"set message interval {message_id}")
+
+    async def read_param(self, name: str, timeout_s: float = 1.0, tries: int = 3) -> float:
+        """PARAM_REQUEST_READ by name; raises FlightError if the autopilot never answers."""
+        fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
+        self._params[name] = fut
+        for _ in range(tries):
+            self.ep.send(mavlink2.MAVLink_param_request_read_message(
+                self.state.sysid, self.state.compid, name.encode(), -1))
+            try:
+                async with asyncio.timeout(timeout_s):
+                    return await asyncio.shield(fut)
+            except TimeoutError:
+                continue
+        raise FlightError(f"parameter {name} not answered by the autopilot")

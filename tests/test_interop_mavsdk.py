@@ -1,0 +1,107 @@
+"""Interop: MAVSDK-Python (mavsdk 3.x, the gRPC API with its bundled mavsdk_server) flies the mock.
+
+MAVSDK's C++ core is a real third-party PX4 client: it must find the mock, see it healthy and
+armable, arm it, enter OFFBOARD with attitude setpoints, climb, leave OFFBOARD (Hold), land and
+see it disarm, all unchanged (notes/px4-offboard.md section 7). MAVSDK's own timeouts run on wall
+time, so the mock runs at a moderate speed factor.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib.metadata
+import socket
+import warnings
+from collections.abc import AsyncIterator, Callable
+from typing import Any, TypeVar
+
+import pytest
+
+try:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # mavsdk 3.17 warns that the package was renamed
+        from mavsdk import System
+        from mavsdk.offboard import Attitude
+        from mavsdk.telemetry import LandedState
+    MAVSDK_VERSION = importlib.metadata.version("mavsdk")
+except ImportError as exc:
+    pytest.skip(f"MAVSDK-Python cannot be imported ({exc}); pip install '.[test]' installs "
+                "mavsdk>=3,<4", allow_module_level=True)
+if not MAVSDK_VERSION.startswith("3."):
+    pytest.skip(f"needs MAVSDK-Python 3.x (the gRPC API), found {MAVSDK_VERSION}",
+                allow_module_level=True)
+
+from mock_autopilot.runner import MockAutopilot, MockConfig
+
+SPEED = 4.0
+HOVER = 0.5  # MPC_THR_HOVER default
+T = TypeVar("T")
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def first(stream: AsyncIterator[T], pred: Callable[[T], bool], timeout_s: float,
+                what: str) -> T:
+    try:
+        async with asyncio.timeout(timeout_s):
+            async for item in stream:
+                if pred(item):
+                    return item
+    except TimeoutError:
+        raise AssertionError(f"MAVSDK: timed out after {timeout_s} s waiting for {what}") from None
+    raise AssertionError(f"MAVSDK: stream ended waiting for {what}")
+
+
+@pytest.mark.asyncio
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:mavsdk")
+async def test_mavsdk_flies_the_mock() -> None:
+    udp_port = _free_port(socket.SOCK_DGRAM)
+    drone = System(port=_free_port(socket.SOCK_STREAM))
+    mock = MockAutopilot(MockConfig(link=f"udpout:127.0.0.1:{udp_port}", lock_peer=True,
+                                    speed=SPEED))
+    try:
+        # mavsdk_server opens its gRPC port only once it has discovered a system
+        await mock.start()
+        async with asyncio.timeout(30):
+            await drone.connect(system_address=f"udpin://127.0.0.1:{udp_port}")
+        await first(drone.core.connection_state(), lambda s: s.is_connected, 30, "connection")
+        await first(drone.telemetry.health(),
+                    lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable,
+                    20, "health ok")
+        await drone.action.arm()
+        await first(drone.telemetry.armed(), bool, 10, "armed")
+
+        await drone.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, HOVER + 0.08))
+        await drone.offboard.start()
+        assert await drone.offboard.is_active()
+        await first(drone.telemetry.flight_mode(), lambda m: m.name == "OFFBOARD", 10,
+                    "OFFBOARD in the heartbeat")
+        pos = await first(drone.telemetry.position(), lambda p: p.relative_altitude_m > 1.5, 30,
+                          "a climb above 1.5 m")
+        assert abs(pos.relative_altitude_m) < 20
+        await drone.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, HOVER))
+        await drone.offboard.stop()
+        await first(drone.telemetry.flight_mode(), lambda m: m.name == "HOLD", 10, "HOLD")
+        assert not await drone.offboard.is_active()
+
+        await drone.action.land()
+        await first(drone.telemetry.landed_state(), lambda s: s == LandedState.ON_GROUND, 60,
+                    "landed")
+        await first(drone.telemetry.armed(), lambda armed: not armed, 30, "auto-disarm")
+        counters = mock.counters()
+        assert counters["handled"] > 10 and counters["rejected_setpoints"] == 0
+    finally:
+        await mock.stop()
+        _stop_server(drone)
+
+
+def _stop_server(drone: Any) -> None:
+    proc = getattr(drone, "_server_process", None)
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait(timeout=10)
+    drone._stop_mavsdk_server = lambda: None  # its __del__ would run at interpreter exit

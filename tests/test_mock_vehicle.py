@@ -1,0 +1,222 @@
+"""The mock's parameter table, commander state machine and setpoint decoding, on a fake core.
+
+tests/mock_fake_core.py stands in for the flight core (a point mass), so these tests pin the
+PX4 rules (notes/px4-offboard.md sections 4-6) without flying the full model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from mavio import Px4Mode
+from mock_autopilot import params as pm
+from mock_autopilot.flight import AttitudeTarget, FlightGains, Idle, PositionTarget
+from mock_autopilot.handlers import Handlers
+from mock_autopilot.telemetry import GeoOrigin, Telemetry
+from mock_autopilot.vehicle import ACCEPTED, TEMPORARILY_REJECTED, Vehicle
+from mock_fake_core import FakeCore
+
+
+class Rig:
+    """A vehicle on a fake core with handlers whose replies are collected."""
+
+    def __init__(self, **overrides: Any) -> None:
+        self.params = pm.ParamStore(overrides)
+        self.core = FakeCore(None, self.params.flight_gains(), None, None)
+        self.vehicle = Vehicle(self.params, self.core)
+        self.telemetry = Telemetry(self.vehicle, GeoOrigin(), mav_type=2, sysid=1)
+        self.sent: list[Any] = []
+        self.handlers = Handlers(self.vehicle, self.params, self.telemetry, GeoOrigin(),
+                                 sysid=1, compid=1, send=self.sent.append)
+        self.mav = M.MAVLink(None, 245, 190)
+
+    def feed(self, msg: Any) -> None:
+        """Through the codec, as on the wire."""
+        decoded = self.mav.decode(bytearray(msg.pack(self.mav)))
+        self.handlers.handle(decoded)
+
+    def run(self, seconds: float, setpoint: Any = None) -> None:
+        for i in range(int(round(seconds / 0.001))):
+            if setpoint is not None and i % 50 == 0:
+                self.feed(setpoint)
+            self.vehicle.step(0.001)
+
+
+def att(thrust: float = 0.5, mask: int = 7, q: Any = (1.0, 0, 0, 0), rates: Any = (0, 0, 0),
+        target: int = 1) -> Any:
+    return M.MAVLink_set_attitude_target_message(0, target, 1, mask, list(q), *rates, thrust)
+
+
+def pos_msg(frame: int, mask: int, xyz: Any = (0, 0, 0), vel: Any = (0, 0, 0),
+            acc: Any = (0, 0, 0), yaw: float = 0.0) -> Any:
+    return M.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, *xyz, *vel,
+                                                           *acc, yaw, 0.0)
+
+
+# -- parameters ---------------------------------------------------------------------------------
+
+def test_param_table_drives_every_flight_gain() -> None:
+    store = pm.ParamStore({"MC_ROLLRATE_MAX": 180.0, "MPC_TILTMAX_AIR": 30.0})
+    gains = store.flight_gains()
+    assert {f.name for f in dataclasses.fields(FlightGains)} == set(dataclasses.asdict(gains))
+    assert gains.mc_rollrate_max_rad_s == pytest.approx(math.pi)
+    assert gains.mpc_tiltmax_air_rad == pytest.approx(math.pi / 6)
+    defaults = pm.ParamStore().flight_gains()
+    for f in dataclasses.fields(FlightGains):
+        assert getattr(defaults, f.name) == pytest.approx(getattr(FlightGains(), f.name), rel=3e-3)
+    assert all(len(d.name) <= 16 for d in pm.PARAMS)
+    assert [d.name for d in pm.PARAMS] == sorted(d.name for d in pm.PARAMS)
+
+
+def test_param_validation_and_wire_encoding() -> None:
+    store = pm.ParamStore()
+    with pytest.raises(pm.ParamError, match="COM_OF_LOSS_T"):
+        store.set("COM_OF_LOSS_T", 61.0)
+    with pytest.raises(pm.ParamError, match="COM_OF_LOSS_T"):
+        store.set("COM_OF_LOSS_T", math.nan)
+    with pytest.raises(pm.ParamError, match="COM_OBL_RC_ACT"):
+        store.set("COM_OBL_RC_ACT", 2.5)
+    with pytest.raises(pm.ParamError, match="NOPE"):
+        store.set("NOPE", 1)
+    version = store.version
+    assert store.set("COM_OBL_RC_ACT", 5) == 5 and store.version == version + 1
+    d = pm.param_def("COM_OBL_RC_ACT")
+    wire = pm.encode_wire(d, 5)
+    assert wire != 5.0 and pm.decode_wire(d, wire) == 5  # byte-wise, as PX4
+    assert pm.decode_wire(d, 5.0) == 5  # a client that casts is understood too
+    assert pm.encode_wire(pm.param_def("MPC_THR_HOVER"), 0.42) == 0.42
+
+
+# -- commander ----------------------------------------------------------------------------------
+
+def test_arming_rules() -> None:
+    rig = Rig()
+    v = rig.vehicle
+    assert v.set_mode(Px4Mode.OFFBOARD) == ACCEPTED  # any mode while disarmed
+    assert v.arm(True) == TEMPORARILY_REJECTED
+    assert "Arming denied: No offboard signal" in [t.text for t in v.outbox]
+    assert not v.armable
+    rig.feed(att(0.3))
+    assert v.armable and v.arm(True) == ACCEPTED
+    assert v.base_mode == 1 | 16 | 128 and v.custom_mode == Px4Mode.OFFBOARD.custom_mode
+    rig.run(0.5, att(0.9))  # climbs: not landed, so disarming is refused unless forced
+    assert not rig.core.state.landed
+    assert v.arm(False) == TEMPORARILY_REJECTED
+    assert v.arm(False, force=True) == ACCEPTED  # forced: an in-air kill
+    rig.run(0.01)
+    assert not v.armed and isinstance(v.target, Idle)
+
+
+def test_body_rate_offboard_has_no_stabilize_flag() -> None:
+    rig = Rig()
+    rig.feed(att(0.3, mask=128, rates=(0.1, 0.0, -0.2)))
+    assert rig.vehicle.setpoint_kind == "body_rate"
+    rig.vehicle.set_mode(Px4Mode.OFFBOARD)
+    assert rig.vehicle.arm(True) == ACCEPTED
+    assert rig.vehicle.base_mode == 1 | 128
+    rig.run(0.01)
+    target = rig.vehicle.target
+    assert isinstance(target, AttitudeTarget) and target.q_ned_frd is None
+    assert target.rates_frd_rad_s.tolist() == pytest.approx([0.1, 0.0, -0.2])
+
+
+@pytest.mark.parametrize(("action", "fallback"), [
+    (0, Px4Mode.HOLD), (2, Px4Mode.HOLD), (3, Px4Mode.LAND), (4, Px4Mode.LAND),
+    (5, Px4Mode.HOLD), (7, None)])
+def test_offboard_loss_fallback_follows_com_obl_rc_act(action: int, fallback: Px4Mode | None
+                                                       ) -> None:
+    rig = Rig(COM_OBL_RC_ACT=action, COM_OF_LOSS_T=0.5)
+    v = rig.vehicle
+    rig.feed(att(0.6))
+    v.set_mode(Px4Mode.OFFBOARD)
+    assert v.arm(True) == ACCEPTED
+    rig.run(1.0, att(0.6))
+    resets = rig.core.resets
+    rig.run(0.45)
+    assert v.nav_state == Px4Mode.OFFBOARD
+    rig.run(0.1)
+    if fallback is None:
+        assert not v.armed
+        return
+    assert v.nav_state == fallback and v.user_mode == Px4Mode.OFFBOARD
+    assert v.failsafe and v.system_status == 5 and rig.core.resets == resets + 1
+    assert isinstance(v.target, PositionTarget)
+    rig.run(0.1, att(0.6))  # the signal returns: back to OFFBOARD
+    assert v.nav_state == Px4Mode.OFFBOARD and not v.failsafe
+
+
+def test_takeoff_then_hold_then_land_and_auto_disarm() -> None:
+    rig = Rig(MIS_TAKEOFF_ALT=1.0, MPC_TKO_SPEED=2.0)
+    v = rig.vehicle
+    assert v.takeoff(None, 488.0) == ACCEPTED  # accepted disarmed; climbs once armed
+    rig.run(0.5)
+    assert rig.core.state.pos_ned_m[2] == pytest.approx(0.0)
+    assert v.arm(True) == ACCEPTED
+    rig.run(3.0)
+    assert v.nav_state == Px4Mode.HOLD
+    assert rig.core.state.pos_ned_m[2] == pytest.approx(-1.0, abs=0.2)
+    assert v.set_mode(Px4Mode.LAND) == ACCEPTED
+    for _ in range(50):
+        rig.run(0.1)
+        if rig.core.state.landed:
+            break
+    assert rig.core.state.landed and v.armed
+    rig.run(1.8)
+    assert v.armed
+    rig.run(0.3)
+    assert not v.armed and any("landing" in t.text for t in v.outbox)
+
+
+def test_unsupported_modes_are_refused() -> None:
+    rig = Rig()
+    assert rig.vehicle.set_mode(Px4Mode.MISSION) == TEMPORARILY_REJECTED
+    assert rig.vehicle.set_mode(Px4Mode.STABILIZED) == TEMPORARILY_REJECTED
+    assert rig.vehicle.nav_state == Px4Mode.HOLD
+
+
+# -- setpoint decoding --------------------------------------------------------------------------
+
+def test_set_attitude_target_decoding() -> None:
+    rig = Rig()
+    q = (math.cos(0.2), 0.0, 0.0, math.sin(0.2))
+    rig.feed(att(0.4, mask=0, q=q, rates=(1.0, 1.0, 0.3)))  # attitude wins, yaw feed-forward
+    req = rig.vehicle.offboard_request
+    assert isinstance(req, AttitudeTarget) and req.q_ned_frd is not None
+    assert req.rates_frd_rad_s.tolist() == pytest.approx([0.0, 0.0, 0.3])
+    stats = rig.handlers.stats
+    rig.feed(att(0.4, mask=7 | 32))  # thrust_body: not decodable here
+    rig.feed(att(0.4, mask=7 | 64))  # no thrust: not a keep-alive
+    rig.feed(att(0.4, mask=128 | 1 | 2))  # neither attitude nor rates
+    rig.feed(att(0.4, target=2))
+    assert (stats.rejected_setpoints, stats.ignored_setpoints, stats.foreign_target) == (1, 2, 1)
+    rig.feed(att(0.4, q=(0.5, 0.0, 0.0, 0.0)))
+    rig.feed(att(-0.1))
+    assert stats.rejected_setpoints == 3
+
+
+def test_set_position_target_frames() -> None:
+    rig = Rig()
+    rig.core.q = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])  # yaw 90 deg
+    rig.feed(pos_msg(M.MAV_FRAME_BODY_NED, 1479, vel=(1.0, 0.0, 0.5)))  # MAVSDK velocity_body
+    req = rig.vehicle.offboard_request
+    assert isinstance(req, PositionTarget) and rig.vehicle.setpoint_kind == "velocity"
+    assert np.all(np.isnan(req.pos_ned_m))
+    assert req.vel_ned_m_s.tolist() == pytest.approx([0.0, 1.0, 0.5], abs=1e-9)  # nose east
+    rig.feed(pos_msg(M.MAV_FRAME_LOCAL_NED, 2552, xyz=(1.0, 2.0, -3.0), yaw=0.5))
+    req = rig.vehicle.offboard_request
+    assert isinstance(req, PositionTarget)
+    assert req.pos_ned_m.tolist() == [1.0, 2.0, -3.0] and np.all(np.isnan(req.vel_ned_m_s))
+    assert req.yaw_rad == pytest.approx(0.5) and math.isnan(req.yaw_rate_rad_s)
+    stats = rig.handlers.stats
+    rig.feed(pos_msg(M.MAV_FRAME_LOCAL_OFFSET_NED, 2552))
+    rig.feed(pos_msg(M.MAV_FRAME_LOCAL_NED, 3135 | 512, acc=(1.0, 0, 0)))  # force + accel
+    rig.feed(pos_msg(M.MAV_FRAME_LOCAL_NED, 2552, xyz=(math.nan, 0.0, 0.0)))
+    assert stats.rejected_setpoints == 3
+    rig.feed(pos_msg(M.MAV_FRAME_LOCAL_NED, 0b111111111))  # nothing set
+    assert stats.ignored_setpoints == 1

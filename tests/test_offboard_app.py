@@ -1,0 +1,231 @@
+"""The offboard app against the mock autopilot, over MAVLink on loopback (port 0).
+
+Full flights run the real command line with the embedded mock (two processes, as in the
+field); the failure cases drive an in-process mock so the test can make the autopilot refuse,
+go silent or be taken over at a chosen moment. Waits are on conditions under timeouts.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from mavio import Px4Mode, open_endpoint
+from mock_autopilot.runner import MockAutopilot, MockConfig
+from offboard import cli
+from offboard.app import Flight, FlightConfig
+from offboard.flightlog import FlightLog
+from quadmodel import default_vehicle
+from trajectories import Hover
+
+SPEED = 5.0
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(args: list[str], timeout_s: float = 240.0) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-m", "offboard", *args], capture_output=True,
+                          text=True, timeout=timeout_s, env=env, cwd=ROOT)
+
+
+# -- full flights through the command line ---------------------------------------------------
+
+
+@pytest.mark.slow
+def test_embedded_helix_flight_lands_and_tracks(tmp_path: Path) -> None:
+    summary = tmp_path / "s.json"
+    proc = run_cli(["--traj", "helix", "--duration", "15", "--speed", str(SPEED),
+                    "--summary", str(summary), "--log", str(tmp_path / "log"), "--no-plot"])
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(summary.read_text())
+    assert s["ok"] and s["landed"]
+    assert s["rmse_m"] <= 0.25
+    assert s["setpoints_sent"] > 1000 and s["telemetry_received"] > 1000
+    assert s["loop"]["latency_us_p50"] is not None
+    rows = (tmp_path / "log" / "flight.csv").read_text().splitlines()
+    assert rows[0].startswith("t_s,phase,x_x") and len(rows) > 1000
+    assert (tmp_path / "log" / "flight.tlog").stat().st_size > 10000
+
+
+@pytest.mark.slow
+def test_ctrl_c_holds_then_lands(tmp_path: Path) -> None:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    log = tmp_path / "log"
+    proc = subprocess.Popen([sys.executable, "-m", "offboard", "--traj", "helix", "--duration",
+                             "60", "--speed", str(SPEED), "--log", str(log), "--no-plot"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            cwd=ROOT)
+    csv_path = log / "flight.csv"
+    try:
+        _wait_file_contains(csv_path, ",track,", timeout_s=120.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err
+    s = json.loads((log / "summary.json").read_text())
+    assert s["landed"] and not s["ok"]
+    assert "interrupted" in s["reason"]
+
+
+def _wait_file_contains(path: Path, text: str, timeout_s: float) -> None:
+    async def wait() -> None:
+        async with asyncio.timeout(timeout_s):
+            while not (path.exists() and text in path.read_text()):
+                await asyncio.sleep(0.1)  # polling a file another process writes
+    asyncio.run(wait())
+
+
+# -- bad input -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--traj", "missing.csv"], "missing.csv"),
+    (["--traj", "spiral"], "spiral"),
+    (["--udp", "70000"], "--udp"),
+    (["--connect", "carrier-pigeon:1"], "carrier-pigeon"),
+    (["--duration", "nan"], "--duration"),
+    (["--traj", "lissajous", "--radius", "2"], "--radius"),
+])
+def test_bad_arguments_exit_2_naming_the_input(args: list[str], needle: str,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    with contextlib.suppress(SystemExit):
+        code = cli.main(args)
+        assert code == 2
+    err = capsys.readouterr().err
+    assert needle in err
+
+
+@pytest.mark.parametrize("content, needle", [
+    ("t,x,y,z\n0,0,0,1\n", "header"),
+    ("t,x,y,z,yaw\n0,0,0,1,0\n1,0,0,1,nan\n2,0,0,1,0\n3,0,0,1,0\n", "line 3"),
+    ("t,x,y,z,yaw\n0,0,0,1,0\n1,0,zero,1,0\n2,0,0,1,0\n3,0,0,1,0\n", "line 3"),
+    ("t,x,y,z,yaw\n0,0,0,1,0\n1,0,0,1,0\n", "at least 4"),
+    ("t,x,y,z,yaw\n0,0,0,1,0\n2,0,0,1,0\n1,0,0,1,0\n3,0,0,1,0\n", "increase"),
+])
+def test_bad_trajectory_files_exit_2(tmp_path: Path, content: str, needle: str,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "traj.csv"
+    path.write_text(content)
+    assert cli.main(["--traj", str(path), "--log", str(tmp_path / "log")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and needle in err
+
+
+def test_bad_flight_file_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "flight.toml"
+    path.write_text('[trajectory]\nname = "helix"\nradius_m = -3\n')
+    assert cli.main(["--traj", str(path)]) == 2
+    assert "radius_m" in capsys.readouterr().err
+    path.write_text('[flight]\nduration = 3\n[trajectory]\nname = "hover"\n')
+    assert cli.main(["--traj", str(path)]) == 2
+    assert "duration" in capsys.readouterr().err
+
+
+# -- failure cases against an in-process mock -------------------------------------------------
+
+
+class Harness:
+    """An app Flight and an in-process mock on loopback."""
+
+    def __init__(self, tmp_path: Path, **config: Any) -> None:
+        vf = default_vehicle()
+        defaults: dict[str, Any] = dict(trajectory=Hover((0.0, 0.0, 1.5)), vehicle=vf,
+                                        duration_s=20.0, hold_s=1.0, telemetry_rate_hz=50.0)
+        defaults.update(config)
+        self.config = FlightConfig(**defaults)
+        self.tmp_path = tmp_path
+
+    async def __aenter__(self) -> Harness:
+        self.ep = await open_endpoint("udpin:127.0.0.1:0", source_system=1, source_component=191)
+        port = self.ep.local_address[1]
+        self.mock = await MockAutopilot(MockConfig(link=f"udpout:127.0.0.1:{port}",
+                                                   lock_peer=True, speed=SPEED)).start()
+        self.flight = Flight(self.ep, self.config, FlightLog(self.tmp_path / "log"))
+        self.task = asyncio.create_task(self.flight.run())
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self.task
+        await self.mock.stop()
+        self.ep.close()
+
+    async def until(self, predicate: Any, timeout_s: float = 60.0) -> None:
+        async with asyncio.timeout(timeout_s):
+            while not predicate():
+                await asyncio.sleep(0.02)  # polling the flight's state
+
+    async def result(self, timeout_s: float = 120.0) -> Any:
+        async with asyncio.timeout(timeout_s):
+            return await asyncio.shield(self.task)
+
+
+@pytest.mark.asyncio
+async def test_offboard_refused_then_retried(tmp_path: Path) -> None:
+    async with Harness(tmp_path, duration_s=2.0) as h:
+        handlers = h.mock.handlers
+        assert handlers is not None
+        original = handlers.handle
+        refused: list[int] = []
+
+        def refuse_first_offboard(msg: Any) -> Any:
+            if (msg.get_type() == "COMMAND_LONG" and msg.command == M.MAV_CMD_DO_SET_MODE
+                    and int(msg.param2) == Px4Mode.OFFBOARD.main and not refused):
+                refused.append(1)
+                h.mock.endpoint.send(M.MAVLink_command_ack_message(
+                    msg.command, M.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0,
+                    msg.get_srcSystem(), msg.get_srcComponent()))
+                return None
+            return original(msg)
+
+        handlers.handle = refuse_first_offboard  # type: ignore[method-assign]
+        result = await h.result()
+    assert refused, "the mock never saw an OFFBOARD request"
+    assert result.ok, result.reason
+    assert result.summary["landed"]
+
+
+@pytest.mark.asyncio
+async def test_telemetry_stall_holds_and_fails(tmp_path: Path) -> None:
+    async with Harness(tmp_path) as h:
+        await h.until(lambda: h.flight.phase == "track")
+        await h.mock.stop()  # the autopilot goes silent mid-flight
+        result = await h.result()
+    assert not result.ok
+    assert "stale" in result.reason
+    assert not h.flight.streaming
+
+
+@pytest.mark.asyncio
+async def test_pilot_takeover_stops_commanding(tmp_path: Path) -> None:
+    async with Harness(tmp_path) as h:
+        await h.until(lambda: h.flight.phase == "track")
+        gcs = await open_endpoint(f"udpout:127.0.0.1:{h.mock.endpoint.local_address[1]}",
+                                  source_system=255, source_component=190)
+        gcs.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                                M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                Px4Mode.HOLD.main, Px4Mode.HOLD.sub, 0, 0, 0, 0))
+        result = await h.result()
+        sent = h.flight.stats.setpoints_sent
+        await h.until(lambda: h.mock.vehicle.mode == Px4Mode.HOLD if hasattr(
+            h.mock.vehicle, "mode") else True)
+        gcs.close()
+    assert not result.ok
+    assert "left OFFBOARD" in result.reason
+    assert h.flight.stats.setpoints_sent == sent  # nothing more was sent
+    assert not h.flight.streaming
