@@ -37,7 +37,7 @@ from offboard.schedule import ScheduleKind, make_schedule
 from offboard.setpoints import AttitudeSetpoint, hold_setpoint, make_setpoint
 from quadmodel import state as S
 from quadmodel.params import VehicleFile
-from trajectories import Hover, RefSample, Shifted, SmoothStart, Trajectory, Transfer
+from trajectories import RefSample, Shifted, SmoothStart, SmoothStop, Trajectory, Transfer
 
 SetpointKind = Literal["attitude", "rates"]
 FLIGHT_PHASES = ("takeoff", "track", "hold")
@@ -65,7 +65,7 @@ class FlightConfig:
     geofence_min_enu_m: tuple[float, float, float] = (-50.0, -50.0, -1.0)  #: from take-off
     geofence_max_enu_m: tuple[float, float, float] = (50.0, 50.0, 30.0)
     stale_s: float = 0.5
-    max_error_m: float = 3.0  #: position error that ends the flight as "tracking lost"
+    max_error_m: float = 5.0  #: position error that ends the flight as "tracking lost"
     heartbeat_timeout_s: float = 15.0
     weights: Weights | None = None  #: None: the flight weights of the design model
 
@@ -118,8 +118,8 @@ class Flight:
         self._expect_mode_change = False
         self._offboard_confirmed = False
         self._abort: str | None = None
-        self._abort_event = asyncio.Event()
-        self._estimate_event = asyncio.Event()
+        self._recovery = "land"  #: after a failure: "land" (HOLD, then LAND), "hold" or "none"
+        self._wake = asyncio.Event()  #: set by every estimate, abort and interrupt
         self._interrupt = asyncio.Event()
         self._last_est_wall = math.inf
         self._last_progress = 0.0
@@ -146,14 +146,18 @@ class Flight:
             lim[1:4] = np.clip(lim[1:4], -3.0, 3.0)
         return lim, bool(np.any(lim != u))
 
-    def abort(self, reason: str) -> None:
+    def abort(self, reason: str, recovery: str = "land") -> None:
+        """End the flight: the supervisor raises FlightError(reason) and then recovers by
+        ``land`` (HOLD, then LAND), ``hold`` (HOLD only) or ``none`` (hands off)."""
         if self._abort is None:
             self._abort = reason
-            self._abort_event.set()
+            self._recovery = recovery
+            self._wake.set()
 
     def interrupt(self) -> None:
         """Ctrl-C / SIGTERM: hold, then land."""
         self._interrupt.set()
+        self._wake.set()
 
     def _check_safety(self, x: np.ndarray, x_ref: np.ndarray) -> None:
         error_m = float(np.linalg.norm(x[S.POS] - x_ref[S.POS]))
@@ -203,7 +207,7 @@ class Flight:
             self.streaming = False
             self.controller.reset()
             self.abort(f"the autopilot left OFFBOARD (now {name}): pilot or failsafe took "
-                       "over; the app stopped commanding")
+                       "over; the app stopped commanding", recovery="none")
 
     def _on_estimate(self, est: Estimate, arrival_ns: int) -> None:
         self._last_est_wall = time.monotonic()
@@ -212,7 +216,7 @@ class Flight:
         if st.last_t_s is not None and est.t_s - st.last_t_s > 1.5 * period:
             st.missed += int(round((est.t_s - st.last_t_s) / period)) - 1
         st.last_t_s = est.t_s
-        self._estimate_event.set()
+        self._wake.set()
         if not self.streaming:
             return
         x = est.x
@@ -279,12 +283,13 @@ class Flight:
                 self.streaming = False
                 self.controller.reset()
                 self.abort(f"state estimate stale for more than {self.config.stale_s:g} s "
-                           "(telemetry stopped)")
+                           "(telemetry stopped)", recovery="hold")
 
     # -- the supervisor -----------------------------------------------------------------------
 
     async def _until(self, predicate: Any, what: str, timeout_s: float | None = None) -> None:
-        """Wait for predicate() on each new estimate; raise on abort, interrupt or timeout."""
+        """Wait for predicate(), re-checked on each new estimate; raise on abort, interrupt or
+        timeout."""
         try:
             async with asyncio.timeout(timeout_s):
                 while not predicate():
@@ -292,14 +297,8 @@ class Flight:
                         raise FlightError(self._abort)
                     if self._interrupt.is_set():
                         raise KeyboardInterrupt
-                    self._estimate_event.clear()
-                    waiters = [asyncio.ensure_future(e.wait()) for e in
-                               (self._estimate_event, self._abort_event, self._interrupt)]
-                    try:
-                        await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
-                    finally:
-                        for w in waiters:
-                            w.cancel()
+                    self._wake.clear()
+                    await self._wake.wait()
         except TimeoutError:
             raise FlightError(f"timed out after {timeout_s:g} s waiting for {what}") from None
         if self._abort is not None:
@@ -375,16 +374,14 @@ class Flight:
         # Track the trajectory (heading continued from the take-off's final heading).
         t1 = self._t()
         yaw_offset = yaw_start - float(start.yaw_rad)
-        self.reference = Shifted(SmoothStart(cfg.trajectory, cfg.ramp_s), tuple(offset), t1,
-                                 yaw_offset)
+        track = Shifted(SmoothStart(cfg.trajectory, cfg.ramp_s), tuple(offset), t1, yaw_offset)
+        stop = SmoothStop(track, t1 + cfg.duration_s, cfg.ramp_s)
+        self.reference = stop
         self.phase = "track"
-        await self._until(lambda: self._t() >= t1 + cfg.duration_s, "the trajectory's end")
-        # Hold the last reference point, then land.
-        end = self.reference.sample(self._t())
-        self.reference = Hover(tuple(end.pos_enu_m), float(end.yaw_rad))
+        await self._until(lambda: self._t() >= stop.stop_s, "the trajectory's end")
+        # Come smoothly to rest on the trajectory, hold there, then land.
         self.phase = "hold"
-        t2 = self._t()
-        await self._until(lambda: self._t() >= t2 + cfg.hold_s, "hold")
+        await self._until(lambda: self._t() >= stop.rest_s + cfg.hold_s, "hold")
         await self._land()
         return "flight complete"
 
@@ -405,18 +402,21 @@ class Flight:
                               "LAND")
         self.phase = "landed"
 
-    async def _recover(self, reason: str) -> None:
-        """After a failure or interrupt: HOLD (unless the pilot has control), then LAND."""
+    async def _recover(self) -> None:
+        """After a failure or an interrupt: HOLD, then LAND (as self._recovery says)."""
         s = self.link.state
-        if not s.armed or s.sysid == 0:
-            return
         self._expect_mode_change = True
         self.streaming = False
-        took_over = self._offboard_confirmed and s.mode not in (Px4Mode.OFFBOARD, None)
-        if took_over and "left OFFBOARD" in reason:
-            return  # the pilot or a failsafe has the vehicle: do not fight it
+        self.controller.reset()
+        if not s.armed or s.sysid == 0 or self._recovery == "none":
+            return  # on the ground, never connected, or the pilot has it: hands off
+        self._abort = None
+        self._interrupt.clear()
         with contextlib.suppress(FlightError):
             await self.link.set_mode(Px4Mode.HOLD)
+        if self._recovery == "land":
+            with contextlib.suppress(FlightError, KeyboardInterrupt):  # a 2nd Ctrl-C: stop here
+                await self._land()
 
     async def run(self) -> FlightResult:
         """Fly; always returns a result with the summary (never raises FlightError)."""
@@ -430,15 +430,11 @@ class Flight:
                 ok = True
             except KeyboardInterrupt:
                 reason = "interrupted: held, then landed"
-                self._abort = None
-                self._abort_event.clear()
-                await self._recover(reason)
-                with contextlib.suppress(FlightError):
-                    self._interrupt.clear()
-                    await self._land()
+                self._recovery = "land"
+                await self._recover()
             except FlightError as exc:
                 reason = str(exc)
-                await self._recover(reason)
+                await self._recover()
         finally:
             for task in tasks:
                 task.cancel()
@@ -452,8 +448,7 @@ class Flight:
         t, x, x_ref, _ = self.log.arrays("track")
         s = self.link.state
         landed = (not s.armed and s.sysid != 0
-                  and s.landed_state in (0, MAV_LANDED_STATE_ON_GROUND)
-                  and self.phase in ("landed",) + (("land",) if not s.armed else ()))
+                  and s.landed_state in (0, MAV_LANDED_STATE_ON_GROUND))
         return {
             "ok": ok,
             "landed": bool(landed),

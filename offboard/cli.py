@@ -88,6 +88,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="normalized hover thrust (else MPC_THR_HOVER from the autopilot)")
     parser.add_argument("--rate", type=number(1.0, 1000.0), metavar="HZ",
                         help="telemetry (and control) rate requested (default 100)")
+    parser.add_argument("--max-error", type=number(0.1, 1000.0), metavar="M",
+                        help="position error that ends the flight as 'tracking lost' (5)")
     parser.add_argument("--vehicle", type=Path, metavar="FILE.toml",
                         help="the controller's vehicle file (default: the shipped set)")
     parser.add_argument("--summary", type=Path, metavar="FILE.json",
@@ -218,14 +220,17 @@ def flight_config(args: argparse.Namespace) -> tuple[FlightConfig, str]:
             if not (isinstance(value, list) and len(value) == 3):
                 raise UsageError(f"{args.traj} [safety] {key} must be 3 numbers")
             kwargs[key] = tuple(float(v) for v in value)
+    if "max_error_m" in safety:
+        kwargs["max_error_m"] = float(safety["max_error_m"])
     if "max_tilt_deg" in safety:
         kwargs["max_tilt_rad"] = math.radians(float(safety["max_tilt_deg"]))
     if unknown := sorted(set(safety) - {"geofence_min_enu_m", "geofence_max_enu_m",
-                                        "max_tilt_deg"}):
+                                        "max_tilt_deg", "max_error_m"}):
         raise UsageError(f"{args.traj} [safety]: unknown key(s) {', '.join(unknown)}")
     overrides = {"duration_s": args.duration, "setpoint": args.setpoint,
                  "schedule": args.schedule, "takeoff_alt_m": args.takeoff_alt,
-                 "hover_thrust": args.hover_thrust, "telemetry_rate_hz": args.rate}
+                 "hover_thrust": args.hover_thrust, "telemetry_rate_hz": args.rate,
+                 "max_error_m": args.max_error}
     kwargs.update({k: v for k, v in overrides.items() if v is not None})
     if args.no_integral:
         kwargs["integral"] = False
@@ -242,7 +247,7 @@ def flight_config(args: argparse.Namespace) -> tuple[FlightConfig, str]:
 def _validate(c: FlightConfig, source: str) -> None:
     numbers = {"duration_s": c.duration_s, "takeoff_alt_m": c.takeoff_alt_m,
                "telemetry_rate_hz": c.telemetry_rate_hz, "hold_s": c.hold_s,
-               "ramp_s": c.ramp_s, "max_tilt_rad": c.max_tilt_rad}
+               "ramp_s": c.ramp_s, "max_tilt_rad": c.max_tilt_rad, "max_error_m": c.max_error_m}
     for key, v in numbers.items():
         if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
             raise UsageError(f"{source}: {key} must be a finite number > 0, got {v!r}")

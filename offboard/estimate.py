@@ -31,8 +31,10 @@ class Estimate:
     q_ned_frd: FloatArray  #: attitude as received (w, x, y, z)
 
 
-def _finite(*values: Any) -> bool:
-    return all(bool(np.all(np.isfinite(np.asarray(v, dtype=float)))) for v in values)
+def _fields(*values: Any) -> FloatArray | None:
+    """The values as one float array, or None if any is not finite."""
+    a = np.array(values, dtype=float).ravel()
+    return a if np.isfinite(a).all() else None
 
 
 class EstimateTracker:
@@ -49,33 +51,31 @@ class EstimateTracker:
         if kind == "ODOMETRY":
             return self._odometry(msg)
         if kind == "ATTITUDE_QUATERNION":
-            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
-            rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-            if not _finite(q, rates) or np.linalg.norm(q) < 0.5:
+            a = _fields(msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed,
+                        msg.yawspeed)
+            if a is None or np.linalg.norm(a[0:4]) < 0.5:
                 self.rejected += 1
                 return None
-            self._att = (msg.time_boot_ms * 1e-3, q, rates)
+            self._att = (msg.time_boot_ms * 1e-3, a[0:4], a[4:7])
             return None
         if kind == "LOCAL_POSITION_NED":
-            pos = np.array([msg.x, msg.y, msg.z], dtype=float)
-            vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-            if not _finite(pos, vel):
+            a = _fields(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+            if a is None:
                 self.rejected += 1
                 return None
             if self._att is None:
                 return None
             _, q, rates = self._att
-            return self._publish(msg.time_boot_ms * 1e-3, pos, vel, q, rates)
+            return self._publish(msg.time_boot_ms * 1e-3, a[0:3], a[3:6], q, rates)
         return None
 
     def _odometry(self, msg: Any) -> Estimate | None:
-        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
-        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        q = np.array(msg.q, dtype=float)
-        rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-        if not _finite(pos, vel, q, rates) or np.linalg.norm(q) < 0.5:
+        a = _fields(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, *msg.q, msg.rollspeed,
+                    msg.pitchspeed, msg.yawspeed) if len(msg.q) == 4 else None
+        if a is None or np.linalg.norm(a[6:10]) < 0.5:
             self.rejected += 1
             return None
+        pos, vel, q, rates = a[0:3], a[3:6], a[6:10], a[10:13]
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:  # velocity in body axes (PX4 <= 1.13)
             vel = rot_from_quat(q) @ vel
         return self._publish(msg.time_usec * 1e-6, pos, vel, q, rates)

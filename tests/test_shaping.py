@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trajectories import Helix, Lissajous, Shifted, SmoothStart, Transfer
+from trajectories import Helix, Lissajous, Shifted, SmoothStart, SmoothStop, Transfer
 
 H = 1e-5
 PAIRS = (("pos_enu_m", "vel_enu_m_s"), ("vel_enu_m_s", "acc_enu_m_s2"),
@@ -67,3 +67,18 @@ def test_shifted_moves_in_space_and_time() -> None:
     assert np.allclose(s.vel_enu_m_s, b.vel_enu_m_s)
     assert traj.name == "helix"
     assert_derivatives(traj, np.linspace(4.1, 20, 200))
+
+
+@settings(deadline=None, max_examples=30, derandomize=True)
+@given(ramp=st.floats(0.5, 8.0), stop=st.floats(0.0, 20.0))
+def test_smooth_stop_comes_to_rest(ramp: float, stop: float) -> None:
+    traj = SmoothStop(SmoothStart(Helix(), 2.0), stop, ramp)
+    t = np.linspace(0.01, stop + 2 * ramp, 500)
+    t = t[(np.abs(t - stop) > 1e-3) & (np.abs(t - stop - ramp) > 1e-3) & (np.abs(t - 2.0) > 1e-3)]
+    assert_derivatives(traj, t)
+    early = traj.sample(stop * 0.5)
+    assert np.allclose(early.pos_enu_m, traj.base.sample(stop * 0.5).pos_enu_m)
+    rest = traj.sample(np.array([traj.rest_s, traj.rest_s + 10.0]))
+    assert np.allclose(rest.vel_enu_m_s, 0) and np.allclose(rest.acc_enu_m_s2, 0)
+    assert np.allclose(rest.pos_enu_m[0], rest.pos_enu_m[1])
+    assert np.allclose(rest.yaw_rate_rad_s, 0)

@@ -14,9 +14,9 @@ from trajectories.helix import Helix
 from trajectories.hover import Hover
 from trajectories.line import Line
 from trajectories.lissajous import Lissajous
-from trajectories.shaping import Shifted, SmoothStart, Transfer
+from trajectories.shaping import Shifted, SmoothStart, SmoothStop, Transfer
 
-__all__ = ["Helix", "Hover", "Line", "Lissajous", "RefSample", "Shifted", "SmoothStart", "Trajectory", "Transfer", "make_trajectory"]
+__all__ = ["Helix", "Hover", "Line", "Lissajous", "RefSample", "Shifted", "SmoothStart", "SmoothStop", "Trajectory", "Transfer", "make_trajectory"]
 
 _BY_NAME: dict[str, type[Any]] = {cls.name: cls for cls in (Helix, Lissajous, Hover, Line)}
 

@@ -1,9 +1,10 @@
-"""Time shaping of a reference: a smooth start from rest.
+"""Time shaping of a reference: smooth start and stop, rest-to-rest transfer, shift.
 
 ``SmoothStart(base, ramp_s)`` plays ``base`` on a warped clock s(t) whose rate s'(t) rises from 0
 to 1 over ``ramp_s`` seconds (smoothstep 3 tau^2 - 2 tau^3) and is 1 afterwards, so the reference
 leaves its start point at rest with zero acceleration and then runs exactly as ``base``, delayed
-by ramp_s / 2. Derivatives follow by the chain rule (jerk needs only the base's jerk).
+by ramp_s / 2. ``SmoothStop`` is its mirror. Derivatives follow by the chain rule (jerk needs
+only the base's jerk).
 """
 
 from __future__ import annotations
@@ -16,6 +17,41 @@ from numpy.typing import ArrayLike
 from trajectories.base import RefSample, Trajectory, as_time
 
 
+def _ramp_clock(t: np.ndarray, ramp_s: float) -> tuple[np.ndarray, ...]:
+    """A clock whose rate rises from 0 to 1 over [0, ramp_s] (smoothstep), with its first three
+    derivatives; s = 0 before 0 and t - ramp_s / 2 after ramp_s."""
+    T = float(ramp_s)
+    tau = np.clip(t / T, 0.0, 1.0)
+    inside = (t > 0.0) & (t < T)
+    s = np.where(t >= T, t - T / 2.0, T * (tau**3 - tau**4 / 2.0))
+    s1 = 3 * tau**2 - 2 * tau**3
+    s2 = np.where(inside, (6 * tau - 6 * tau**2) / T, 0.0)
+    s3 = np.where(inside, (6 - 12 * tau) / T**2, 0.0)
+    return s, s1, s2, s3
+
+
+def _warped(base: Trajectory, t: np.ndarray, s: np.ndarray, s1: np.ndarray, s2: np.ndarray,
+            s3: np.ndarray) -> RefSample:
+    """base played on the clock s(t), derivatives by the chain rule."""
+    b = base.sample(s)
+    v1, v2, v3 = (np.asarray(k)[..., None] for k in (s1, s2, s3))
+    return RefSample(
+        t_s=t,
+        pos_enu_m=b.pos_enu_m,
+        vel_enu_m_s=b.vel_enu_m_s * v1,
+        acc_enu_m_s2=b.acc_enu_m_s2 * v1**2 + b.vel_enu_m_s * v2,
+        jerk_enu_m_s3=(b.jerk_enu_m_s3 * v1**3 + 3 * b.acc_enu_m_s2 * v1 * v2
+                       + b.vel_enu_m_s * v3),
+        yaw_rad=b.yaw_rad,
+        yaw_rate_rad_s=np.asarray(b.yaw_rate_rad_s * s1, dtype=float),
+    )
+
+
+def _check_ramp(name: str, ramp_s: float) -> None:
+    if not (isinstance(ramp_s, (int, float)) and np.isfinite(ramp_s) and ramp_s > 0):
+        raise ValueError(f"{name}.ramp_s must be a finite number > 0, got {ramp_s!r}")
+
+
 @dataclass(frozen=True, slots=True)
 class SmoothStart:
     """``base`` with its clock ramped in over ``ramp_s`` seconds."""
@@ -24,41 +60,44 @@ class SmoothStart:
     ramp_s: float = 5.0
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.ramp_s, (int, float)) and np.isfinite(self.ramp_s)
-                and self.ramp_s > 0):
-            raise ValueError(f"SmoothStart.ramp_s must be a finite number > 0, got {self.ramp_s!r}")
+        _check_ramp("SmoothStart", self.ramp_s)
 
     @property
     def name(self) -> str:
         return self.base.name
 
-    def clock(self, t_s: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """s(t) and its first three derivatives."""
+    def sample(self, t_s: ArrayLike) -> RefSample:
         t = as_time(t_s)
-        T = float(self.ramp_s)
-        tau = np.clip(t / T, 0.0, 1.0)
-        inside = (t > 0.0) & (t < T)
-        s = np.where(t >= T, t - T / 2.0, T * (tau**3 - tau**4 / 2.0))
-        s1 = 3 * tau**2 - 2 * tau**3
-        s2 = np.where(inside, (6 * tau - 6 * tau**2) / T, 0.0)
-        s3 = np.where(inside, (6 - 12 * tau) / T**2, 0.0)
-        return s, s1, s2, s3
+        return _warped(self.base, t, *_ramp_clock(t, self.ramp_s))
+
+
+@dataclass(frozen=True, slots=True)
+class SmoothStop:
+    """``base`` until ``stop_s``, then its clock slows to a halt over ``ramp_s`` (the mirror of
+    SmoothStart): the reference comes to rest at ``rest_s`` and stays there."""
+
+    base: Trajectory
+    stop_s: float
+    ramp_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        _check_ramp("SmoothStop", self.ramp_s)
+        if not np.isfinite(self.stop_s):
+            raise ValueError(f"SmoothStop.stop_s must be finite, got {self.stop_s!r}")
+
+    @property
+    def name(self) -> str:
+        return self.base.name
+
+    @property
+    def rest_s(self) -> float:
+        """When the reference is at rest."""
+        return self.stop_s + self.ramp_s
 
     def sample(self, t_s: ArrayLike) -> RefSample:
         t = as_time(t_s)
-        s, s1, s2, s3 = self.clock(t)
-        b = self.base.sample(s)
-        v1, v2, v3 = (np.asarray(k)[..., None] for k in (s1, s2, s3))
-        return RefSample(
-            t_s=t,
-            pos_enu_m=b.pos_enu_m,
-            vel_enu_m_s=b.vel_enu_m_s * v1,
-            acc_enu_m_s2=b.acc_enu_m_s2 * v1**2 + b.vel_enu_m_s * v2,
-            jerk_enu_m_s3=(b.jerk_enu_m_s3 * v1**3 + 3 * b.acc_enu_m_s2 * v1 * v2
-                           + b.vel_enu_m_s * v3),
-            yaw_rad=b.yaw_rad,
-            yaw_rate_rad_s=np.asarray(b.yaw_rate_rad_s * s1, dtype=float),
-        )
+        u, u1, u2, u3 = _ramp_clock(np.maximum(t - self.stop_s, 0.0), self.ramp_s)
+        return _warped(self.base, t, t - u, 1.0 - u1, -u2, -u3)
 
 
 def _quintic(tau: np.ndarray, duration_s: float) -> tuple[np.ndarray, ...]:
