@@ -102,7 +102,7 @@ class Flight:
     """One flight over one endpoint."""
 
     def __init__(self, endpoint: Endpoint, config: FlightConfig, log: FlightLog,
-                 progress: bool = False) -> None:
+                 progress: bool = False, verbose: bool = False) -> None:
         self.ep = endpoint
         self.config = config
         self.log = log
@@ -110,6 +110,7 @@ class Flight:
         self.tracker = EstimateTracker()
         self.stats = LoopStats()
         self.progress = progress
+        self.verbose = verbose
         self.phase = "connect"
         self.streaming = False
         self.reference: Trajectory | None = None
@@ -145,6 +146,13 @@ class Flight:
         else:
             lim[1:4] = np.clip(lim[1:4], -3.0, 3.0)
         return lim, bool(np.any(lim != u))
+
+    def _enter_phase(self, phase: str) -> None:
+        self.phase = phase
+        if self.verbose:
+            t = self._t()
+            when = f" at t = {t:.2f} s" if math.isfinite(t) else ""
+            sys.stderr.write(f"{chr(10) if self.progress else ''}offboard: {phase}{when}\n")
 
     def abort(self, reason: str, recovery: str = "land") -> None:
         """End the flight: the supervisor raises FlightError(reason) and then recovers by
@@ -335,23 +343,23 @@ class Flight:
 
     async def _supervise(self) -> str:
         cfg = self.config
-        self.phase = "connect"
+        self._enter_phase("connect")
         await self._connect()
-        self.phase = "estimate"
+        self._enter_phase("estimate")
         await self._until(lambda: self.tracker.last is not None, "a state estimate", 5.0)
         est0 = self.tracker.last
         assert est0 is not None
         if self.link.state.armed:
             raise FlightError("the vehicle is already armed: start from the ground, disarmed")
-        self.phase = "prestream"
+        self._enter_phase("prestream")
         self.streaming = True
         n0 = self.stats.setpoints_sent
         await self._until(lambda: self.stats.setpoints_sent - n0 >= 10, "setpoint stream", 5.0)
-        self.phase = "offboard"
+        self._enter_phase("offboard")
         await self.link.set_mode(Px4Mode.OFFBOARD, retries=5)
         await self.link.wait_for(lambda: self.link.state.mode == Px4Mode.OFFBOARD, 5.0,
                                  "the OFFBOARD mode in the autopilot's heartbeat")
-        self.phase = "arm"
+        self._enter_phase("arm")
         await self.link.arm(True)
         await self.link.wait_for(lambda: self.link.state.armed, 5.0, "armed heartbeat")
         # Take off along a rest-to-rest transfer to the trajectory's start.
@@ -369,7 +377,7 @@ class Flight:
         self.reference = Shifted(Transfer(tuple(est.x[S.POS]), tuple(start_pos), yaw0,
                                           yaw_start, t_takeoff), t0_s=t0)
         self.controller.reset()
-        self.phase = "takeoff"
+        self._enter_phase("takeoff")
         await self._until(lambda: self._t() >= t0 + t_takeoff + 1.0, "take-off")
         # Track the trajectory (heading continued from the take-off's final heading).
         t1 = self._t()
@@ -377,16 +385,16 @@ class Flight:
         track = Shifted(SmoothStart(cfg.trajectory, cfg.ramp_s), tuple(offset), t1, yaw_offset)
         stop = SmoothStop(track, t1 + cfg.duration_s, cfg.ramp_s)
         self.reference = stop
-        self.phase = "track"
+        self._enter_phase("track")
         await self._until(lambda: self._t() >= stop.stop_s, "the trajectory's end")
         # Come smoothly to rest on the trajectory, hold there, then land.
-        self.phase = "hold"
+        self._enter_phase("hold")
         await self._until(lambda: self._t() >= stop.rest_s + cfg.hold_s, "hold")
         await self._land()
         return "flight complete"
 
     async def _land(self) -> None:
-        self.phase = "land"
+        self._enter_phase("land")
         self._expect_mode_change = True
         await self.link.set_mode(Px4Mode.LAND, retries=5)
         self.streaming = False
@@ -400,7 +408,7 @@ class Flight:
         if self.link.state.armed:
             raise FlightError(f"not disarmed {deadline - t_land:.0f} s (autopilot time) after "
                               "LAND")
-        self.phase = "landed"
+        self._enter_phase("landed")
 
     async def _recover(self) -> None:
         """After a failure or an interrupt: HOLD, then LAND (as self._recovery says)."""

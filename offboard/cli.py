@@ -269,7 +269,8 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
         url = args.connect
     ep = await open_endpoint(url, source_system=1, source_component=191, tlog=tlog,
                              baud=args.baud)
-    flight = Flight(ep, config, FlightLog(log_dir), progress=sys.stderr.isatty())
+    flight = Flight(ep, config, FlightLog(log_dir), progress=sys.stderr.isatty(),
+                    verbose=args.verbose)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, flight.interrupt)
