@@ -16,7 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from quadmodel import state as S
-from quadmodel.frames import euler_enu_from_quat_ned_frd, frd_to_flu, ned_to_enu, rot_from_quat
+from quadmodel.frames import (euler_enu_from_quat_ned_frd, frd_to_flu, ned_to_enu, rot_from_quat,
+                              wrap_pi)
 
 FloatArray = NDArray[np.float64]
 MAV_FRAME_BODY_FRD = 12
@@ -27,7 +28,8 @@ class Estimate:
     """One state estimate."""
 
     t_s: float  #: autopilot time (time_boot_ms or time_usec) in seconds
-    x: FloatArray  #: the paper's state: ENU position/velocity, ZYX Euler, FLU body rates
+    x: FloatArray  #: the paper's state: ENU position/velocity, ZYX Euler, FLU body rates;
+    #: psi is unwrapped (continuous from one estimate to the next)
     q_ned_frd: FloatArray  #: attitude as received (w, x, y, z)
 
 
@@ -88,6 +90,9 @@ class EstimateTracker:
         x[S.POS] = ned_to_enu(pos_ned)
         x[S.VEL] = ned_to_enu(vel_ned)
         x[S.EULER] = euler_enu_from_quat_ned_frd(q)
+        if self.last is not None:  # keep the heading continuous, as the references are
+            prev = float(self.last.x[S.PSI])
+            x[S.PSI] = prev + float(wrap_pi(x[S.PSI] - prev))
         x[S.RATES] = frd_to_flu(rates_frd)
         self.last = Estimate(t_s, x, q / np.linalg.norm(q))
         return self.last

@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from mavio import Px4Mode, open_endpoint
+from mavio import Px4Mode, TlogWriter, open_endpoint
 from mock_autopilot.runner import MockAutopilot, MockConfig
 from offboard import cli
 from offboard.app import Flight, FlightConfig
@@ -79,6 +79,22 @@ def test_ctrl_c_holds_then_lands(tmp_path: Path) -> None:
     s = json.loads((log / "summary.json").read_text())
     assert s["landed"] and not s["ok"]
     assert "interrupted" in s["reason"]
+    assert mode_requests(log / "flight.tlog")[-2:] == [Px4Mode.HOLD, Px4Mode.LAND]
+
+
+def mode_requests(tlog: Path) -> list[Px4Mode]:
+    """The DO_SET_MODE requests the app sent, in order, read back from its .tlog."""
+    from pymavlink import mavutil
+    log = mavutil.mavlink_connection(str(tlog))
+    modes = []
+    try:
+        while (msg := log.recv_match(type="COMMAND_LONG")) is not None:
+            if msg.command == M.MAV_CMD_DO_SET_MODE and msg.confirmation == 0:
+                modes += [m for m in Px4Mode
+                          if (m.main, m.sub) == (int(msg.param2), int(msg.param3))]
+    finally:
+        log.close()
+    return modes
 
 
 def _wait_file_contains(path: Path, text: str, timeout_s: float) -> None:
@@ -150,7 +166,9 @@ class Harness:
         self.tmp_path = tmp_path
 
     async def __aenter__(self) -> Harness:
-        self.ep = await open_endpoint("udpin:127.0.0.1:0", source_system=1, source_component=191)
+        self.tlog = self.tmp_path / "app.tlog"
+        self.ep = await open_endpoint("udpin:127.0.0.1:0", source_system=1, source_component=191,
+                                      tlog=TlogWriter(self.tlog))
         port = self.ep.local_address[1]
         self.mock = await MockAutopilot(MockConfig(link=f"udpout:127.0.0.1:{port}",
                                                    lock_peer=True, speed=SPEED)).start()
@@ -209,6 +227,7 @@ async def test_telemetry_stall_holds_and_fails(tmp_path: Path) -> None:
     assert not result.ok
     assert "stale" in result.reason
     assert not h.flight.streaming
+    assert mode_requests(h.tlog)[-1] == Px4Mode.HOLD  # HOLD only: no supervised landing
 
 
 @pytest.mark.asyncio
