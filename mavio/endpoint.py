@@ -3,7 +3,7 @@
 Transports, named by pymavlink-style URLs (also accepted with ``://``):
 
 - ``udpin:HOST:PORT`` (``udp:`` too): bind HOST:PORT and reply to whoever last sent to it (what a
-  GCS or companion does);
+  GCS or companion does), until pin_peer() fixes the destination;
 - ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral port. With ``lock_peer=True`` the
   first peer that answers becomes the destination, as PX4 SITL does;
 - ``tcp:HOST:PORT`` connects; ``tcpin:HOST:PORT`` listens and serves the first client;
@@ -219,7 +219,8 @@ class Endpoint:
 
     # -- receiving ----------------------------------------------------------------------------
 
-    def _feed(self, data: bytes, *, datagram: bool) -> None:
+    def _feed(self, data: bytes, *, datagram: bool, source: tuple[str, int] | None = None
+              ) -> None:
         arrival_ns = time.perf_counter_ns()
         try:
             msgs = self.mav.parse_buffer(data) or []
@@ -236,6 +237,7 @@ class Endpoint:
                 continue
             self.stats.received += 1
             msg.arrival_ns = arrival_ns  # for latency measurements
+            msg.source_addr = source  # the datagram's sender (UDP), else None
             name = msg.get_type()
             self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
             if self.tlog is not None:
@@ -251,10 +253,16 @@ class Endpoint:
         self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def _datagram(self, data: bytes, addr: tuple[str, int]) -> None:
-        if self.url.kind == "udpin" or (self.lock_peer and not self._peer_locked):
+        if not self._peer_locked and (self.url.kind == "udpin" or self.lock_peer):
             self.peer = addr[:2]
+            self._peer_locked = self.lock_peer
+        self._feed(data, datagram=True, source=addr[:2])
+
+    def pin_peer(self, addr: tuple[str, int] | None) -> None:
+        """Send only to addr from now on (a udpin link otherwise follows the last sender)."""
+        if addr is not None and self._transport is not None:
+            self.peer = addr
             self._peer_locked = True
-        self._feed(data, datagram=True)
 
     async def recv(self, timeout_s: float | None = None) -> Any:
         """The next message (None once closed); TimeoutError after timeout_s."""

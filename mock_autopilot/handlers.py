@@ -117,8 +117,12 @@ class Handlers:
             return
         self.stats.handled += 1
 
-    def _for_me(self, msg: Any, *, any_component: bool = False) -> bool:
-        ok = msg.target_system == self.sysid and (
+    def _for_me(self, msg: Any, *, any_component: bool = False,
+                broadcast_ok: bool = False) -> bool:
+        """PX4's target rules (notes 1.4): our sysid (or 0 where broadcast_ok, as for setpoints)
+        and our component or 0."""
+        systems = (self.sysid, 0) if broadcast_ok else (self.sysid,)
+        ok = msg.target_system in systems and (
             any_component or msg.target_component in (0, self.compid))
         if not ok:
             self.stats.count("foreign_target", msg.get_type())
@@ -241,7 +245,7 @@ class Handlers:
 
     def _set_attitude_target(self, msg: Any) -> None:
         """PX4 handle_message_set_attitude_target (notes 5.1)."""
-        if not self._for_me(msg):
+        if not self._for_me(msg, broadcast_ok=True):
             return
         mask = int(msg.type_mask)
         use_att = not mask & ATT_ATTITUDE_IGNORE
@@ -265,7 +269,10 @@ class Handlers:
                           msg.body_yaw_rate if yaw_rate_used else 0.0], dtype=float)
         if use_att:
             rates[:2] = 0.0  # attitude wins; only the yaw rate is a feed-forward
-        if not (np.all(np.isfinite(rates)) and np.all(np.abs(rates) <= MAX_RATE_RAD_S)):
+        elif not yaw_rate_used:
+            rates[2] = math.nan  # rates mode, yaw ignored: hold the current yaw rate (as PX4)
+        used = rates if use_att else rates[:2 + int(yaw_rate_used)]
+        if not (np.all(np.isfinite(used)) and np.all(np.abs(used) <= MAX_RATE_RAD_S)):
             self._reject("SET_ATTITUDE_TARGET: body rates not finite or too large")
             return
         q: np.ndarray | None = None
@@ -282,7 +289,7 @@ class Handlers:
 
     def _set_position_target_local_ned(self, msg: Any) -> None:
         """PX4 handle_message_set_position_target_local_ned (notes 5.2)."""
-        if not self._for_me(msg):
+        if not self._for_me(msg, broadcast_ok=True):
             return
         mask = int(msg.type_mask)
         frame = int(msg.coordinate_frame)

@@ -1,6 +1,6 @@
 """The offboard flight: supervisor, control loop and safety over one MAVLink link (asyncio).
 
-Tasks (one TaskGroup): receive (every message updates the link state; each new state estimate
+Tasks: receive (every message updates the link state; each new state estimate
 runs one control step at once and sends SET_ATTITUDE_TARGET, so the loop's clock is the
 autopilot's), heartbeat (1 Hz, as an onboard controller), watchdog (stale estimate) and the
 supervisor, which walks the offboard protocol:
@@ -8,8 +8,8 @@ supervisor, which walks the offboard protocol:
     heartbeat -> streams -> estimate -> stream setpoints -> OFFBOARD -> arm -> take-off ->
     track -> hold -> LAND -> wait for disarm
 
-Every wait has a timeout or is bounded by the watchdog; a refusal fails with the autopilot's
-STATUSTEXT. The autopilot leaving OFFBOARD on its own (pilot or failsafe) ends commanding at once
+Every wait has a timeout, or is bounded by the stale-estimate watchdog while setpoints stream;
+a background task that dies ends the flight; a refusal fails with the autopilot's STATUSTEXT. The autopilot leaving OFFBOARD on its own (pilot or failsafe) ends commanding at once
 and is never fought. A stale estimate commands HOLD and fails. An interrupt commands HOLD, then
 LAND, and waits for the landing.
 """
@@ -36,12 +36,17 @@ from offboard.link import AutopilotLink, FlightError
 from offboard.schedule import ScheduleKind, make_schedule
 from offboard.setpoints import AttitudeSetpoint, hold_setpoint, make_setpoint
 from quadmodel import state as S
+from quadmodel.frames import wrap_pi
 from quadmodel.params import VehicleFile
 from trajectories import RefSample, Shifted, SmoothStart, SmoothStop, Trajectory, Transfer
 
 SetpointKind = Literal["attitude", "rates"]
 FLIGHT_PHASES = ("takeoff", "track", "hold")
+#: Phases in which the controller flies while the autopilot is in OFFBOARD. "land" is one: until
+#: the autopilot confirms LAND, the vehicle keeps holding its reference (never zero thrust).
+CONTROL_PHASES = FLIGHT_PHASES + ("land",)
 MAV_LANDED_STATE_ON_GROUND = 1
+LANDING_TIMEOUT_WALL_S = 300.0  #: bound of the disarm wait even if telemetry stops
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,6 +211,7 @@ class Flight:
                 self._on_estimate(est, getattr(msg, "arrival_ns", time.perf_counter_ns()))
 
     def _on_heartbeat(self) -> None:
+        self._wake.set()  # waits on armed/mode re-check on every heartbeat too
         s = self.link.state
         if s.mode == Px4Mode.OFFBOARD and s.armed:
             self._offboard_confirmed = True
@@ -228,7 +234,7 @@ class Flight:
         if not self.streaming:
             return
         x = est.x
-        in_flight = (self.phase in FLIGHT_PHASES and self.link.state.armed
+        in_flight = (self.phase in CONTROL_PHASES and self.link.state.armed
                      and self.link.state.mode == Px4Mode.OFFBOARD and self.reference is not None)
         if in_flight:
             assert self.reference is not None
@@ -245,7 +251,7 @@ class Flight:
             self.log.add(est.t_s, self.phase, x, out.x_ref, out.u, sp, out.saturated, latency)
             st.steps += 1
             self._check_safety(x, out.x_ref)
-        else:
+        elif self.phase not in CONTROL_PHASES:  # on the ground, before take-off
             self.controller.reset()  # no integration outside OFFBOARD flight
             self._send(hold_setpoint(est.q_ned_frd, self.hover_thrust, 0.0), est.t_s)
         if self.progress:
@@ -373,7 +379,7 @@ class Flight:
         t0 = est.t_s
         t_takeoff = max(3.0, climb_m / cfg.takeoff_speed_m_s)
         yaw0 = float(est.x[S.PSI])
-        yaw_start = yaw0 + float(np.mod(float(start.yaw_rad) - yaw0 + math.pi, 2 * math.pi) - math.pi)
+        yaw_start = yaw0 + float(wrap_pi(float(start.yaw_rad) - yaw0))
         self.reference = Shifted(Transfer(tuple(est.x[S.POS]), tuple(start_pos), yaw0,
                                           yaw_start, t_takeoff), t0_s=t0)
         self.controller.reset()
@@ -404,20 +410,21 @@ class Flight:
         t_land = self._t()
         deadline = t_land + height / 0.3 + 20.0
         await self._until(lambda: not self.link.state.armed or self._t() > deadline,
-                          "landing and disarm")
+                          "landing and disarm", timeout_s=LANDING_TIMEOUT_WALL_S)
         if self.link.state.armed:
             raise FlightError(f"not disarmed {deadline - t_land:.0f} s (autopilot time) after "
                               "LAND")
         self._enter_phase("landed")
 
-    async def _recover(self) -> None:
-        """After a failure or an interrupt: HOLD, then LAND (as self._recovery says)."""
+    async def _recover(self) -> bool:
+        """After a failure or an interrupt: HOLD, then LAND (as self._recovery says).
+        Returns whether the vehicle ended landed and disarmed."""
         s = self.link.state
         self._expect_mode_change = True
         self.streaming = False
         self.controller.reset()
         if not s.armed or s.sysid == 0 or self._recovery == "none":
-            return  # on the ground, never connected, or the pilot has it: hands off
+            return not s.armed  # on the ground, never connected, or the pilot has it: hands off
         self._abort = None
         self._interrupt.clear()
         with contextlib.suppress(FlightError):
@@ -425,6 +432,16 @@ class Flight:
         if self._recovery == "land":
             with contextlib.suppress(FlightError, KeyboardInterrupt):  # a 2nd Ctrl-C: stop here
                 await self._land()
+        return not self.link.state.armed
+
+    def _task_done(self, task: asyncio.Task[Any]) -> None:
+        """A background task must never end on its own: that is a failure of the flight."""
+        if task.cancelled():
+            return
+        exc = task.exception()
+        self.streaming = False
+        self.abort(f"{task.get_coro().__name__} stopped: {exc!r}" if exc else
+                   f"{task.get_coro().__name__} ended (link closed)", recovery="hold")
 
     async def run(self) -> FlightResult:
         """Fly; always returns a result with the summary (never raises FlightError)."""
@@ -433,15 +450,22 @@ class Flight:
         try:
             tasks = [asyncio.create_task(c) for c in
                      (self._receive(), self._heartbeat(), self._watchdog())]
+            for task in tasks:
+                task.add_done_callback(self._task_done)
             try:
                 reason = await self._supervise()
                 ok = True
             except KeyboardInterrupt:
-                reason = "interrupted: held, then landed"
                 self._recovery = "land"
-                await self._recover()
+                landed = await self._recover()
+                reason = ("interrupted: held, then landed" if landed else
+                          "interrupted: HOLD and LAND were commanded but no landing was seen")
             except FlightError as exc:
                 reason = str(exc)
+                await self._recover()
+            except Exception as exc:  # a bug: still try to leave the vehicle in HOLD
+                reason = f"internal error: {exc!r}"
+                self._recovery = "hold"
                 await self._recover()
         finally:
             for task in tasks:

@@ -26,6 +26,7 @@ from mavio.endpoint import LinkError
 from offboard.app import Flight, FlightConfig
 from offboard.embedded import EmbeddedMock
 from offboard.flightlog import FlightLog, write_summary
+from offboard.link import OUR_COMPID, OUR_SYSID
 from offboard.simulate import SimConfig
 from offboard.study import StudyConfig, run_study
 from quadmodel.params import ParamsError, load_vehicle
@@ -267,8 +268,12 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
         url = f"udpin:0.0.0.0:{args.udp}"
     else:
         url = args.connect
-    ep = await open_endpoint(url, source_system=1, source_component=191, tlog=tlog,
-                             baud=args.baud)
+    try:
+        ep = await open_endpoint(url, source_system=OUR_SYSID, source_component=OUR_COMPID,
+                                 tlog=tlog, baud=args.baud)
+    except LinkError:
+        tlog.close()
+        raise
     flight = Flight(ep, config, FlightLog(log_dir), progress=sys.stderr.isatty(),
                     verbose=args.verbose)
     loop = asyncio.get_running_loop()
@@ -278,7 +283,8 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
     if embedded:
         assert ep.local_address is not None
         mock_cm = EmbeddedMock(ep.local_address[1], speed=args.speed, wind_enu_m_s=args.wind,
-                               mass_scale=args.mass_scale, log_dir=log_dir)
+                               mass_scale=args.mass_scale, log_dir=log_dir,
+                               vehicle=args.vehicle)
         if args.verbose:
             print(f"offboard: embedded mock autopilot (speed {args.speed:g}) sending to "
                   f"127.0.0.1:{ep.local_address[1]}", file=sys.stderr)

@@ -11,13 +11,15 @@ import asyncio
 import contextlib
 import sys
 from pathlib import Path
+from typing import Any
 
 
 class EmbeddedMock:
     """Start and stop a mock-autopilot subprocess sending to 127.0.0.1:port."""
 
     def __init__(self, port: int, *, speed: float = 1.0, wind_enu_m_s: tuple[float, ...] | None = None,
-                 mass_scale: float = 1.0, seed: int = 0, log_dir: Path | None = None) -> None:
+                 mass_scale: float = 1.0, seed: int = 0, log_dir: Path | None = None,
+                 vehicle: Path | None = None) -> None:
         self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
                      "--speed", f"{speed:g}", "--mass-scale", f"{mass_scale:g}",
                      "--seed", str(seed)]
@@ -25,19 +27,32 @@ class EmbeddedMock:
             self.args += ["--wind", ",".join(f"{w:g}" for w in wind_enu_m_s)]
         if log_dir is not None:
             self.args += ["--log", str(log_dir / "mock")]
+        if vehicle is not None:  # the same vehicle file as the controller's, then mass-scaled
+            self.args += ["--vehicle", str(vehicle)]
         self.log_dir = log_dir
         self.process: asyncio.subprocess.Process | None = None
+        self._log: Any = None
 
     async def __aenter__(self) -> EmbeddedMock:
-        out = asyncio.subprocess.DEVNULL
+        out: Any = asyncio.subprocess.DEVNULL
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
-            out = open(self.log_dir / "mock.log", "wb")  # type: ignore[assignment]  # noqa: SIM115
+            out = self._log = open(self.log_dir / "mock.log", "wb")  # noqa: SIM115
+        # Its own session: a Ctrl-C in the terminal reaches the app, which then lands the
+        # vehicle through the still-running mock before stopping it.
         self.process = await asyncio.create_subprocess_exec(
-            *self.args, stdin=asyncio.subprocess.DEVNULL, stdout=out, stderr=out)
+            *self.args, stdin=asyncio.subprocess.DEVNULL, stdout=out, stderr=out,
+            start_new_session=True)
         return self
 
     async def __aexit__(self, *exc: object) -> None:
+        try:
+            await self._stop()
+        finally:
+            if self._log is not None:
+                self._log.close()
+
+    async def _stop(self) -> None:
         p = self.process
         if p is None or p.returncode is not None:
             return

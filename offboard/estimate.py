@@ -20,6 +20,7 @@ from quadmodel.frames import (euler_enu_from_quat_ned_frd, frd_to_flu, ned_to_en
                               wrap_pi)
 
 FloatArray = NDArray[np.float64]
+MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_BODY_FRD = 12
 
 
@@ -74,8 +75,8 @@ class EstimateTracker:
     def _odometry(self, msg: Any) -> Estimate | None:
         a = _fields(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, *msg.q, msg.rollspeed,
                     msg.pitchspeed, msg.yawspeed) if len(msg.q) == 4 else None
-        if a is None or np.linalg.norm(a[6:10]) < 0.5:
-            self.rejected += 1
+        if a is None or np.linalg.norm(a[6:10]) < 0.5 or msg.frame_id != MAV_FRAME_LOCAL_NED:
+            self.rejected += 1  # non-finite, or a frame this app does not fly in (e.g. LOCAL_FRD)
             return None
         pos, vel, q, rates = a[0:3], a[3:6], a[6:10], a[10:13]
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:  # velocity in body axes (PX4 <= 1.13)

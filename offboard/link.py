@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -41,7 +40,6 @@ class AutopilotState:
     custom_mode: int = 0
     mode: Px4Mode | None = None
     landed_state: int = 0  #: MAV_LANDED_STATE (1 on ground, 2 in air, ...)
-    last_heartbeat_wall_s: float = -math.inf
     heartbeats: int = 0
 
     @property
@@ -81,6 +79,7 @@ class AutopilotLink:
                 return
             self.state.sysid, self.state.compid = msg.get_srcSystem(), msg.get_srcComponent()
             self.state.autopilot = msg.autopilot
+            self.ep.pin_peer(getattr(msg, "source_addr", None))  # no stray sender takes over
         if not self.is_from_autopilot(msg):
             return
         if kind == "HEARTBEAT":
@@ -88,7 +87,6 @@ class AutopilotLink:
             s.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             s.custom_mode = msg.custom_mode
             s.mode = decode_px4_mode(msg.custom_mode) if s.is_px4 else None
-            s.last_heartbeat_wall_s = time.monotonic()
             s.heartbeats += 1
             self.heartbeat_event.set()
         elif kind == "EXTENDED_SYS_STATE":

@@ -66,11 +66,11 @@ def test_ctrl_c_holds_then_lands(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "offboard", "--traj", "helix", "--duration",
                              "60", "--speed", str(SPEED), "--log", str(log), "--no-plot"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            cwd=ROOT)
+                            cwd=ROOT, start_new_session=True)
     csv_path = log / "flight.csv"
     try:
         _wait_file_contains(csv_path, ",track,", timeout_s=120.0)
-        proc.send_signal(signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
         out, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
@@ -240,11 +240,42 @@ async def test_pilot_takeover_stops_commanding(tmp_path: Path) -> None:
                                                 M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                                 Px4Mode.HOLD.main, Px4Mode.HOLD.sub, 0, 0, 0, 0))
         result = await h.result()
-        sent = h.flight.stats.setpoints_sent
-        await h.until(lambda: h.mock.vehicle.mode == Px4Mode.HOLD if hasattr(
-            h.mock.vehicle, "mode") else True)
+        # The app stopped streaming when it saw HOLD; the mock keeps flying HOLD by itself.
+        received = h.mock.endpoint.stats.by_type.get("SET_ATTITUDE_TARGET", 0)
+        t_end = h.mock.vehicle.t_s + 2.0
+        await h.until(lambda: h.mock.vehicle.t_s > t_end)
+        assert h.mock.endpoint.stats.by_type.get("SET_ATTITUDE_TARGET", 0) == received
+        assert h.mock.vehicle.nav_state == Px4Mode.HOLD and h.mock.vehicle.armed
         gcs.close()
     assert not result.ok
     assert "left OFFBOARD" in result.reason
-    assert h.flight.stats.setpoints_sent == sent  # nothing more was sent
     assert not h.flight.streaming
+    assert mode_requests(h.tlog) == [Px4Mode.OFFBOARD]  # never asked for OFFBOARD back, no LAND
+
+
+@pytest.mark.asyncio
+async def test_refused_land_keeps_flying_the_reference(tmp_path: Path) -> None:
+    """While LAND is being asked for (here refused twice), the vehicle must keep holding."""
+    async with Harness(tmp_path, duration_s=2.0) as h:
+        handlers = h.mock.handlers
+        assert handlers is not None
+        original = handlers.handle
+        refused: list[float] = []
+
+        def refuse_land_twice(msg: Any) -> Any:
+            if (msg.get_type() == "COMMAND_LONG" and msg.command == M.MAV_CMD_DO_SET_MODE
+                    and (int(msg.param2), int(msg.param3)) == Px4Mode.LAND.value
+                    and len(refused) < 2):
+                refused.append(h.mock.vehicle.state.pos_ned_m[2])
+                h.mock.endpoint.send(M.MAVLink_command_ack_message(
+                    msg.command, M.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0,
+                    msg.get_srcSystem(), msg.get_srcComponent()))
+                return None
+            return original(msg)
+
+        handlers.handle = refuse_land_twice  # type: ignore[method-assign]
+        await h.until(lambda: len(refused) == 2)
+        height_m = -float(h.mock.vehicle.state.pos_ned_m[2])
+        result = await h.result()
+    assert height_m > 1.3  # still at the 1.5 m hold point after two refusals
+    assert result.ok and result.summary["landed"], result.reason
