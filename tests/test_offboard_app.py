@@ -193,25 +193,33 @@ class Harness:
             return await asyncio.shield(self.task)
 
 
-@pytest.mark.asyncio
-async def test_offboard_refused_then_retried(tmp_path: Path) -> None:
-    async with Harness(tmp_path, duration_s=2.0) as h:
-        handlers = h.mock.handlers
+    def refuse_mode(self, mode: Px4Mode, times: int) -> list[float]:
+        """Make the mock answer the first ``times`` DO_SET_MODE requests for ``mode`` with
+        TEMPORARILY_REJECTED; returns the list of sim times at which it refused."""
+        handlers = self.mock.handlers
         assert handlers is not None
         original = handlers.handle
-        refused: list[int] = []
+        refused: list[float] = []
 
-        def refuse_first_offboard(msg: Any) -> Any:
+        def handle(msg: Any) -> Any:
             if (msg.get_type() == "COMMAND_LONG" and msg.command == M.MAV_CMD_DO_SET_MODE
-                    and int(msg.param2) == Px4Mode.OFFBOARD.main and not refused):
-                refused.append(1)
-                h.mock.endpoint.send(M.MAVLink_command_ack_message(
+                    and (int(msg.param2), int(msg.param3)) == mode.value
+                    and len(refused) < times):
+                refused.append(self.mock.vehicle.t_s)
+                self.mock.endpoint.send(M.MAVLink_command_ack_message(
                     msg.command, M.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0,
                     msg.get_srcSystem(), msg.get_srcComponent()))
                 return None
             return original(msg)
 
-        handlers.handle = refuse_first_offboard  # type: ignore[method-assign]
+        handlers.handle = handle  # type: ignore[method-assign]
+        return refused
+
+
+@pytest.mark.asyncio
+async def test_offboard_refused_then_retried(tmp_path: Path) -> None:
+    async with Harness(tmp_path, duration_s=2.0) as h:
+        refused = h.refuse_mode(Px4Mode.OFFBOARD, 1)
         result = await h.result()
     assert refused, "the mock never saw an OFFBOARD request"
     assert result.ok, result.reason
@@ -257,23 +265,7 @@ async def test_pilot_takeover_stops_commanding(tmp_path: Path) -> None:
 async def test_refused_land_keeps_flying_the_reference(tmp_path: Path) -> None:
     """While LAND is being asked for (here refused twice), the vehicle must keep holding."""
     async with Harness(tmp_path, duration_s=2.0) as h:
-        handlers = h.mock.handlers
-        assert handlers is not None
-        original = handlers.handle
-        refused: list[float] = []
-
-        def refuse_land_twice(msg: Any) -> Any:
-            if (msg.get_type() == "COMMAND_LONG" and msg.command == M.MAV_CMD_DO_SET_MODE
-                    and (int(msg.param2), int(msg.param3)) == Px4Mode.LAND.value
-                    and len(refused) < 2):
-                refused.append(h.mock.vehicle.state.pos_ned_m[2])
-                h.mock.endpoint.send(M.MAVLink_command_ack_message(
-                    msg.command, M.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0,
-                    msg.get_srcSystem(), msg.get_srcComponent()))
-                return None
-            return original(msg)
-
-        handlers.handle = refuse_land_twice  # type: ignore[method-assign]
+        refused = h.refuse_mode(Px4Mode.LAND, 2)
         await h.until(lambda: len(refused) == 2)
         height_m = -float(h.mock.vehicle.state.pos_ned_m[2])
         result = await h.result()
