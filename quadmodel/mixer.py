@@ -12,6 +12,7 @@ collective thrust (shifted so the roll/pitch differential fits), then roll/pitch
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,10 @@ class Mixer:
         ])
         self.inverse = np.linalg.inv(self.matrix)
         self.force_max_n = params.rotor_force_max_n
+        # Plain-float copies for the per-step paths (a 4x4 product is faster without numpy).
+        self._rows = [[float(v) for v in row] for row in self.matrix]
+        self._inverse_rows = [[float(v) for v in row] for row in self.inverse]
+        self._b = float(params.thrust_coeff_n_s2)
 
     def u_from_forces(self, forces_n: ArrayLike) -> FloatArray:
         """(u1..u4) produced by rotor forces F1..F4 (Eqs. 10-13)."""
@@ -65,6 +70,22 @@ class Mixer:
         """w_r = w1 - w2 + w3 - w4 with w_i = sqrt(F_i / b)."""
         w = np.sqrt(np.maximum(forces_n, 0.0) / self.params.thrust_coeff_n_s2)
         return float(w[0] - w[1] + w[2] - w[3])
+
+    def exact_forces(self, u: list[float]) -> list[float] | None:
+        """Rotor forces for u on plain floats when they are within [0, F_max], else None
+        (the unsaturated case of allocate(), for per-step use)."""
+        u1, u2, u3, u4 = u
+        forces = [a * u1 + b * u2 + c * u3 + d * u4 for a, b, c, d in self._inverse_rows]
+        return forces if min(forces) >= 0.0 and max(forces) <= self.force_max_n else None
+
+    def u_and_rotor_speed_net(self, forces_n: list[float]) -> list[float]:
+        """[u1, u2, u3, u4, w_r] for rotor forces, on plain floats (Eqs. 10-13 and 7-8)."""
+        f1, f2, f3, f4 = forces_n
+        out = [r0 * f1 + r1 * f2 + r2 * f3 + r3 * f4 for r0, r1, r2, r3 in self._rows]
+        b, sqrt = self._b, math.sqrt
+        w1, w2, w3, w4 = (sqrt(fi / b) if fi > 0.0 else 0.0 for fi in forces_n)
+        out.append(w1 - w2 + w3 - w4)
+        return out
 
     def allocate(self, u: ArrayLike) -> MixerOutput:
         """Rotor forces in [0, F_max] for u, with the u they really produce (see module doc)."""

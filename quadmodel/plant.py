@@ -73,10 +73,6 @@ class Plant:
             raise ValueError(f"ground_z_enu_m must be finite or None, got {ground_z_enu_m!r}")
         #: height of the ground plane (ENU z), or None for no ground
         self.ground_z_enu_m = ground_z_enu_m
-        self._rows = [[float(v) for v in row] for row in self.mixer.matrix]
-        self._cmd_inverse = [[float(v) for v in row] for row in self.command_mixer.inverse]
-        self._cmd_fmax = float(self.command_mixer.force_max_n)
-        self._b = float(params.thrust_coeff_n_s2)
         self._rates = model_rates(params, disturbance.force_enu_n, disturbance.wind_enu_m_s)
         self._rates_for = disturbance
         self._lag_dt, self._lag_alpha = 0.0, 0.0
@@ -156,12 +152,8 @@ class Plant:
             u = np.asarray(u_cmd, dtype=float).ravel().tolist()
         if len(u) != 4 or not all(map(math.isfinite, u)):
             raise ValueError(f"u_cmd must be 4 finite numbers, got {u}")
-        # The within-limits case of Mixer.allocate (forces = M^-1 u), on floats; everything
-        # else is the mixer's.
-        u1, u2, u3, u4 = u
-        fmax = self._cmd_fmax
-        forces = [a * u1 + b * u2 + c * u3 + d * u4 for a, b, c, d in self._cmd_inverse]
-        if min(forces) >= 0.0 and max(forces) <= fmax:
+        forces = self.command_mixer.exact_forces(u)
+        if forces is not None:
             self._fcmd, self._u_alloc, self.saturated = forces, u, False
             return
         out = self.command_mixer.allocate(u)
@@ -170,12 +162,8 @@ class Plant:
         self.saturated = out.saturated
 
     def _update_u(self) -> None:
-        """u = M F (Eqs. 10-13, the mixer's matrix) and w_r = w1 - w2 + w3 - w4, F_i = b w_i^2."""
-        f1, f2, f3, f4 = f = self._f
-        self._u = [r0 * f1 + r1 * f2 + r2 * f3 + r3 * f4 for r0, r1, r2, r3 in self._rows]
-        b, sqrt = self._b, math.sqrt
-        w1, w2, w3, w4 = (sqrt(fi / b) if fi > 0.0 else 0.0 for fi in f)
-        self._u.append(w1 - w2 + w3 - w4)
+        """u = M F (Eqs. 10-13) and w_r (Eqs. 7-8) of the rotor forces now acting."""
+        self._u = self.mixer.u_and_rotor_speed_net(self._f)
 
     def step(self, dt_s: float) -> FloatArray:
         """Advance dt_s under the last command; returns the new state (read-only)."""
