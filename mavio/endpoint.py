@@ -33,6 +33,7 @@ from mavio.tlog import TlogWriter
 
 Kind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
 _QUEUE_MAX = 20000
+_SERIAL_BUFFER_MAX = 65536  #: bytes queued for a serial port before new frames are dropped
 
 
 class LinkError(ValueError):
@@ -95,6 +96,7 @@ class EndpointStats:
     bad_frames: int = 0  #: garbage, bad CRC, bad flags, or truncated at a datagram end
     dropped_queue_full: int = 0
     send_without_peer: int = 0
+    dropped_serial_full: int = 0
     by_type: dict[str, int] = field(default_factory=dict)
 
 
@@ -117,6 +119,7 @@ class Endpoint:
         self._tasks: list[asyncio.Task[None]] = []
         self._server: asyncio.AbstractServer | None = None
         self._serial_fd: int | None = None
+        self._serial_out = bytearray()  #: bytes a non-blocking serial write has not taken yet
         self._closed = asyncio.Event()
         self._peer_locked = False
 
@@ -162,6 +165,23 @@ class Endpoint:
         self.peer = (self.url.device, 0)
         loop.add_reader(fd, self._serial_readable)
 
+    def _serial_writable(self) -> None:
+        """Write what the port takes now; wait for writability for the rest (whole frames)."""
+        assert self._serial_fd is not None
+        loop = asyncio.get_running_loop()
+        try:
+            n = os.write(self._serial_fd, self._serial_out)
+        except BlockingIOError:
+            n = 0
+        except OSError:
+            self.close()
+            return
+        del self._serial_out[:n]
+        if self._serial_out:
+            loop.add_writer(self._serial_fd, self._serial_writable)
+        else:
+            loop.remove_writer(self._serial_fd)
+
     def _serial_readable(self) -> None:
         assert self._serial_fd is not None
         try:
@@ -201,6 +221,7 @@ class Endpoint:
         if self._serial_fd is not None:
             with contextlib.suppress(Exception):
                 asyncio.get_running_loop().remove_reader(self._serial_fd)
+                asyncio.get_running_loop().remove_writer(self._serial_fd)
             os.close(self._serial_fd)
             self._serial_fd = None
         for task in self._tasks:
@@ -311,8 +332,13 @@ class Endpoint:
             self._writer.write(bytes(buf))
             return True
         if self._serial_fd is not None:
-            with contextlib.suppress(BlockingIOError):
-                os.write(self._serial_fd, bytes(buf))
+            if len(self._serial_out) + len(buf) > _SERIAL_BUFFER_MAX:
+                self.stats.dropped_serial_full += 1  # the link is slower than what we send
+                return False
+            pending = bool(self._serial_out)
+            self._serial_out += buf
+            if not pending:
+                self._serial_writable()
             return True
         return False
 

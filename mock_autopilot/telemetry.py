@@ -151,6 +151,8 @@ class Telemetry:
             return DENIED
         if msg_id not in self._builders:
             return FAILED  # PX4: no such stream
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT and interval_us == -1:
+            return DENIED  # PX4 always sends HEARTBEAT; only its rate may be changed here
         t = self.vehicle.t_s
         stream = self.streams.get(msg_id)
         if stream is None:

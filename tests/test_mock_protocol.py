@@ -333,6 +333,11 @@ async def test_set_message_interval_changes_a_rate(start: Start) -> None:
     assert await client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 0) == M.MAV_RESULT_ACCEPTED
     assert await measure_rate(client, "LOCAL_POSITION_NED") == pytest.approx(30.0, rel=0.05)
     assert await client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1e5) == M.MAV_RESULT_FAILED
+    hb = M.MAVLINK_MSG_ID_HEARTBEAT  # PX4 never stops its heartbeat
+    assert await client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, hb, -1) == M.MAV_RESULT_DENIED
+    n0 = client.counts.get("HEARTBEAT", 0)
+    await client.wait_sim(3.0)
+    assert client.counts.get("HEARTBEAT", 0) - n0 >= 2
 
 
 # -- commands -----------------------------------------------------------------------------------
