@@ -26,7 +26,7 @@ from offboard import cli
 from offboard.app import Flight, FlightConfig
 from offboard.flightlog import FlightLog
 from quadmodel import default_vehicle
-from trajectories import Hover
+from trajectories import Helix, Hover
 
 SPEED = 5.0
 ROOT = Path(__file__).resolve().parents[1]
@@ -271,3 +271,22 @@ async def test_refused_land_keeps_flying_the_reference(tmp_path: Path) -> None:
         result = await h.result()
     assert height_m > 1.3  # still at the 1.5 m hold point after two refusals
     assert result.ok and result.summary["landed"], result.reason
+
+
+@pytest.mark.asyncio
+async def test_geofence_breach_holds_then_lands(tmp_path: Path) -> None:
+    # The hover point is 1.5 m up; the fence's ceiling at 1.0 m is crossed during take-off.
+    async with Harness(tmp_path, geofence_max_enu_m=(50.0, 50.0, 1.0)) as h:
+        result = await h.result()
+    assert not result.ok and "geofence" in result.reason
+    assert result.summary["landed"]
+    assert mode_requests(h.tlog)[-2:] == [Px4Mode.HOLD, Px4Mode.LAND]
+
+
+@pytest.mark.asyncio
+async def test_rates_setpoints_fly_a_helix(tmp_path: Path) -> None:
+    async with Harness(tmp_path, setpoint="rates", trajectory=Helix(), duration_s=8.0) as h:
+        result = await h.result()
+    assert result.ok, result.reason
+    assert result.summary["rmse_m"] < 0.1
+    assert result.summary["config"]["setpoint"] == "rates"
