@@ -82,3 +82,15 @@ def test_smooth_stop_comes_to_rest(ramp: float, stop: float) -> None:
     assert np.allclose(rest.vel_enu_m_s, 0) and np.allclose(rest.acc_enu_m_s2, 0)
     assert np.allclose(rest.pos_enu_m[0], rest.pos_enu_m[1])
     assert np.allclose(rest.yaw_rate_rad_s, 0)
+
+
+def test_scalar_fast_paths_agree_with_array_evaluation() -> None:
+    """Scalar times take shortcuts (plain delay after a ramp, identity before a stop)."""
+    traj = SmoothStop(Shifted(SmoothStart(Lissajous(), 3.0), (1.0, 2.0, 0.0), 2.0, 0.5), 40.0, 3.0)
+    t = np.linspace(-1.0, 50.0, 511)
+    arrays = traj.sample(t)
+    for i in range(0, len(t), 7):
+        scalar = traj.sample(float(t[i]))
+        for f, _ in PAIRS:
+            assert np.allclose(getattr(arrays, f)[i], getattr(scalar, f), atol=1e-12), (t[i], f)
+        assert scalar.pos_enu_m.shape == (3,) and np.ndim(scalar.yaw_rad) == 0

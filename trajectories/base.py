@@ -66,6 +66,8 @@ def as_time(t_s: ArrayLike) -> FloatArray:
 
 def stack_xyz(x: FloatArray, y: FloatArray, z: FloatArray) -> FloatArray:
     """Stack per-axis arrays into (3,) for 0-d input or (N, 3) for 1-D input."""
+    if np.ndim(x) == np.ndim(y) == np.ndim(z) == 0:  # the per-control-step case: no broadcasting
+        return np.array((float(x), float(y), float(z)))
     return np.stack(np.broadcast_arrays(x, y, z), axis=-1).astype(float)
 
 
@@ -116,6 +118,10 @@ def make_sample(
     yaw_rate: ArrayLike,
 ) -> RefSample:
     """Build a :class:`RefSample`, broadcasting constants to the shapes implied by ``t``."""
+    if t.ndim == 0:  # the per-control-step case: plain conversions are much cheaper
+        vec3 = [np.array(v, dtype=float) * np.ones(3) if np.ndim(v) == 0 else
+                np.array(v, dtype=float) for v in (pos, vel, acc, jerk)]
+        return RefSample(t, *vec3, np.array(float(yaw)), np.array(float(yaw_rate)))
     vec = t.shape + (3,)
     return RefSample(
         t_s=t,

@@ -47,6 +47,12 @@ def _warped(base: Trajectory, t: np.ndarray, s: np.ndarray, s1: np.ndarray, s2: 
     )
 
 
+def _retimed(b: RefSample, t: np.ndarray) -> RefSample:
+    """b with its time stamp replaced by t."""
+    return RefSample(t, b.pos_enu_m, b.vel_enu_m_s, b.acc_enu_m_s2, b.jerk_enu_m_s3, b.yaw_rad,
+                     b.yaw_rate_rad_s)
+
+
 def _check_ramp(name: str, ramp_s: float) -> None:
     if not (isinstance(ramp_s, (int, float)) and np.isfinite(ramp_s) and ramp_s > 0):
         raise ValueError(f"{name}.ramp_s must be a finite number > 0, got {ramp_s!r}")
@@ -68,6 +74,8 @@ class SmoothStart:
 
     def sample(self, t_s: ArrayLike) -> RefSample:
         t = as_time(t_s)
+        if t.ndim == 0 and t >= self.ramp_s:  # past the ramp the clock is a plain delay
+            return _retimed(self.base.sample(t - self.ramp_s / 2.0), t)
         return _warped(self.base, t, *_ramp_clock(t, self.ramp_s))
 
 
@@ -96,6 +104,8 @@ class SmoothStop:
 
     def sample(self, t_s: ArrayLike) -> RefSample:
         t = as_time(t_s)
+        if t.ndim == 0 and t <= self.stop_s:  # before the stop the clock is the identity
+            return self.base.sample(t)
         u, u1, u2, u3 = _ramp_clock(np.maximum(t - self.stop_s, 0.0), self.ramp_s)
         return _warped(self.base, t, t - u, 1.0 - u1, -u2, -u3)
 
