@@ -47,6 +47,10 @@ FLIGHT_PHASES = ("takeoff", "track", "hold")
 CONTROL_PHASES = FLIGHT_PHASES + ("land",)
 MAV_LANDED_STATE_ON_GROUND = 1
 LANDING_TIMEOUT_WALL_S = 300.0  #: bound of the disarm wait even if telemetry stops
+#: High-rate onboard-link streams the app never reads (PX4 defaults 50-100 Hz): stopped on our
+#: link so that decoding them does not delay the control loop.
+UNUSED_STREAMS = (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU,
+                  mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink2.MAVLINK_MSG_ID_ALTITUDE)
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,6 +77,7 @@ class FlightConfig:
     max_error_m: float = 5.0  #: position error that ends the flight as "tracking lost"
     heartbeat_timeout_s: float = 15.0
     weights: Weights | None = None  #: None: the flight weights of the design model
+    trim_streams: bool = True  #: stop, on this link only, high-rate streams the app never reads
 
 
 def flight_weights(kind: SetpointKind) -> Weights:
@@ -340,6 +345,14 @@ class Flight:
             await self.link.set_message_interval(mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, rate)
         with contextlib.suppress(FlightError):
             await self.link.set_message_interval(mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)
+        if self.config.trim_streams:  # PX4 applies SET_MESSAGE_INTERVAL to the link it came on
+            unused = list(UNUSED_STREAMS)
+            if self._estimate_source == "ODOMETRY":
+                unused += [mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                           mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION]
+            for message_id in unused:
+                with contextlib.suppress(FlightError):
+                    await self.link.set_message_interval(message_id, 0.0)
         if self.config.hover_thrust is None:
             value = await self.link.read_param("MPC_THR_HOVER")
             if not (math.isfinite(value) and 0.05 < value < 0.95):

@@ -178,7 +178,9 @@ class AutopilotLink:
                            name="arm" if arm else "disarm")
 
     async def set_message_interval(self, message_id: int, rate_hz: float) -> None:
-        await self.command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz,
+        """Stream message_id at rate_hz on this link (rate_hz <= 0: stop it)."""
+        interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
+        await self.command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval_us,
                            name=f"set message interval {message_id}")
 
     async def read_param(self, name: str, timeout_s: float = 1.0, tries: int = 3) -> float:
