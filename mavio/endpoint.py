@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import os
 import re
+import socket
 import termios
 import time
 from collections.abc import AsyncIterator
@@ -33,7 +34,8 @@ from mavio.tlog import TlogWriter
 
 Kind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
 _QUEUE_MAX = 20000
-_SERIAL_BUFFER_MAX = 65536  #: bytes queued for a serial port before new frames are dropped
+_SERIAL_BUFFER_MAX = 65536
+_UDP_READS_PER_WAKE = 512  #: datagrams read per readiness callback before yielding  #: bytes queued for a serial port before new frames are dropped
 
 
 class LinkError(ValueError):
@@ -97,6 +99,7 @@ class EndpointStats:
     dropped_queue_full: int = 0
     send_without_peer: int = 0
     dropped_serial_full: int = 0
+    dropped_send_full: int = 0
     by_type: dict[str, int] = field(default_factory=dict)
 
 
@@ -114,7 +117,7 @@ class Endpoint:
         self.peer: tuple[str, int] | None = None
         self.local_address: tuple[str, int] | None = None
         self._queue: asyncio.Queue[Any] = asyncio.Queue(_QUEUE_MAX)
-        self._transport: Any = None
+        self._udp: Any = None
         self._writer: asyncio.StreamWriter | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._server: asyncio.AbstractServer | None = None
@@ -134,9 +137,9 @@ class Endpoint:
                 if u.kind == "udpout":
                     self.peer = (u.host, u.port)
                     local = ("127.0.0.1" if u.host.startswith("127.") else "0.0.0.0", 0)
-                self._transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _Datagrams(self), local_addr=local)
-                self.local_address = self._transport.get_extra_info("sockname")[:2]
+                self._udp = _open_udp(local)
+                self.local_address = self._udp.getsockname()[:2]
+                loop.add_reader(self._udp.fileno(), self._udp_readable)
             elif u.kind == "tcp":
                 reader, self._writer = await asyncio.open_connection(u.host, u.port)
                 self.local_address = self._writer.get_extra_info("sockname")[:2]
@@ -209,9 +212,11 @@ class Endpoint:
 
     def close(self) -> None:
         """Close the transport and the tlog; pending recv() calls end."""
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._udp is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(self._udp.fileno())
+            self._udp.close()
+            self._udp = None
         if self._writer is not None:
             self._writer.close()
             self._writer = None
@@ -279,9 +284,24 @@ class Endpoint:
             self._peer_locked = self.lock_peer
         self._feed(data, datagram=True, source=addr[:2])
 
+    def _udp_readable(self) -> None:
+        """Read every datagram waiting (up to a bound), not one per loop turn: a busy loop must
+        not let the socket queue grow into a delay."""
+        sock = self._udp
+        for _ in range(_UDP_READS_PER_WAKE):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable from an earlier send
+                continue
+            self._datagram(data, addr)
+            if self._udp is None:
+                return
+
     def pin_peer(self, addr: tuple[str, int] | None) -> None:
         """Send only to addr from now on (a udpin link otherwise follows the last sender)."""
-        if addr is not None and self._transport is not None:
+        if addr is not None and self._udp is not None:
             self.peer = addr
             self._peer_locked = True
 
@@ -323,10 +343,15 @@ class Endpoint:
         return self._write(data)
 
     def _write(self, buf: bytes) -> bool:
-        if self._transport is not None:
+        if self._udp is not None:
             if self.peer is None:
                 return False
-            self._transport.sendto(bytes(buf), self.peer)
+            try:
+                self._udp.sendto(bytes(buf), self.peer)
+            except (BlockingIOError, InterruptedError):
+                self.stats.dropped_send_full += 1  # the socket buffer is full: UDP drops
+            except OSError:
+                pass  # e.g. ICMP port unreachable reported on a connected peer: keep going
             return True
         if self._writer is not None:
             self._writer.write(bytes(buf))
@@ -343,15 +368,19 @@ class Endpoint:
         return False
 
 
-class _Datagrams(asyncio.DatagramProtocol):
-    def __init__(self, endpoint: Endpoint) -> None:
-        self.endpoint = endpoint
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.endpoint._datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable
-        pass
+def _open_udp(local: tuple[str, int]) -> socket.socket:
+    """A non-blocking UDP socket bound to local, with a large receive buffer."""
+    sock = socket.socket(socket.AF_INET6 if ":" in local[0] else socket.AF_INET,
+                         socket.SOCK_DGRAM)
+    try:
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.setblocking(False)
+        sock.bind(local)
+    except OSError:
+        sock.close()
+        raise
+    return sock
 
 
 async def open_endpoint(url: str | LinkUrl, *, source_system: int, source_component: int,
