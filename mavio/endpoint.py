@@ -10,9 +10,11 @@ Transports, named by pymavlink-style URLs (also accepted with ``://``):
 - ``serial:DEVICE[:BAUD]`` or a ``/dev/...`` path: a serial port in raw mode (termios).
 
 The transport feeds bytes to the codec. Undecodable input (garbage, bad CRC, truncated frames) is
-counted in ``stats`` and dropped, never raised. Each message carries ``arrival_ns``
-(time.perf_counter_ns() when its bytes arrived) for latency measurements. A datagram is a unit: a frame cut short at the
-end of a datagram is discarded with it. Frames in and out can be logged to a .tlog.
+counted in ``stats`` and dropped, never raised. A datagram is a unit: a frame cut short at the end
+of a datagram is discarded with it. UDP sockets are read until empty on every wake-up, so a busy
+event loop cannot let datagrams queue into a delay. Each message carries ``arrival_ns``
+(time.perf_counter_ns() at arrival) and ``source_addr`` (the UDP sender). Frames in and out can be
+logged to a .tlog.
 """
 
 from __future__ import annotations
