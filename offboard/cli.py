@@ -298,7 +298,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
     if args.summary is not None:
         write_summary(args.summary, summary)
     if args.plot:
-        _plots(flight.log, log_dir)
+        _plots(flight.log, log_dir, config.setpoint)
     _print_summary(summary, log_dir)
     if not result.ok:
         print(f"offboard: flight failed: {result.reason}", file=sys.stderr)
@@ -306,15 +306,17 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
     return 0
 
 
-def _plots(log: FlightLog, log_dir: Path) -> None:
+def _plots(log: FlightLog, log_dir: Path, setpoint: str) -> None:
     from offboard.plots import inputs_figure, tracking_figure
     t, x, x_ref, u = log.arrays(None)
     if len(t) < 2:
         return
     tracking_figure(log_dir / "tracking.png", "Flight: states against references", t, x, x_ref)
-    inputs_figure(log_dir / "inputs.png", "Flight: controller output",
-                  {"u (u1 m/s^2; u2..u4 setpoints)": (t, u)},
-                  labels=("u1 [m/s^2]", "u2", "u3", "u4"))
+    labels = (("u1 [m/s^2]", "phi_sp [rad]", "theta_sp [rad]", "psi_sp [rad]")
+              if setpoint == "attitude" else
+              ("u1 [m/s^2]", "p_sp [rad/s]", "q_sp [rad/s]", "r_sp [rad/s]"))
+    inputs_figure(log_dir / "inputs.png", f"Flight: controller output ({setpoint} setpoints, "
+                  "ENU/FLU)", {"": (t, u)}, labels=labels)
 
 
 def _print_summary(s: dict[str, Any], log_dir: Path) -> None:

@@ -94,3 +94,17 @@ def test_scalar_fast_paths_agree_with_array_evaluation() -> None:
         for f, _ in PAIRS:
             assert np.allclose(getattr(arrays, f)[i], getattr(scalar, f), atol=1e-12), (t[i], f)
         assert scalar.pos_enu_m.shape == (3,) and np.ndim(scalar.yaw_rad) == 0
+
+
+def test_jerk_is_continuous_at_the_ends_of_every_ramp() -> None:
+    """No jerk step: the attitude setpoints derived from the reference have no jumps."""
+    eps = 1e-7
+    start = SmoothStart(Helix(), 3.0)
+    stop = SmoothStop(start, 10.0, 3.0)
+    transfer = Transfer((0, 0, 0), (1, 2, 3), 0.0, 1.0, 4.0)
+    for traj, t in ((start, 0.0), (start, 3.0), (stop, 10.0), (stop, 13.0), (transfer, 0.0),
+                    (transfer, 4.0)):
+        before, after = traj.sample(t - eps), traj.sample(t + eps)
+        assert np.allclose(before.jerk_enu_m_s3, after.jerk_enu_m_s3, atol=1e-5), (traj, t)
+    assert np.allclose(transfer.sample(0.0).jerk_enu_m_s3, 0.0)
+    assert np.allclose(start.sample(0.0).jerk_enu_m_s3, 0.0)

@@ -1,7 +1,7 @@
 """Time shaping of a reference: smooth start and stop, rest-to-rest transfer, shift.
 
 ``SmoothStart(base, ramp_s)`` plays ``base`` on a warped clock s(t) whose rate s'(t) rises from 0
-to 1 over ``ramp_s`` seconds (smoothstep 3 tau^2 - 2 tau^3) and is 1 afterwards, so the reference
+to 1 over ``ramp_s`` seconds (smootherstep) and is 1 afterwards, so the reference
 leaves its start point at rest with zero acceleration and then runs exactly as ``base``, delayed
 by ramp_s / 2. ``SmoothStop`` is its mirror. Derivatives follow by the chain rule (jerk needs
 only the base's jerk).
@@ -18,15 +18,16 @@ from trajectories.base import RefSample, Trajectory, as_time
 
 
 def _ramp_clock(t: np.ndarray, ramp_s: float) -> tuple[np.ndarray, ...]:
-    """A clock whose rate rises from 0 to 1 over [0, ramp_s] (smoothstep), with its first three
-    derivatives; s = 0 before 0 and t - ramp_s / 2 after ramp_s."""
+    """A clock whose rate rises from 0 to 1 over [0, ramp_s] along smootherstep
+    (10 tau^3 - 15 tau^4 + 6 tau^5), with its first three derivatives: rate, its change and the
+    change of that are all continuous, so a warped reference has continuous jerk (no step in the
+    attitude setpoints it implies). s = 0 before 0 and t - ramp_s / 2 after ramp_s."""
     T = float(ramp_s)
     tau = np.clip(t / T, 0.0, 1.0)
-    inside = (t > 0.0) & (t < T)
-    s = np.where(t >= T, t - T / 2.0, T * (tau**3 - tau**4 / 2.0))
-    s1 = 3 * tau**2 - 2 * tau**3
-    s2 = np.where(inside, (6 * tau - 6 * tau**2) / T, 0.0)
-    s3 = np.where(inside, (6 - 12 * tau) / T**2, 0.0)
+    s = np.where(t >= T, t - T / 2.0, T * (2.5 * tau**4 - 3 * tau**5 + tau**6))
+    s1 = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    s2 = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
+    s3 = (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2
     return s, s1, s2, s3
 
 
@@ -110,20 +111,22 @@ class SmoothStop:
         return _warped(self.base, t, t - u, 1.0 - u1, -u2, -u3)
 
 
-def _quintic(tau: np.ndarray, duration_s: float) -> tuple[np.ndarray, ...]:
-    """s = 10 tau^3 - 15 tau^4 + 6 tau^5 on [0, 1] and its first three time derivatives."""
+def _septic(tau: np.ndarray, duration_s: float) -> tuple[np.ndarray, ...]:
+    """s = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 on [0, 1] and its first three time
+    derivatives, all zero at both ends (rest to rest with continuous jerk)."""
     inside = (tau > 0.0) & (tau < 1.0)
     t1, t2, t3 = duration_s, duration_s**2, duration_s**3
-    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-    s1 = np.where(inside, (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / t1, 0.0)
-    s2 = np.where(inside, (60 * tau - 180 * tau**2 + 120 * tau**3) / t2, 0.0)
-    s3 = np.where(inside, (60 - 360 * tau + 360 * tau**2) / t3, 0.0)
+    s = 35 * tau**4 - 84 * tau**5 + 70 * tau**6 - 20 * tau**7
+    s1 = np.where(inside, (140 * tau**3 - 420 * tau**4 + 420 * tau**5 - 140 * tau**6) / t1, 0.0)
+    s2 = np.where(inside, (420 * tau**2 - 1680 * tau**3 + 2100 * tau**4 - 840 * tau**5) / t2, 0.0)
+    s3 = np.where(inside, (840 * tau - 5040 * tau**2 + 8400 * tau**3 - 4200 * tau**4) / t3, 0.0)
     return s, s1, s2, s3
 
 
 @dataclass(frozen=True, slots=True)
 class Transfer:
-    """A rest-to-rest move of position and heading over ``duration_s`` (quintic profile).
+    """A rest-to-rest move of position and heading over ``duration_s`` (septic profile: velocity,
+    acceleration and jerk are zero at both ends).
 
     Velocity and acceleration are zero at both ends, so it joins a hover or a SmoothStart
     without a step; used for take-off and for the climb to a trajectory's start.
@@ -147,7 +150,7 @@ class Transfer:
 
     def sample(self, t_s: ArrayLike) -> RefSample:
         t = as_time(t_s)
-        s, s1, s2, s3 = _quintic(np.clip(t / self.duration_s, 0.0, 1.0), self.duration_s)
+        s, s1, s2, s3 = _septic(np.clip(t / self.duration_s, 0.0, 1.0), self.duration_s)
         p0 = np.asarray(self.start_pos_enu_m, dtype=float)
         dp = np.asarray(self.end_pos_enu_m, dtype=float) - p0
         dyaw = self.end_yaw_rad - self.start_yaw_rad
