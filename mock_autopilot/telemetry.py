@@ -45,8 +45,6 @@ DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
 }
-#: Messages that are not streamed by default but can be requested or given a rate.
-EXTRA_MESSAGES = (M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,)
 
 #: AUTOPILOT_VERSION.capabilities (what the mock accepts).
 CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET

@@ -95,7 +95,6 @@ def flight_weights(kind: SetpointKind) -> Weights:
 
 @dataclass
 class LoopStats:
-    steps: int = 0
     missed: int = 0
     setpoints_sent: int = 0
     last_t_s: float | None = None
@@ -254,7 +253,6 @@ class Flight:
             self._send(sp, est.t_s)
             latency = (time.perf_counter_ns() - arrival_ns) / 1e3
             self.log.add(est.t_s, self.phase, x, out.x_ref, out.u, sp, out.saturated, latency)
-            st.steps += 1
             self._check_safety(x, out.x_ref)
         elif self.phase not in CONTROL_PHASES:  # on the ground, before take-off
             self.controller.reset()  # no integration outside OFFBOARD flight
@@ -503,6 +501,7 @@ class Flight:
             "setpoints_sent": self.stats.setpoints_sent,
             "telemetry_received": self.ep.stats.received,
             "bad_frames": self.ep.stats.bad_frames,
+            "telemetry_rejected": self.tracker.rejected,
             "loop": latency_summary(self.log.record.latency_us, self.config.telemetry_rate_hz,
                                     self.stats.missed),
             "config": {"trajectory": self.config.trajectory.name,
