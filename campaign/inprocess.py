@@ -63,8 +63,29 @@ class CaseConfig:
                              f"{self.controller!r}")
 
 
-def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
-    """Fly one case; returns the summary's tracking figures and the outcome."""
+@dataclass(frozen=True, slots=True)
+class Prepared:
+    """A case made ready to fly: the mock's core placed at the track's start, and the app."""
+
+    core: Any  #: mock_autopilot.flight.FlightCore
+    design: Design
+    plan: Any  #: offboard.preflight.FlightPlan
+    hover_thrust: float  #: the app's
+    n_delay: int  #: the link's round trip in control periods
+    dt_s: float  #: the control period
+
+    @property
+    def delay_s(self) -> float:
+        """The round trip the link holds, which the app compensates (it knows it exactly)."""
+        return self.n_delay * self.dt_s
+
+
+MAX_TILT_RAD = math.radians(35.0)
+
+
+def prepare(case: CaseConfig, weights: Any = None) -> Prepared:
+    """The mock's core as MockAutopilot builds it, placed hovering at the track's start; the
+    app's design and flight plan (track, smooth stop, hold)."""
     from offboard.app import flight_weights
     mock = MockAutopilot(MockConfig(
         scenario=case.scenario, seed=case.seed, mass_scale=case.mass_scale,
@@ -72,27 +93,33 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
         aero=case.plant_aero if case.plant_aero is not None else case.vehicle.aero,
         autopilot_params=case.autopilot_params))
     core = mock.core
-    g = case.vehicle.vehicle.gravity_m_s2
-    hover = case.hover_thrust or core.hover_thrust_norm
     design = Design(DesignModel("attitude", case.vehicle.design_vehicle,
                                 case.vehicle.inner_loop),
                     weights or flight_weights("attitude"), integral=case.controller == "lqi")
-    max_tilt = math.radians(35.0)
-    ctl = LqiController(design, make_schedule(design, "continuous"),
-                        lambda u: setpoint_limits(u, "attitude", g, hover, max_tilt),
-                        feedforward=True)
     plan = flight_plan(case.trajectory, origin_enu_m=np.zeros(3), yaw0_rad=float(
         case.trajectory.sample(0.0).yaw_rad), t0_s=0.0, takeoff_alt_m=2.0,
         takeoff_speed_m_s=1.0, duration_s=case.duration_s, ramp_s=3.0, hold_s=3.0)
-    t1 = plan.track_start_s
-    start = plan.track.sample(t1)
+    start = plan.track.sample(plan.track_start_s)
     core.set_pose(tuple(float(v) for v in enu_to_ned(start.pos_enu_m)),
                   float(yaw_enu_to_ned(float(start.yaw_rad))))
     dt = 1.0 / case.control_rate_hz
+    return Prepared(core, design, plan, case.hover_thrust or core.hover_thrust_norm,
+                    int(round(case.delay_s / dt)), dt)
+
+
+def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
+    """Fly one case; returns the summary's tracking figures and the outcome."""
+    p = prepare(case, weights)
+    core, design, plan, hover, dt = p.core, p.design, p.plan, p.hover_thrust, p.dt_s
+    g = case.vehicle.vehicle.gravity_m_s2
+    ctl = LqiController(design, make_schedule(design, "continuous"),
+                        lambda u: setpoint_limits(u, "attitude", g, hover, MAX_TILT_RAD),
+                        feedforward=True)
+    t1 = plan.track_start_s
     in_flight: deque[Any] = deque()
-    n_delay = int(round(case.delay_s / dt))
+    n_delay, delay = p.n_delay, p.delay_s
     ts, xs, xs_true, refs = [], [], [], []
-    predictor = (DelayPredictor(design) if case.delay_s > 0.0 and case.controller != "position"
+    predictor = (DelayPredictor(design) if delay > 0.0 and case.controller != "position"
                  else None)
     reason, ok = "flight complete", True
     steps = int(math.ceil((plan.end_s - t1) / dt))
@@ -108,9 +135,8 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
                                          sp.yaw_rad, sp.yaw_rate_rad_s)
             x_ref = ctl.reference(ref)[0]
         elif predictor is not None:  # as the app: act on the state the setpoint will meet
-            t_ctl = t + case.delay_s
-            out = ctl.update(t_ctl, predictor.predict(x, t, case.delay_s),
-                             plan.track.sample(t_ctl))
+            t_ctl = t + delay
+            out = ctl.update(t_ctl, predictor.predict(x, t, delay), plan.track.sample(t_ctl))
             predictor.command_sent(t, out.u)
             asp = make_setpoint("attitude", out.u, hover, g)
             target = AttitudeTarget(asp.q_ned_frd, asp.rates_frd_rad_s, asp.thrust_norm)
@@ -128,14 +154,22 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
             refs.append(x_ref)
         error_m = float(np.linalg.norm(x_true[S.POS] - x_ref[S.POS]))  # where it really is
         if not (math.isfinite(error_m) and error_m <= case.max_error_m):
-            ok, reason = False, f"tracking lost at t {t - t1:.2f} s: error {error_m:.1f} m"
+            ok, reason = False, lost_reason(t - t1, error_m)
             break
         in_flight.append(target)  # what acts now is what was sent n_delay periods ago
         core.step(dt, in_flight.popleft() if len(in_flight) > n_delay else in_flight[0])
-    t_arr, ref_arr = np.array(ts), np.array(refs)
-    truth = tracking_summary(t_arr, np.array(xs_true), ref_arr)
-    seen = tracking_summary(t_arr, np.array(xs), ref_arr)
-    # the metrics are the truth's; rmse_est_m is what the app's own summary would say (its
-    # estimate against the reference), for comparison with flights over MAVLink
+    return outcome(ok, reason, np.array(ts), np.array(xs_true), np.array(xs), np.array(refs))
+
+
+def lost_reason(t_s: float, error_m: float) -> str:
+    return f"tracking lost at t {t_s:.2f} s: error {error_m:.1f} m"
+
+
+def outcome(ok: bool, reason: str, t: Any, x_true: Any, x_est: Any, x_ref: Any
+            ) -> dict[str, Any]:
+    """The metrics are the truth's; rmse_est_m is what the app's own summary would say (its
+    estimate against the reference), for comparison with flights over MAVLink."""
+    truth = tracking_summary(t, x_true, x_ref)
+    seen = tracking_summary(t, x_est, x_ref)
     return {"ok": ok, "reason": reason, **truth, "rmse_est_m": seen["rmse_m"],
             "max_error_est_m": seen["max_error_m"]}

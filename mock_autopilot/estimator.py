@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from quadmodel import frames
 from quadmodel.params import dataclass_from_table
 
 Vec3 = tuple[float, float, float]
@@ -341,3 +342,75 @@ class Estimator:
             self._reset_counter, t_s + _EPS_S >= self._no_heading_until)
         self._estimate = est
         return est
+
+
+def _wrap_batch(a: np.ndarray) -> np.ndarray:
+    """_wrap for an array, bit for bit: math.remainder through the exact fmod."""
+    two_pi = 2.0 * math.pi
+    r = np.fmod(a, two_pi)
+    r = np.where(r > math.pi, r - two_pi, np.where(r < -math.pi, r + two_pi, r))
+    return np.where(r <= -math.pi, math.pi, r)
+
+
+class BatchEstimator:
+    """Estimator for N vehicles at once, taken over from N Estimators (their parameters, random
+    streams, biases and delay lines, as they stand) and updated in lockstep; the same arithmetic
+    and the same random numbers, vehicle by vehicle. Events are not supported (a campaign's
+    estimates have none)."""
+
+    def __init__(self, estimators: list[Estimator]) -> None:
+        if any(e._events or e._jumped or e._no_heading_until != -math.inf for e in estimators):
+            raise ValueError("BatchEstimator does not take estimator events")
+        n = len(estimators)
+        self.n = n
+        noisy = [i for i, e in enumerate(estimators) if not e._truth]
+        ks = {estimators[i]._k for i in noisy}
+        if len(ks) > 1:
+            raise ValueError("BatchEstimator needs estimators updated in lockstep")
+        self._k = ks.pop() if ks else _BLOCK
+        self._noisy = noisy
+        self._rngs = [estimators[i]._rng for i in noisy]
+        self._a = np.array([e._a for e in estimators])[:, None]
+        self._scale = np.array([e._scale for e in estimators])
+        self._b = np.array([e._b for e in estimators])
+        self._block = np.zeros((_BLOCK, n, 24))  # (update, vehicle, channel)
+        for i in noisy:
+            if estimators[i]._block:
+                self._block[:, i] = estimators[i]._block
+        lag = np.array([e._lag_n for e in estimators])
+        self._lag = lag
+        self._hist = np.zeros((int(lag.max()) + 1, n, 6))
+        self._j = 1  # the next sample's index (every estimator has made one estimate)
+        for v, e in enumerate(estimators):
+            if e._estimate is None:
+                raise ValueError("BatchEstimator takes over estimators that have estimated")
+            if e._lag_n:
+                ring = e._ring
+                assert ring is not None
+                for m in range(1, e._lag_n + 1):
+                    pos, vel = ring[(e._ring_i - m) % e._lag_n]
+                    self._hist[(self._j - m) % len(self._hist), v] = (*pos, *vel)
+        self._cols = np.arange(n)
+        self.reset_counter = np.array([e._reset_counter for e in estimators])
+
+    def update(self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, euler_ned_rad: np.ndarray,
+               rates_frd_rad_s: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The truth (N, 3) each -> (pos, vel, q (N, 4), yaw (N,), rates) estimates."""
+        k = self._k
+        if k == _BLOCK:
+            for i, rng in zip(self._noisy, self._rngs):
+                self._block[:, i] = rng.standard_normal((_BLOCK, 24)) * self._scale[i]
+            k = 0
+        r = self._block[k]
+        self._k = k + 1
+        self._b = b = self._a * self._b + r[:, :12]
+        hist = self._hist
+        hist[self._j % len(hist)] = np.concatenate((pos_ned_m, vel_ned_m_s), axis=1)
+        delayed = hist[(self._j - self._lag) % len(hist), self._cols]
+        self._j += 1
+        pos = delayed[:, :3] + b[:, 0:3] + r[:, 12:15]
+        vel = delayed[:, 3:] + b[:, 3:6] + r[:, 15:18]
+        eul = euler_ned_rad + b[:, 6:9] + r[:, 18:21]
+        rates = rates_frd_rad_s + b[:, 9:12] + r[:, 21:24]
+        q = frames.quat_from_euler_ned_batch(eul[:, 0], eul[:, 1], eul[:, 2])
+        return pos, vel, q, _wrap_batch(eul[:, 2]), rates

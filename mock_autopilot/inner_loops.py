@@ -188,56 +188,62 @@ class RateControl:
 # --- the same controllers on N vehicles at once (numpy; a vectorized campaign) -------------------
 
 
-def _bq_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a.T
-    bw, bx, by, bz = b.T
-    return np.stack((aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw),
-                    axis=1)
+Rows = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
-def _bq_conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+def _rows(q: np.ndarray) -> Rows:
+    """(N, 4) quaternions as four contiguous (N,) rows (w, x, y, z)."""
+    w, x, y, z = np.ascontiguousarray(q.T)
+    return w, x, y, z
 
 
-def _bq_canonical(q: np.ndarray) -> np.ndarray:
-    return np.where(q[:, :1] >= 0.0, q, -q)
+def _tmul(a: Rows, b: Rows) -> Rows:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
-def _bq_dcm_z(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q.T
-    return np.stack((2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)),
-                    axis=1)
+def _tconj(q: Rows) -> Rows:
+    return (q[0], -q[1], -q[2], -q[3])
 
 
-def _bq_from_two_vectors(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    cross = np.cross(src, dst)
-    dot = np.sum(src * dst, axis=1)
-    w = dot + np.sqrt(np.sum(src * src, axis=1) * np.sum(dst * dst, axis=1))
-    opposite = (np.linalg.norm(cross, axis=1) < 1e-5) & (dot < 0.0)
-    if np.any(opposite):  # rotate by pi about an axis orthogonal to src (as q_from_two_vectors)
-        sx, sy, sz = src[opposite].T
+def _tcanonical(q: Rows) -> Rows:
+    sign = np.where(q[0] >= 0.0, 1.0, -1.0)
+    return (q[0] * sign, q[1] * sign, q[2] * sign, q[3] * sign)
+
+
+def _tdcm_z(q: Rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    w, x, y, z = q
+    return (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y))
+
+
+def _tfrom_two_vectors(src: tuple[np.ndarray, ...], dst: tuple[np.ndarray, ...]) -> Rows:
+    """q_from_two_vectors on rows, the same arithmetic."""
+    sx, sy, sz = src
+    dx, dy, dz = dst
+    cx, cy, cz = sy * dz - sz * dy, sz * dx - sx * dz, sx * dy - sy * dx
+    dot = sx * dx + sy * dy + sz * dz
+    w = dot + np.sqrt((sx * sx + sy * sy + sz * sz) * (dx * dx + dy * dy + dz * dz))
+    opposite = (np.sqrt(cx * cx + cy * cy + cz * cz) < 1e-5) & (dot < 0.0)
+    if opposite.any():  # rotate by pi about an axis orthogonal to src
         ax, ay, az = np.abs(sx), np.abs(sy), np.abs(sz)
-        axis = np.where((ax < ay)[:, None],
-                        np.where((ax < az)[:, None], np.stack((0 * sx, sz, -sy), 1),
-                                 np.stack((sy, -sx, 0 * sx), 1)),
-                        np.where((ay < az)[:, None], np.stack((-sz, 0 * sx, sx), 1),
-                                 np.stack((sy, -sx, 0 * sx), 1)))
-        cross[opposite] = axis
-        w[opposite] = 0.0
-    q = np.column_stack((w, cross))
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def _bq_rotate_inverse_z(q: np.ndarray) -> np.ndarray:
-    """q^-1 (0, 0, 1) q: the outer frame's z axis in each body frame (R^T e_z)."""
-    w, x, y, z = q.T
-    return np.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), axis=1)
+        zero = np.zeros_like(sx)
+        first = ax < ay
+        pick_a = np.where(first, ax < az, ay < az)
+        ox = np.where(first, np.where(pick_a, zero, sy), np.where(pick_a, -sz, sy))
+        oy = np.where(first, np.where(pick_a, sz, -sx), np.where(pick_a, zero, -sx))
+        oz = np.where(first, np.where(pick_a, -sy, zero), np.where(pick_a, sx, zero))
+        cx, cy, cz = (np.where(opposite, o, c) for o, c in ((ox, cx), (oy, cy), (oz, cz)))
+        w = np.where(opposite, 0.0, w)
+    n = np.sqrt(w * w + cx * cx + cy * cy + cz * cz)
+    return (w / n, cx / n, cy / n, cz / n)
 
 
 class BatchAttitudeControl:
     """AttitudeControl for N vehicles: (N, 4) attitudes and setpoints -> (N, 3) rate setpoints.
-    Gains are (N, 3) or (3,) arrays; equal to AttitudeControl per vehicle."""
+    Gains are (N, 3) or (3,) arrays; the same arithmetic as AttitudeControl per vehicle (on
+    contiguous rows: one (N,) array per quaternion component)."""
 
     def __init__(self, p_gain: np.ndarray, yaw_weight: np.ndarray, rate_limit: np.ndarray
                  ) -> None:
@@ -245,28 +251,36 @@ class BatchAttitudeControl:
         p = np.array(p_gain, dtype=float, ndmin=2)
         yw = np.broadcast_to(self._yaw_w, p.shape[:1])
         p[:, 2] = np.where(yw > 1e-4, p[:, 2] / np.where(yw > 1e-4, yw, 1.0), p[:, 2])
-        self._p = p
-        self._limit = np.asarray(rate_limit, dtype=float)
+        self._p = np.ascontiguousarray(p.T)
+        self._limit = np.ascontiguousarray(np.array(rate_limit, dtype=float, ndmin=2).T)
 
     def update(self, q: np.ndarray, qd: np.ndarray, yawspeed_ff: np.ndarray) -> np.ndarray:
-        e_z, e_z_d = _bq_dcm_z(q), _bq_dcm_z(qd)
-        red = _bq_from_two_vectors(e_z, e_z_d)
-        full = (np.abs(red[:, 1]) > 1.0 - 1e-5) | (np.abs(red[:, 2]) > 1.0 - 1e-5)
-        red = np.where(full[:, None], qd, _bq_mul(red, q))
-        mix = _bq_canonical(_bq_mul(_bq_conj(red), qd))
-        mw, mz = np.clip(mix[:, 0], -1.0, 1.0), np.clip(mix[:, 3], -1.0, 1.0)
+        q4, qd4 = _rows(q), _rows(qd)
+        red = _tfrom_two_vectors(_tdcm_z(q4), _tdcm_z(qd4))
+        full = (np.abs(red[1]) > 1.0 - 1e-5) | (np.abs(red[2]) > 1.0 - 1e-5)
+        rq = _tmul(red, q4)
+        if full.any():  # thrust vectors opposite: full attitude control takes over
+            rq = tuple(np.where(full, a, b) for a, b in zip(qd4, rq))  # type: ignore[assignment]
+        mix = _tcanonical(_tmul(_tconj(rq), qd4))
+        mw, mz = np.clip(mix[0], -1.0, 1.0), np.clip(mix[3], -1.0, 1.0)
         yw = self._yaw_w
-        zero = np.zeros(len(q))
-        qd2 = _bq_mul(red, np.column_stack((np.cos(yw * np.arccos(mw)), zero, zero,
-                                            np.sin(yw * np.arcsin(mz)))))
-        qe = _bq_canonical(_bq_mul(_bq_conj(q), qd2))
-        rates = 2.0 * qe[:, 1:4] * self._p
-        ff = np.asarray(yawspeed_ff, dtype=float)
-        ff = np.broadcast_to(ff, (len(q),))
+        bw, bz = np.cos(yw * np.arccos(mw)), np.sin(yw * np.arcsin(mz))
+        aw, ax, ay, az = rq  # rq * (bw, 0, 0, bz), the zero terms dropped (they are exact)
+        qd2 = (aw * bw - az * bz, ax * bw + ay * bz, ay * bw - ax * bz, aw * bz + az * bw)
+        qe = _tcanonical(_tmul(_tconj(q4), qd2))
+        kp, kq, kr = self._p
+        rx, ry, rz = 2.0 * qe[1] * kp, 2.0 * qe[2] * kq, 2.0 * qe[3] * kr
+        ff = np.broadcast_to(np.asarray(yawspeed_ff, dtype=float), rx.shape)
         has_ff = np.isfinite(ff)
-        rates = rates + np.where(has_ff[:, None], _bq_rotate_inverse_z(q)
-                                 * np.where(has_ff, ff, 0.0)[:, None], 0.0)
-        return np.clip(rates, -self._limit, self._limit)
+        if has_ff.any():
+            w, x, y, z = q4
+            f = np.where(has_ff, ff, 0.0)
+            rx = np.where(has_ff, rx + 2 * (x * z - w * y) * f, rx)
+            ry = np.where(has_ff, ry + 2 * (y * z + w * x) * f, ry)
+            rz = np.where(has_ff, rz + (1 - 2 * (x * x + y * y)) * f, rz)
+        lx, ly, lz = self._limit
+        return np.stack((np.clip(rx, -lx, lx), np.clip(ry, -ly, ly), np.clip(rz, -lz, lz)),
+                        axis=1)
 
 
 class BatchRateControl:

@@ -267,7 +267,7 @@ class BatchPositionControl:
         scale = np.where(thr_xy > thr_xy_max, thr_xy_max / np.where(thr_xy > 0, thr_xy, 1.0),
                          1.0)
         thr[:, :2] *= scale[:, None]
-        per_thrust = gn / hover
+        per_thrust = np.reshape(gn / np.asarray(hover, dtype=float), (-1, 1))  # hover: (N,) or 1
         p = thr[:, :2] * per_thrust
         a = acc_sp[:, :2]
         bigger = np.sum(a * a, axis=1) > np.sum(p * p, axis=1)

@@ -135,6 +135,30 @@ class BatchLqi:
     def reference(self, ref: RefSample) -> tuple[FloatArray, FloatArray]:
         return self._single.reference(ref)
 
+    def references(self, ref: RefSample) -> tuple[FloatArray, FloatArray]:
+        """reference() for a sample at M times at once: x_ref (M, 12), u_ss (M, 4)."""
+        model = self.design.model
+        vehicle = model.vehicle
+        m = len(ref.yaw_rad)
+        if self.feedforward:
+            x_ref, u1 = reference_state(ref.pos_enu_m, ref.vel_enu_m_s, ref.acc_enu_m_s2,
+                                        ref.jerk_enu_m_s3, ref.yaw_rad, ref.yaw_rate_rad_s,
+                                        vehicle)
+        else:
+            x_ref = np.zeros((m, S.N_STATES))
+            x_ref[:, S.POS] = ref.pos_enu_m
+            x_ref[:, S.PSI] = ref.yaw_rad
+            u1 = np.full(m, vehicle.gravity_m_s2)
+        u_ss = np.zeros((m, 4))
+        u_ss[:, 0] = u1
+        if model.kind == "attitude":
+            assert model.inner_loop is not None
+            ka = np.asarray(model.inner_loop.attitude_p_1_s)
+            u_ss[:, 1:] = x_ref[:, S.EULER] + x_ref[:, S.RATES] / ka
+        elif model.kind == "rates":
+            u_ss[:, 1:] = x_ref[:, S.RATES]
+        return x_ref, u_ss
+
     def gains(self, psi_rad: FloatArray) -> FloatArray:
         """(N, 4, 12 or 16): K(0) with the (x, y), (vx, vy) and (sigma_x, sigma_y) column pairs
         rotated by each vehicle's psi."""
@@ -147,10 +171,12 @@ class BatchLqi:
             k[:, :, j] = s * ki + c * kj
         return k
 
-    def update(self, t_s: float, x: FloatArray, ref: RefSample
+    def update(self, t_s: float, x: FloatArray,
+               ref: RefSample | tuple[FloatArray, FloatArray]
                ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(u (N, 4) after the limits, saturated (N,), x_ref (12,)) for states x (N, 12)."""
-        x_ref, u_ss = self.reference(ref)
+        """(u (N, 4) after the limits, saturated (N,), x_ref) for states x (N, 12) and the
+        reference: one sample for all, or each vehicle's (x_ref (N, 12), u_ss (N, 4))."""
+        x_ref, u_ss = ref if isinstance(ref, tuple) else self.reference(ref)
         dx = x - x_ref
         dx[:, S.PSI] = wrap_pi(dx[:, S.PSI])
         k = self.gains(x[:, S.PSI])

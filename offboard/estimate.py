@@ -23,7 +23,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from quadmodel import state as S
-from quadmodel.frames import (euler_enu_from_quat_ned_frd, frd_to_flu, ned_to_enu, rot_from_quat,
+from quadmodel.frames import (euler_enu_from_quat_ned_frd, euler_enu_from_quat_ned_frd_batch,
+                              frd_to_flu, ned_to_enu, rot_from_quat,
                               wrap_pi)
 
 FloatArray = NDArray[np.float64]
@@ -58,6 +59,17 @@ def paper_state(pos_ned_m: FloatArray, vel_ned_m_s: FloatArray, q_ned_frd: Float
     x[S.VEL] = ned_to_enu(vel_ned_m_s)
     x[S.EULER] = euler_enu_from_quat_ned_frd(q_ned_frd)
     x[S.RATES] = frd_to_flu(rates_frd_rad_s)
+    return x
+
+
+def paper_state_batch(pos_ned_m: FloatArray, vel_ned_m_s: FloatArray, q_ned_frd: FloatArray,
+                      rates_frd_rad_s: FloatArray) -> FloatArray:
+    """paper_state for (N, ...) stacks: (N, 12)."""
+    x = np.empty((len(pos_ned_m), S.N_STATES))
+    x[:, S.POS] = ned_to_enu(pos_ned_m)
+    x[:, S.VEL] = ned_to_enu(vel_ned_m_s)
+    x[:, S.EULER] = euler_enu_from_quat_ned_frd_batch(q_ned_frd)
+    x[:, S.RATES] = frd_to_flu(rates_frd_rad_s)
     return x
 
 

@@ -120,3 +120,101 @@ class DelayPredictor:
         if rot is not None:
             dx = rot.T @ dx
         return hover + dx
+
+
+class BatchDelayPredictor:
+    """DelayPredictor for N vehicles with delays of their own, on the rotation identity (one
+    discretization for every heading); the same prediction vehicle by vehicle, to rounding.
+    The commands sent are kept in a preallocated ring, the work arrays are reused."""
+
+    #: commands kept (at least the last MAX_DELAY_S of them at the control rate)
+    RING = 256
+
+    def __init__(self, design: Design, delay_s: FloatArray) -> None:
+        if not design.rotation_exact:
+            raise ValueError("BatchDelayPredictor needs the rotation identity (Ktx = Kty)")
+        single = DelayPredictor(design)
+        single._discretize(0.0)
+        self._ad_t, self._bd_t = single._ad.T.copy(), single._bd.T.copy()
+        self.design = design
+        model = design.model
+        self._u_hover0 = model.trim_input(hover_state(np.zeros(3), 0.0),
+                                          model.vehicle.gravity_m_s2)
+        delay = np.clip(np.asarray(delay_s, dtype=float), 0.0, MAX_DELAY_S)
+        n = len(delay)
+        self.steps = (delay / STEP_S + 0.5).astype(int)
+        self._delay = self.steps * STEP_S
+        self._delays, self._group = np.unique(self._delay, return_inverse=True)
+        # vehicles by decreasing steps: at step i the first active[i] of them still predict
+        self._order = np.argsort(-self.steps, kind="stable")
+        self._active = [int(np.sum(self.steps > i)) for i in range(int(self.steps.max()))]
+        self._cols_sorted = self._order
+        self._group_sorted = self._group[self._order]
+        self._times: deque[float] = deque()
+        self._slot0 = 0  # the ring slot of the oldest command kept
+        self._ring = np.zeros((self.RING * n, 4))
+        m = max(self._active[0], 1) if self._active else 1
+        self._du = np.empty((m, 4))
+        self._bdu = np.empty((m, S.N_STATES))
+        self._n = n
+
+    def command_sent(self, t_s: float, u: FloatArray) -> None:
+        """The (N, 4) commands computed from the estimates at t_s."""
+        times = self._times
+        if times and t_s <= times[-1]:
+            return
+        if len(times) == self.RING:  # full: the oldest goes
+            times.popleft()
+            self._slot0 = (self._slot0 + 1) % self.RING
+        slot = (self._slot0 + len(times)) % self.RING
+        self._ring[slot * self._n:(slot + 1) * self._n] = u
+        times.append(t_s)
+        while len(times) > 2 and times[1] < t_s - MAX_DELAY_S - 2 * STEP_S:
+            times.popleft()
+            self._slot0 = (self._slot0 + 1) % self.RING
+
+    def predict(self, x: FloatArray, t_s: float) -> FloatArray:
+        """(N, 12): each vehicle's state at t_s + its delay from its estimate x at t_s."""
+        steps = self.steps
+        if not self._times or not steps.any():
+            return np.array(x, dtype=float)
+        attitude = self.design.model.kind == "attitude"
+        order = self._order
+        xs = x[order]  # in the order of decreasing steps
+        psi = xs[:, S.PSI]
+        c, s = np.cos(psi), np.sin(psi)
+        dx = xs.copy()
+        dx[:, S.POS] = 0.0  # x - hover(x): the hover point at the vehicle's position, heading
+        dx[:, S.PSI] = 0.0
+        for i, j in ((S.X, S.Y), (S.VX, S.VY)):  # into each heading's frame: T(psi) dx
+            a, b = dx[:, i].copy(), dx[:, j].copy()
+            dx[:, i], dx[:, j] = c * a + s * b, -s * a + c * b
+        times = np.array(self._times)
+        n_steps = len(self._active)
+        # the command in force at each step: the latest computed at or before tau - delay
+        # (worked out per distinct delay)
+        tau = t_s + np.arange(n_steps)[:, None] * STEP_S - self._delays + 1e-9
+        ks = np.maximum(np.searchsorted(times, tau, side="right") - 1, 0)
+        slots = ((ks + self._slot0) % self.RING)[:, self._group_sorted] * self._n \
+            + self._cols_sorted
+        u_hover = self._u_hover0
+        for i in range(n_steps):
+            m = self._active[i]
+            du, bdu = self._du[:m], self._bdu[:m]
+            np.take(self._ring, slots[i, :m], axis=0, out=du)
+            du -= u_hover
+            if attitude:  # u4 is a heading: the wrapped difference from the current one
+                d4 = du[:, 3] - psi[:m]
+                du[:, 3] = d4 - math.tau * np.round(d4 / math.tau)
+            np.matmul(du, self._bd_t, out=bdu)
+            dx[:m] = dx[:m] @ self._ad_t + bdu
+        for i, j in ((S.X, S.Y), (S.VX, S.VY)):  # back: T(psi)^T dx
+            a, b = dx[:, i].copy(), dx[:, j].copy()
+            dx[:, i], dx[:, j] = c * a - s * b, s * a + c * b
+        hover = np.zeros_like(xs)
+        hover[:, S.POS] = xs[:, S.POS]
+        hover[:, S.PSI] = psi
+        pred = hover + dx
+        out = np.empty_like(pred)
+        out[order] = np.where((steps[order] > 0)[:, None], pred, xs)
+        return out

@@ -9,6 +9,7 @@ test_batch_physics.py); what a campaign's airborne flights need and no more: no 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import fields
 from types import SimpleNamespace
@@ -48,29 +49,36 @@ class BatchMixer:
         self.fmax = np.broadcast_to(np.asarray(params.rotor_force_max_n, dtype=float), (n,))
 
     def allocate(self, u: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(rotor forces (N, 4), saturated (N,)) with Mixer.allocate's priorities."""
-        inv, fmax = self.inverse, self.fmax[:, None]
-        raw = np.einsum("nij,nj->ni", inv, u)
-        exact = np.all((raw >= 0.0) & (raw <= fmax), axis=1)
+        """(rotor forces (N, 4), saturated (N,)) with Mixer.allocate's priorities (worked out
+        only for the vehicles whose exact forces do not fit)."""
+        raw = np.einsum("nij,nj->ni", self.inverse, u)
+        exact = np.all((raw >= 0.0) & (raw <= self.fmax[:, None]), axis=1)
+        if exact.all():
+            return raw, ~exact
+        out = np.flatnonzero(~exact)
+        raw[out] = self._saturated(self.inverse[out], self.fmax[out], u[out])
+        return raw, ~exact
+
+    @staticmethod
+    def _saturated(inv: FloatArray, fmax_n: FloatArray, u: FloatArray) -> FloatArray:
+        fmax = fmax_n[:, None]
         f_rp = inv[:, :, 1] * u[:, 1:2] + inv[:, :, 2] * u[:, 2:3]
         f_yaw = inv[:, :, 3] * u[:, 3:4]
         span = f_rp.max(axis=1) - f_rp.min(axis=1)
         wanted = inv[:, 0, 0] * u[:, 0]
         # roll/pitch alone do not fit: scale them down, centre the collective
-        diff = f_rp * (self.fmax / np.where(span > 0.0, span, 1.0))[:, None]
-        coll_a = np.clip(wanted, -diff.min(axis=1), self.fmax - diff.max(axis=1))
+        diff = f_rp * (fmax_n / np.where(span > 0.0, span, 1.0))[:, None]
+        coll_a = np.clip(wanted, -diff.min(axis=1), fmax_n - diff.max(axis=1))
         forces_a = np.clip(coll_a[:, None] + diff, 0.0, fmax)
         # roll/pitch fit: shift the collective only as far as they need, yaw gets the rest
-        coll_b = np.clip(wanted, -f_rp.min(axis=1), self.fmax - f_rp.max(axis=1))
+        coll_b = np.clip(wanted, -f_rp.min(axis=1), fmax_n - f_rp.max(axis=1))
         base = coll_b[:, None] + f_rp
         room = np.where(f_yaw > 0.0, fmax - base, base)
         moves = np.abs(f_yaw) > 1e-12
         ratio = np.where(moves, room / np.where(moves, np.abs(f_yaw), 1.0), np.inf)
         k = np.clip(np.where(np.any(moves, axis=1), ratio.min(axis=1), 1.0), 0.0, 1.0)
         forces_b = np.clip(base + k[:, None] * f_yaw, 0.0, fmax)
-        forces = np.where(exact[:, None], raw, np.where((span > self.fmax)[:, None], forces_a,
-                                                        forces_b))
-        return forces, ~exact
+        return np.where((span > fmax_n)[:, None], forces_a, forces_b)
 
 
 class BatchPlant:
@@ -92,6 +100,7 @@ class BatchPlant:
         self.saturated = np.zeros(n, dtype=bool)
         self.tau = np.broadcast_to(np.asarray(params.motor_time_constant_s, dtype=float), (n,))
         self.b = float(params.thrust_coeff_n_s2)
+        self._lag_dt, self._alpha = math.nan, np.ones((n, 1))
 
     def command(self, u: FloatArray) -> None:
         self.force_cmd, self.saturated = self.mixer.allocate(u)
@@ -100,9 +109,12 @@ class BatchPlant:
         return np.einsum("nij,nj->ni", self.mixer.matrix, self.forces)
 
     def advance(self, dt_s: float) -> None:
-        lag = self.tau > 0.0
-        alpha = np.where(lag, 1.0 - np.exp(-dt_s / np.where(lag, self.tau, 1.0)), 1.0)
-        self.forces = self.forces + alpha[:, None] * (self.force_cmd - self.forces)
+        if dt_s != self._lag_dt:
+            lag = self.tau > 0.0
+            self._lag_dt = dt_s
+            self._alpha = np.where(lag, 1.0 - np.exp(-dt_s / np.where(lag, self.tau, 1.0)),
+                                   1.0)[:, None]
+        self.forces = self.forces + self._alpha * (self.force_cmd - self.forces)
         u = self.u_achieved()
         w = np.sqrt(np.maximum(self.forces, 0.0) / self.b)
         wr = w[:, 0] - w[:, 1] + w[:, 2] - w[:, 3]

@@ -57,6 +57,11 @@ def model_rates(params: VehicleParams, force_ext_enu_n: Sequence[float] = (0.0, 
                      or np.any(np.asarray(dbz) > 0.0))
     krx, kry, krz = (k + num(a) for k, a in zip((krx, kry, krz), aero.angular_damping_n_m_s))
     sin, cos = (np.sin, np.cos) if batch else (math.sin, math.cos)
+    # constant terms, computed once (the same values each evaluation would compute)
+    nkrx, nkry, nkrz = -krx, -kry, -krz
+    iyz, izx, ixy = iy - iz, iz - ix, ix - iy
+    no_force = not (np.any(np.asarray(fx) != 0.0) or np.any(np.asarray(fy) != 0.0)
+                    or np.any(np.asarray(fz) != 0.0))
 
     def rates(vx: float, vy: float, vz: float, phi: float, theta: float, psi: float,
               p: float, q: float, r: float, u: Sequence[float]) -> tuple[float, ...]:
@@ -76,9 +81,14 @@ def model_rates(params: VehicleParams, force_ext_enu_n: Sequence[float] = (0.0, 
             bx = -dbx * (r00 * ax + r10 * ay + r20 * az)
             by = -dby * (r01 * ax + r11 * ay + r21 * az)
             bz = -dbz * (r02 * ax + r12 * ay + r22 * az)
-            ex = ex + r00 * bx + r01 * by + r02 * bz  # not +=: a 0-d array must broadcast
-            ey = ey + r10 * bx + r11 * by + r12 * bz
-            ez = ez + r20 * bx + r21 * by + r22 * bz
+            if no_force:  # 0 + a is a: the same sums without adding the zero force
+                ex = r00 * bx + r01 * by + r02 * bz
+                ey = r10 * bx + r11 * by + r12 * bz
+                ez = r20 * bx + r21 * by + r22 * bz
+            else:
+                ex = ex + r00 * bx + r01 * by + r02 * bz  # not +=: a 0-d array must broadcast
+                ey = ey + r10 * bx + r11 * by + r12 * bz
+                ez = ez + r20 * bx + r21 * by + r22 * bz
         return (
             u1 * (sf * sp + cf * st * cp) - (ktx * ax - ex) / m,   # Eq. 1
             -u1 * (sf * cp - cf * st * sp) - (kty * ay - ey) / m,  # Eq. 2
@@ -86,9 +96,9 @@ def model_rates(params: VehicleParams, force_ext_enu_n: Sequence[float] = (0.0, 
             p + r * cf * tt + q * sf * tt,  # Eq. 4
             q * cf - r * sf,  # Eq. 5
             (r * cf + q * sf) / ct,  # Eq. 6
-            u2 + (-krx * p + (iy - iz) * q * r - ir_wr * q) / ix,  # Eq. 7
-            u3 + (-kry * q + (iz - ix) * p * r + ir_wr * p) / iy,  # Eq. 8
-            u4 + (-krz * r + (ix - iy) * p * q) / iz,  # Eq. 9
+            u2 + (nkrx * p + iyz * q * r - ir_wr * q) / ix,  # Eq. 7
+            u3 + (nkry * q + izx * p * r + ir_wr * p) / iy,  # Eq. 8
+            u4 + (nkrz * r + ixy * p * q) / iz,  # Eq. 9
         )
 
     return rates

@@ -135,3 +135,41 @@ def euler_enu_from_quat_ned_frd(q_wxyz: ArrayLike) -> tuple[float, float, float]
     """The paper's ZYX Euler attitude (ENU/FLU) of a quaternion FRD -> NED."""
     r_enu_flu = _ENU_NED @ rot_from_quat(q_wxyz) @ _FLU_FRD
     return euler_from_rot(r_enu_flu)
+
+
+# --- the same conversions on (N, ...) stacks (a batch of vehicles) ---------------------------
+
+
+def quat_from_euler_ned_batch(roll_rad: FloatArray, pitch_rad: FloatArray,
+                              yaw_rad: FloatArray) -> FloatArray:
+    """(N, 4) quaternions FRD -> NED, qz(yaw) qy(pitch) qx(roll), of (N,) NED ZYX Euler angles
+    (PX4's Quatf(Eulerf); not sign-normalized)."""
+    cr, sr = np.cos(0.5 * roll_rad), np.sin(0.5 * roll_rad)
+    cp, sp = np.cos(0.5 * pitch_rad), np.sin(0.5 * pitch_rad)
+    cy, sy = np.cos(0.5 * yaw_rad), np.sin(0.5 * yaw_rad)
+    return np.stack((cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy), axis=-1)
+
+
+def quat_ned_frd_from_euler_enu_batch(euler_enu_rad: FloatArray) -> FloatArray:
+    """quat_ned_frd_from_euler_enu for (N, 3) Euler angles: (N, 4) with w >= 0 (through the
+    identity of euler_ned_frd_from_euler_enu: NED Euler (phi, -theta, pi/2 - psi))."""
+    e = np.asarray(euler_enu_rad, dtype=float)
+    q = quat_from_euler_ned_batch(e[:, 0], -e[:, 1], math.pi / 2 - e[:, 2])
+    return np.where(q[:, :1] < 0.0, -q, q)
+
+
+def euler_enu_from_quat_ned_frd_batch(q_wxyz: FloatArray) -> FloatArray:
+    """euler_enu_from_quat_ned_frd for (N, 4) quaternions: (N, 3) (phi, theta, psi), the same
+    arithmetic as rot_from_quat and euler_from_rot element by element."""
+    q = np.asarray(q_wxyz, dtype=float)
+    q = q / np.sqrt(np.sum(q * q, axis=1, keepdims=True))
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    # R_enu_flu = P R_ned_frd F: rows 0 and 1 of R_ned_frd swap, row 2 and columns 1, 2 flip
+    r20 = -(2 * (x * z - w * y))
+    r21 = 2 * (y * z + w * x)
+    r22 = 1 - 2 * (x * x + y * y)
+    r00 = 2 * (x * y + w * z)
+    r10 = 1 - 2 * (y * y + z * z)
+    return np.stack((np.arctan2(r21, r22), -np.arcsin(np.clip(r20, -1.0, 1.0)),
+                     np.arctan2(r10, r00)), axis=1)

@@ -263,3 +263,67 @@ class WindField:
     def turbulence_uvw_m_s(self) -> Vec3:
         """The current Dryden components (u along the mean wind, v to its left, w up) [m/s]."""
         return self._uvw
+
+
+class BatchWindField:
+    """N WindFields stepped in lockstep (numpy), taken over as they stand: the same filters, the
+    same random numbers, vehicle by vehicle. Gusts are not supported (a campaign has none)."""
+
+    def __init__(self, fields: list[WindField | None], wind_enu_m_s: np.ndarray) -> None:
+        """``fields`` (None: a constant wind), ``wind_enu_m_s`` (N, 3): the wind now."""
+        if any(f is not None and f._gusts for f in fields):
+            raise ParamsError("BatchWindField does not take gusts")
+        turb = [i for i, f in enumerate(fields) if f is not None and f._turb]
+        if len({fields[i]._i for i in turb}) > 1:  # type: ignore[union-attr]
+            raise ParamsError("BatchWindField needs wind fields stepped in lockstep")
+        n = len(fields)
+        self._turb = turb
+        self._mask = np.zeros((n, 1), dtype=bool)
+        self._mask[turb] = True
+        self._rngs = [fields[i]._rng for i in turb]  # type: ignore[union-attr]
+        self._i = fields[turb[0]]._i if turb else _NOISE_BLOCK  # type: ignore[union-attr]
+        coef = np.zeros((n, 18))
+        state = np.zeros((n, 5))
+        rot = np.tile([1.0, 0.0], (n, 1))
+        mean = np.zeros((n, 3))
+        noise = np.zeros((_NOISE_BLOCK, 3, n))  # (step, axis, vehicle): rows contiguous
+        for i in turb:
+            f = fields[i]
+            assert f is not None
+            coef[i], state[i], rot[i], mean[i] = f._coef, f._s, f._rot, f._mean
+            if f._noise:
+                noise[:, :, i] = f._noise
+        wind = np.array(wind_enu_m_s, dtype=float)
+        keep = ~self._mask[:, 0]
+        mean[keep] = wind[keep]  # a constant wind: the mean alone, its filters at zero
+        self._c = [coef[:, j] for j in range(18)]
+        self._s = [state[:, j] for j in range(5)]
+        self._cos, self._sin = rot[:, 0].copy(), rot[:, 1].copy()
+        self._mean = [mean[:, j].copy() for j in range(3)]
+        self._noise = noise
+        self.wind_enu_m_s = [wind[:, j].copy() for j in range(3)]
+
+    def step(self) -> list[np.ndarray]:
+        """Advance one dt_s; the winds ENU [m/s] as three (N,) arrays (east, north, up); a
+        constant one stays bit for bit what it was (its filters are zero)."""
+        if not self._turb:
+            return self.wind_enu_m_s
+        i = self._i
+        if i == _NOISE_BLOCK:
+            for v, rng in zip(self._turb, self._rngs):
+                self._noise[:, :, v] = rng.standard_normal((_NOISE_BLOCK, 3))
+            i = 0
+        nu, nv, nw = self._noise[i]
+        self._i = i + 1
+        (au, bu, v11, v12, v21, v22, vb1, vb2, vc1, vc2,
+         w11, w12, w21, w22, wb1, wb2, wc1, wc2) = self._c
+        u, v1, v2, w1, w2 = self._s
+        u = au * u + bu * nu
+        v1, v2 = v11 * v1 + v12 * v2 + vb1 * nv, v21 * v1 + v22 * v2 + vb2 * nv
+        w1, w2 = w11 * w1 + w12 * w2 + wb1 * nw, w21 * w1 + w22 * w2 + wb2 * nw
+        self._s = [u, v1, v2, w1, w2]
+        tv, tw = vc1 * v1 + vc2 * v2, wc1 * w1 + wc2 * w2
+        c, s = self._cos, self._sin
+        e, n, up = self._mean
+        self.wind_enu_m_s = [e + c * u - s * tv, n + s * u + c * tv, up + tw]
+        return self.wind_enu_m_s
