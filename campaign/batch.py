@@ -30,21 +30,15 @@ from quadmodel.frames import quat_ned_frd_from_euler_enu_batch
 _TRACKED = list(S.TRACKED)
 
 
-def _failed(exc: Exception) -> dict[str, Any]:
-    return {"ok": False, "reason": f"{type(exc).__name__}: {exc}", "rmse_m": None,
-            "max_error_m": None, "rmse_est_m": None}
-
-
 def fly_cases(cases: Sequence[CaseConfig], weights: Any = None) -> list[dict[str, Any]]:
-    """Fly ``cases`` (one controller, trajectory, duration and control rate) together; their
-    results in order."""
+    """Fly ``cases`` (one controller, trajectory, duration, control rate and vehicle file)
+    together; their results in order."""
     if not cases:
         return []
     c0 = cases[0]
     for c in cases:
-        if (c.controller, c.trajectory, c.duration_s, c.control_rate_hz, c.vehicle,
-                c.max_error_m) != (c0.controller, c0.trajectory, c0.duration_s,
-                                   c0.control_rate_hz, c0.vehicle, c0.max_error_m):
+        if (c.controller, c.trajectory, c.duration_s, c.control_rate_hz, c.vehicle) != (
+                c0.controller, c0.trajectory, c0.duration_s, c0.control_rate_hz, c0.vehicle):
             raise ValueError("fly_cases flies cases of one controller, trajectory, duration, "
                              "control rate and vehicle file")
     results: list[dict[str, Any] | None] = [None] * len(cases)
@@ -53,14 +47,17 @@ def fly_cases(cases: Sequence[CaseConfig], weights: Any = None) -> list[dict[str
         try:
             ready.append((i, prepare(c, weights)))
         except (ValueError, ArithmeticError) as exc:  # a plant that cannot fly
-            results[i] = _failed(exc)
+            results[i] = {"ok": False, "reason": f"{type(exc).__name__}: {exc}",
+                          "rmse_m": None, "max_error_m": None, "rmse_est_m": None}
     if ready:
-        for i, r in zip([i for i, _ in ready], _fly([p for _, p in ready], c0)):
+        max_error = np.array([cases[i].max_error_m for i, _ in ready])
+        for i, r in zip([i for i, _ in ready], _fly([p for _, p in ready], c0, max_error)):
             results[i] = r
     return results  # type: ignore[return-value]
 
 
-def _fly(prepared: list[Prepared], case: CaseConfig) -> list[dict[str, Any]]:
+def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
+         ) -> list[dict[str, Any]]:
     n = len(prepared)
     p0 = prepared[0]
     design, plan, dt = p0.design, p0.plan, p0.dt_s
@@ -132,7 +129,7 @@ def _fly(prepared: list[Prepared], case: CaseConfig) -> list[dict[str, Any]]:
                 rec_true[k] = xt[:, _TRACKED]
                 rec_est[k] = x[:, _TRACKED]
             err = np.sqrt(np.sum((xt[:, S.POS] - x_ref[S.POS]) ** 2, axis=1))
-            lost = alive & ~(np.isfinite(err) & (err <= case.max_error_m))
+            lost = alive & ~(np.isfinite(err) & (err <= max_error_m))
             ground = alive & ~lost & core.below_ground
             for v in np.flatnonzero(lost | ground):
                 alive[v] = False

@@ -13,6 +13,7 @@ import math
 from dataclasses import fields, replace
 from typing import Any
 
+from campaign.batch import fly_cases
 from campaign.inprocess import CaseConfig, fly_case
 from mock_autopilot.estimator import PRESETS, EstimatorParams
 from mock_autopilot.flight import hover_thrust_norm, mock_plant_params
@@ -68,12 +69,35 @@ def case_config(params: dict[str, float], controller: str, trajectory: str, dura
                       plant_vehicle=plant, plant_aero=aero, autopilot_params=gains)
 
 
+def fly_many(params: list[dict[str, float]], controller: str, trajectory: str,
+             duration_s: float, seeds: list[int], control_rate_hz: float = 100.0
+             ) -> list[dict[str, Any]]:
+    """Cases flown together by the batch simulator, one controller: their metrics (never
+    raises for a bad flight); each case's are the same in any batch."""
+    out: list[dict[str, Any] | None] = [None] * len(params)
+    configs = []
+    for i, (p, seed) in enumerate(zip(params, seeds)):
+        try:
+            configs.append((i, case_config(p, controller, trajectory, duration_s, seed,
+                                           control_rate_hz=control_rate_hz)))
+        except (ValueError, ArithmeticError) as exc:
+            out[i] = _failed(exc)
+    for (i, _), r in zip(configs, fly_cases([c for _, c in configs])):
+        out[i] = r
+    return out  # type: ignore[return-value]
+
+
+def _failed(exc: Exception) -> dict[str, Any]:
+    return {"ok": False, "reason": f"{type(exc).__name__}: {exc}", "rmse_m": None,
+            "max_error_m": None, "rmse_est_m": None}
+
+
 def fly(params: dict[str, float], controller: str, trajectory: str, duration_s: float,
         seed: int, control_rate_hz: float = 100.0) -> dict[str, Any]:
-    """One case, one controller: its metrics (never raises for a bad flight)."""
+    """One case, one controller, on the single-vehicle path (the reference the batch is
+    checked against): its metrics (never raises for a bad flight)."""
     try:
         return fly_case(case_config(params, controller, trajectory, duration_s, seed,
                                     control_rate_hz=control_rate_hz))
     except (ValueError, ArithmeticError) as exc:  # a plant that cannot fly, a diverged state
-        return {"ok": False, "reason": f"{type(exc).__name__}: {exc}", "rmse_m": None,
-                "max_error_m": None, "rmse_est_m": None}
+        return _failed(exc)

@@ -1,5 +1,5 @@
 """``offboard campaign CONFIG.toml --out DIR [--n N] [--dask ADDRESS|local] [--workers W]
-[--validate K]``: a seeded Monte Carlo robustness campaign (docs/campaign.md)."""
+[--chunk C] [--validate K]``: a seeded Monte Carlo robustness campaign (docs/campaign.md)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import argparse
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from campaign.config import CampaignError, load_campaign
@@ -20,6 +21,8 @@ def run(args: argparse.Namespace) -> int:
     except CampaignError as exc:
         print(f"offboard campaign: {exc}", file=sys.stderr)
         return 2
+    if args.chunk is not None:
+        cfg = replace(cfg, chunk=args.chunk)
     n = args.n if args.n is not None else cfg.n
     engine = (f"dask {args.dask}" if args.dask else
               f"a process pool of {args.workers or os.cpu_count()}")

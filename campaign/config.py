@@ -92,6 +92,9 @@ class CampaignConfig:
     dispersions: dict[str, Dispersion] = field(default_factory=dict)
     control_rate_hz: float = 100.0
     source: str = ""
+    #: cases flown together (one block, one controller, per task): blocks are fixed by the
+    #: case index, so every engine, worker count and resume flies the same batches
+    chunk: int = 1000
 
     def case_params(self, i: int) -> dict[str, float]:
         """The parameters of case i (every dispersion; nominal values for the rest)."""
@@ -108,7 +111,7 @@ class CampaignConfig:
         """What a case's results depend on (a rerun may add to DIR only if this matches)."""
         d = {"controllers": self.controllers, "trajectory": self.trajectory,
              "duration_s": self.duration_s, "seed": self.seed,
-             "control_rate_hz": self.control_rate_hz,
+             "control_rate_hz": self.control_rate_hz, "chunk": self.chunk,
              "dispersions": {k: (v.dist, v.low, v.high, v.mean, v.std)
                              for k, v in sorted(self.dispersions.items())}}
         return json.dumps(d, sort_keys=True)
@@ -166,7 +169,8 @@ def parse_campaign(data: dict[str, Any], where: str) -> CampaignConfig:
     c = data.get("campaign")
     if not isinstance(c, dict):
         raise CampaignError(f"{where}: needs a [campaign] table")
-    known = {"controllers", "trajectory", "duration_s", "n", "seed", "control_rate_hz"}
+    known = {"controllers", "trajectory", "duration_s", "n", "seed", "control_rate_hz",
+             "chunk"}
     if unknown := sorted(set(c) - known):
         raise CampaignError(f"{where} [campaign]: unknown key(s) {', '.join(unknown)}")
     ctl = c.get("controllers", ["lqi", "position"])
@@ -191,6 +195,10 @@ def parse_campaign(data: dict[str, Any], where: str) -> CampaignConfig:
     if not (_number(rate) and 10.0 <= rate <= 500.0):
         raise CampaignError(f"{where} [campaign] control_rate_hz must be in [10, 500], got "
                             f"{rate!r}")
+    chunk = c.get("chunk", 1000)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or not 1 <= chunk <= 100_000:
+        raise CampaignError(f"{where} [campaign] chunk must be an integer in 1-100000, got "
+                            f"{chunk!r}")
     disp = data.get("dispersion", {})
     if not isinstance(disp, dict):
         raise CampaignError(f"{where}: [dispersion] must be a table")
@@ -199,7 +207,7 @@ def parse_campaign(data: dict[str, Any], where: str) -> CampaignConfig:
                             f"known: {', '.join(DISPERSIONS)}")
     return CampaignConfig(tuple(ctl), traj, float(duration), n, seed,
                           {k: _dispersion(k, v, where) for k, v in disp.items()}, float(rate),
-                          where)
+                          where, chunk)
 
 
 def load_campaign(path: Path) -> CampaignConfig:

@@ -1,10 +1,13 @@
 """Run a campaign's cases on the local cores (a process pool) or on Dask distributed.
 
-Cases go out in chunks; each chunk's results are appended to ``DIR/cases.jsonl`` (one line per
-case and controller, flushed and synced) as it comes back, so a killed campaign loses at most
-the chunks in flight, and a rerun skips what the file already holds. A case's result depends
-only on the config and its index (its parameters and its world's seed are drawn from
-[seed, index]), so every engine, worker count and order gives the same results.
+Cases go out in blocks, one controller each, flown together by the batch simulator
+(campaign.batch); each chunk's results are appended to ``DIR/cases.jsonl`` (one line per case
+and controller, flushed and synced) as it comes back, so a killed campaign loses at most the
+chunks in flight, and a rerun skips what the file already holds. A case's result depends only
+on the config and its index (its parameters and its world's seed are drawn from [seed, index];
+and the blocks flown together are fixed by the config's chunk), so every engine, worker count,
+order and resume gives the same results, bit for bit. Another chunk gives the same results to
+rounding (a vectorized sum's last bit depends on the shapes it runs on).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from campaign.cases import fly
+from campaign.cases import fly_many
 from campaign.config import CampaignConfig
 
 CASES_FILE = "cases.jsonl"
@@ -34,19 +37,29 @@ def case_seed(cfg: CampaignConfig, i: int) -> int:
     return int(np.random.SeedSequence([cfg.seed, i, 1_000_001]).generate_state(1)[0])
 
 
-def run_chunk(cfg: CampaignConfig, case_ids: list[int]) -> list[dict[str, Any]]:
-    """Fly cases ``case_ids`` with every controller (top level: it travels to workers)."""
+def run_chunk(cfg: CampaignConfig, case_ids: list[int], controller: str | None = None
+              ) -> list[dict[str, Any]]:
+    """Fly cases ``case_ids`` together with ``controller`` (None: each of the config's) on the
+    batch simulator (top level: it travels to workers). A chunk that breaks the code is flown
+    again case by case, so that only the case at fault carries the error."""
     out = []
-    for i in case_ids:
-        params = cfg.case_params(i)
-        for controller in cfg.controllers:
-            try:
-                metrics = fly(params, controller, cfg.trajectory, cfg.duration_s,
-                              case_seed(cfg, i), cfg.control_rate_hz)
-            except Exception as exc:  # noqa: BLE001 -- a case that breaks the code is a result
-                metrics = {"ok": False, "reason": f"internal error: {exc!r}", "rmse_m": None,
-                           "max_error_m": None}
-            out.append({"case": i, "controller": controller, "params": params, **metrics})
+    params = [cfg.case_params(i) for i in case_ids]
+    seeds = [case_seed(cfg, i) for i in case_ids]
+    for ctl in [controller] if controller else cfg.controllers:
+        try:
+            rows = fly_many(params, ctl, cfg.trajectory, cfg.duration_s, seeds,
+                            cfg.control_rate_hz)
+        except Exception:  # noqa: BLE001 -- find the case at fault
+            rows = []
+            for p, seed in zip(params, seeds):
+                try:
+                    rows += fly_many([p], ctl, cfg.trajectory, cfg.duration_s, [seed],
+                                     cfg.control_rate_hz)
+                except Exception as exc:  # noqa: BLE001 -- a case that breaks the code
+                    rows.append({"ok": False, "reason": f"internal error: {exc!r}",
+                                 "rmse_m": None, "max_error_m": None})
+        out += [{"case": i, "controller": ctl, "params": p, **m}
+                for i, p, m in zip(case_ids, params, rows)]
     return out
 
 
@@ -70,9 +83,13 @@ def _chunks(ids: list[int], size: int) -> Iterator[list[int]]:
 
 
 def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
-              dask: str | None = None, workers: int | None = None, chunk_size: int = 4,
+              dask: str | None = None, workers: int | None = None,
               progress: Callable[[int, int], None] | None = None) -> list[dict[str, Any]]:
-    """Fly every case not yet in ``out/cases.jsonl``; returns all results, in case order."""
+    """Fly every case not yet in ``out/cases.jsonl``; returns all results, in case order.
+
+    A task is a block of cfg.chunk consecutive cases (fixed by the index) and one controller,
+    flown together; a block not wholly done is flown again whole, and only what is missing is
+    written, so a resumed campaign flies the batches a fresh one flies."""
     out.mkdir(parents=True, exist_ok=True)
     stamp = out / CONFIG_FILE
     if stamp.exists() and stamp.read_text("utf-8").strip() != cfg.fingerprint():
@@ -82,9 +99,10 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
     path = out / CASES_FILE
     done = read_done(path)
     n_cases = cfg.n if n is None else n
-    todo = [i for i in range(n_cases)
-            if any((i, c) not in done for c in cfg.controllers)]
-    chunks = list(_chunks(todo, chunk_size))
+    n_workers = workers or os.cpu_count() or 1
+    blocks = list(_chunks(list(range(n_cases)), cfg.chunk))
+    tasks = [(b, ctl) for ctl in cfg.controllers for b in blocks
+             if any((i, ctl) not in done for i in b)]
     total = n_cases * len(cfg.controllers)
     with open(path, "a", encoding="utf-8") as f:
         if path.stat().st_size and not path.read_bytes().endswith(b"\n"):
@@ -99,12 +117,12 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
             if progress is not None:
                 progress(len(done), total)
 
-        if chunks and dask is not None:
-            _run_dask(cfg, chunks, dask, workers, write)
-        elif chunks:
-            pool = ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1)
+        if tasks and dask is not None:
+            _run_dask(cfg, tasks, dask, workers, write)
+        elif tasks:
+            pool = ProcessPoolExecutor(max_workers=n_workers)
             try:
-                futures = [pool.submit(run_chunk, cfg, c) for c in chunks]
+                futures = [pool.submit(run_chunk, cfg, c, ctl) for c, ctl in tasks]
                 for fut in as_completed(futures):
                     write(fut.result())
             finally:  # an interrupt or a dead worker: keep what was written, drop the queue
@@ -112,7 +130,7 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
     return [done[(i, c)] for i in range(n_cases) for c in cfg.controllers if (i, c) in done]
 
 
-def _run_dask(cfg: CampaignConfig, chunks: list[list[int]], address: str,
+def _run_dask(cfg: CampaignConfig, tasks: list[tuple[list[int], str]], address: str,
               workers: int | None, write: Callable[[list[dict[str, Any]]], None]) -> None:
     """The same chunks on a Dask cluster: ``local`` starts a LocalCluster of worker processes."""
     try:
@@ -128,7 +146,7 @@ def _run_dask(cfg: CampaignConfig, chunks: list[list[int]], address: str,
     else:
         client = Client(address)
     try:
-        futures = [client.submit(run_chunk, cfg, c, pure=False) for c in chunks]
+        futures = [client.submit(run_chunk, cfg, c, ctl, pure=False) for c, ctl in tasks]
         for fut in dask_completed(futures):
             write(fut.result())
     finally:

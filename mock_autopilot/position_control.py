@@ -206,7 +206,7 @@ def batch_body_z_to_attitude(body_z: np.ndarray, yaw_sp: np.ndarray) -> np.ndarr
     x = x / np.linalg.norm(x, axis=1, keepdims=True)
     y = np.cross(z, x)
     rot = np.stack((x, y, z), axis=2)  # columns: body x, y, z in NED
-    return np.array([frames.quat_from_rot(r) for r in rot])
+    return frames.quat_from_rot_batch(rot)
 
 
 class BatchPositionControl:

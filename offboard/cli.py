@@ -195,6 +195,10 @@ def _parser() -> argparse.ArgumentParser:
                       "needs pip install '.[campaign]'")
     camp.add_argument("--workers", type=number(1, 1024, integer=True), metavar="W",
                       help="worker processes (default: the cores)")
+    camp.add_argument("--chunk", type=number(1, 100_000, integer=True), metavar="C",
+                      help="cases flown together per task (default: the config's chunk, 1000 "
+                      "unless it says); larger chunks run faster, smaller ones lose less to a "
+                      "kill; part of the campaign's identity")
     camp.add_argument("--validate", type=number(1, 1000, integer=True), metavar="K",
                       help="also fly K random cases over MAVLink and report the agreement")
     camp.add_argument("--no-plot", dest="plot", action="store_false",

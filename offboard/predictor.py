@@ -135,7 +135,9 @@ class BatchDelayPredictor:
             raise ValueError("BatchDelayPredictor needs the rotation identity (Ktx = Kty)")
         single = DelayPredictor(design)
         single._discretize(0.0)
-        self._ad_t, self._bd_t = single._ad.T.copy(), single._bd.T.copy()
+        # x' = Ad x + Bd du on (12, vehicles) columns with einsum (no BLAS: no threads, the
+        # same sums on every machine for the same batch)
+        self._ad, self._bd = single._ad.copy(), single._bd.copy()
         self.design = design
         model = design.model
         self._u_hover0 = model.trim_input(hover_state(np.zeros(3), 0.0),
@@ -152,10 +154,8 @@ class BatchDelayPredictor:
         self._group_sorted = self._group[self._order]
         self._times: deque[float] = deque()
         self._slot0 = 0  # the ring slot of the oldest command kept
-        self._ring = np.zeros((self.RING * n, 4))
-        m = max(self._active[0], 1) if self._active else 1
-        self._du = np.empty((m, 4))
-        self._bdu = np.empty((m, S.N_STATES))
+        self._ring = np.zeros((4, self.RING * n))  # (channel, slot * N + vehicle)
+        self._du = np.zeros((4, n))
         self._n = n
 
     def command_sent(self, t_s: float, u: FloatArray) -> None:
@@ -167,7 +167,7 @@ class BatchDelayPredictor:
             times.popleft()
             self._slot0 = (self._slot0 + 1) % self.RING
         slot = (self._slot0 + len(times)) % self.RING
-        self._ring[slot * self._n:(slot + 1) * self._n] = u
+        self._ring[:, slot * self._n:(slot + 1) * self._n] = np.asarray(u, dtype=float).T
         times.append(t_s)
         while len(times) > 2 and times[1] < t_s - MAX_DELAY_S - 2 * STEP_S:
             times.popleft()
@@ -183,12 +183,12 @@ class BatchDelayPredictor:
         xs = x[order]  # in the order of decreasing steps
         psi = xs[:, S.PSI]
         c, s = np.cos(psi), np.sin(psi)
-        dx = xs.copy()
-        dx[:, S.POS] = 0.0  # x - hover(x): the hover point at the vehicle's position, heading
-        dx[:, S.PSI] = 0.0
+        dx = xs.T.copy()  # (12, N)
+        dx[S.POS] = 0.0  # x - hover(x): the hover point at the vehicle's position, heading
+        dx[S.PSI] = 0.0
         for i, j in ((S.X, S.Y), (S.VX, S.VY)):  # into each heading's frame: T(psi) dx
-            a, b = dx[:, i].copy(), dx[:, j].copy()
-            dx[:, i], dx[:, j] = c * a + s * b, -s * a + c * b
+            a, b = dx[i].copy(), dx[j].copy()
+            dx[i], dx[j] = c * a + s * b, -s * a + c * b
         times = np.array(self._times)
         n_steps = len(self._active)
         # the command in force at each step: the latest computed at or before tau - delay
@@ -197,24 +197,24 @@ class BatchDelayPredictor:
         ks = np.maximum(np.searchsorted(times, tau, side="right") - 1, 0)
         slots = ((ks + self._slot0) % self.RING)[:, self._group_sorted] * self._n \
             + self._cols_sorted
-        u_hover = self._u_hover0
+        u_hover = self._u_hover0[:, None]
         for i in range(n_steps):
             m = self._active[i]
-            du, bdu = self._du[:m], self._bdu[:m]
-            np.take(self._ring, slots[i, :m], axis=0, out=du)
+            du = self._du[:, :m]
+            np.take(self._ring, slots[i, :m], axis=1, out=du)
             du -= u_hover
             if attitude:  # u4 is a heading: the wrapped difference from the current one
-                d4 = du[:, 3] - psi[:m]
-                du[:, 3] = d4 - math.tau * np.round(d4 / math.tau)
-            np.matmul(du, self._bd_t, out=bdu)
-            dx[:m] = dx[:m] @ self._ad_t + bdu
+                d4 = du[3] - psi[:m]
+                du[3] = d4 - math.tau * np.round(d4 / math.tau)
+            dx[:, :m] = np.einsum("ij,jn->in", self._ad, dx[:, :m]) + \
+                np.einsum("ij,jn->in", self._bd, du)
         for i, j in ((S.X, S.Y), (S.VX, S.VY)):  # back: T(psi)^T dx
-            a, b = dx[:, i].copy(), dx[:, j].copy()
-            dx[:, i], dx[:, j] = c * a - s * b, s * a + c * b
+            a, b = dx[i].copy(), dx[j].copy()
+            dx[i], dx[j] = c * a - s * b, s * a + c * b
         hover = np.zeros_like(xs)
         hover[:, S.POS] = xs[:, S.POS]
         hover[:, S.PSI] = psi
-        pred = hover + dx
+        pred = hover + dx.T
         out = np.empty_like(pred)
         out[order] = np.where((steps[order] > 0)[:, None], pred, xs)
         return out

@@ -173,3 +173,27 @@ def euler_enu_from_quat_ned_frd_batch(q_wxyz: FloatArray) -> FloatArray:
     r10 = 1 - 2 * (y * y + z * z)
     return np.stack((np.arctan2(r21, r22), -np.arcsin(np.clip(r20, -1.0, 1.0)),
                      np.arctan2(r10, r00)), axis=1)
+
+
+def quat_from_rot_batch(rot: FloatArray) -> FloatArray:
+    """quat_from_rot for (N, 3, 3) rotation matrices: (N, 4), w >= 0, the same branches."""
+    m = np.asarray(rot, dtype=float)
+    n = len(m)
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    cand = np.empty((4, n, 4))
+    with np.errstate(invalid="ignore", divide="ignore"):  # branches not taken may be NaN
+        s = 2.0 * np.sqrt(tr + 1.0)
+        cand[3] = np.stack((0.25 * s, (m[:, 2, 1] - m[:, 1, 2]) / s,
+                            (m[:, 0, 2] - m[:, 2, 0]) / s, (m[:, 1, 0] - m[:, 0, 1]) / s), 1)
+        for i in range(3):
+            j, k = (i + 1) % 3, (i + 2) % 3
+            s = 2.0 * np.sqrt(1.0 + m[:, i, i] - m[:, j, j] - m[:, k, k])
+            cand[i, :, 0] = (m[:, k, j] - m[:, j, k]) / s
+            cand[i, :, 1 + i] = 0.25 * s
+            cand[i, :, 1 + j] = (m[:, j, i] + m[:, i, j]) / s
+            cand[i, :, 1 + k] = (m[:, k, i] + m[:, i, k]) / s
+    case = np.where(tr > 0.0, 3, np.argmax(np.stack((m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]), 1),
+                                          axis=1))
+    q = cand[case, np.arange(n)]
+    q = q / np.sqrt(np.sum(q * q, axis=1, keepdims=True))
+    return np.where(q[:, :1] >= 0.0, q, -q)

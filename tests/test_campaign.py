@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -76,14 +77,18 @@ def test_dispersions_sample_what_the_config_says() -> None:
     assert cfg.case_params(17) != cfg.case_params(18)
 
 
-def test_a_chunk_flies_exactly_the_single_vehicle_case(tmp_path: Path) -> None:
+def test_a_chunk_flies_the_single_vehicle_case(tmp_path: Path) -> None:
     import tomllib
     cfg = parse_campaign(tomllib.loads(SMALL.format(n=2, duration=3.0)), "test")
-    rows = run_chunk(cfg, [1])
+    rows = run_chunk(cfg, [1, 0])
+    assert [(r["case"], r["controller"]) for r in rows] == [
+        (1, "lqi"), (0, "lqi"), (1, "position"), (0, "position")]
     for row in rows:
-        one = fly(cfg.case_params(1), row["controller"], cfg.trajectory, cfg.duration_s,
-                  case_seed(cfg, 1))
-        assert row["rmse_m"] == one["rmse_m"] and row["ok"] == one["ok"]
+        one = fly(cfg.case_params(row["case"]), row["controller"], cfg.trajectory,
+                  cfg.duration_s, case_seed(cfg, row["case"]))
+        assert row["ok"] == one["ok"] and row["params"] == cfg.case_params(row["case"])
+        for key in ("rmse_m", "max_error_m", "rmse_est_m"):  # the batch is the single path
+            assert row[key] == pytest.approx(one[key], rel=1e-9, abs=1e-12)
     # every dispersion reaches the flight core the case flies
     from mock_autopilot.runner import MockAutopilot, MockConfig
     from quadmodel import default_vehicle
@@ -111,8 +116,9 @@ def test_dask_local_cluster_gives_what_the_process_pool_gives(tmp_path: Path) ->
     pytest.importorskip("distributed")  # the [campaign] extra; CI installs it
     import tomllib
     cfg = parse_campaign(tomllib.loads(SMALL.format(n=4, duration=3.0)), "test")
-    pool = run_cases(cfg, tmp_path / "pool", workers=1, chunk_size=4)
-    dask = run_cases(cfg, tmp_path / "dask", dask="local", workers=2, chunk_size=1)
+    cfg = replace(cfg, chunk=2)  # two blocks per controller: work for both workers
+    pool = run_cases(cfg, tmp_path / "pool", workers=1)
+    dask = run_cases(cfg, tmp_path / "dask", dask="local", workers=2)
     assert len(pool) == 8
     assert metrics(pool) == metrics(dask)
 
