@@ -7,7 +7,7 @@ mock's BatchFlightCore and driven at the control rate by the batch forms of the 
 with its own link delay. A vehicle's metrics equal its fly_case's to rounding
 (tests/test_batch_flight.py); a case that cannot be built is a result, as in fly_case.
 What the batch core leaves out (the ground, the land detector) is in mock_autopilot.batch: a
-vehicle that reaches the ground fails there.
+vehicle that reaches the ground fails there, as in fly_case.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from campaign.inprocess import MAX_TILT_RAD, CaseConfig, Prepared, lost_reason, outcome, prepare
+from campaign.inprocess import (MAX_TILT_RAD, CaseConfig, Prepared, ground_reason, lost_reason,
+                                outcome, prepare)
 from mock_autopilot.batch import BatchFlightCore
 from offboard.controller import BatchLqi
 from offboard.estimate import paper_state_batch
@@ -130,12 +131,12 @@ def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
                 rec_est[k] = x[:, _TRACKED]
             err = np.sqrt(np.sum((xt[:, S.POS] - x_ref[S.POS]) ** 2, axis=1))
             lost = alive & ~(np.isfinite(err) & (err <= max_error_m))
-            ground = alive & ~lost & core.below_ground
+            ground = alive & ~lost & core.touched_ground
             for v in np.flatnonzero(lost | ground):
                 alive[v] = False
                 n_samples[v] = min(k + 1, n_rec)
                 reasons[v] = (lost_reason(t - t1, float(err[v])) if lost[v] else
-                              f"reached the ground at t {t - t1:.2f} s")
+                              ground_reason(t - t1))
             if not alive.any():
                 break
             slot = k % depth

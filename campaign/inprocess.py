@@ -156,6 +156,9 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
         if not (math.isfinite(error_m) and error_m <= case.max_error_m):
             ok, reason = False, lost_reason(t - t1, error_m)
             break
+        if math.isfinite(core.last_ground_contact_s):  # flown into the ground: a crash
+            ok, reason = False, ground_reason(t - t1)
+            break
         in_flight.append(target)  # what acts now is what was sent n_delay periods ago
         core.step(dt, in_flight.popleft() if len(in_flight) > n_delay else in_flight[0])
     return outcome(ok, reason, np.array(ts), np.array(xs_true), np.array(xs), np.array(refs))
@@ -163,6 +166,10 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
 
 def lost_reason(t_s: float, error_m: float) -> str:
     return f"tracking lost at t {t_s:.2f} s: error {error_m:.1f} m"
+
+
+def ground_reason(t_s: float) -> str:
+    return f"reached the ground at t {t_s:.2f} s"
 
 
 def outcome(ok: bool, reason: str, t: Any, x_true: Any, x_est: Any, x_ref: Any

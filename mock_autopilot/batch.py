@@ -11,7 +11,7 @@ mock_autopilot.estimator.BatchEstimator, inner_loops.Batch*, position_control.Ba
 vehicle here follows its FlightCore to rounding (tests/test_batch_flight.py).
 
 What it leaves out, being for airborne tracking flights: the ground plane and the land
-detector (a vehicle that reaches the ground is reported by ``below_ground``), battery sag,
+detector (a vehicle that reaches the ground is reported by ``touched_ground``), battery sag,
 motor faults, gusts, estimator events and an external force; a core that has any of them is
 refused. Every vehicle flies the same kind of request: attitude setpoints (q, yaw rate, thrust)
 or full position setpoints (position, velocity, acceleration, yaw, yaw rate).
@@ -96,6 +96,7 @@ class BatchFlightCore:
         self.yaw_rad = np.array([x.yaw_rad for x in e])
         self.rates_frd_rad_s = np.array([x.rates_frd_rad_s for x in e])
         self.ground_z_enu_m = np.array([c._ground_z for c in cores])
+        self._touched = np.zeros(n, dtype=bool)
         gains = [c.gains for c in cores]
         g0 = gains[0]
         self._att = BatchAttitudeControl(
@@ -142,9 +143,11 @@ class BatchFlightCore:
         return self.plant.state
 
     @property
-    def below_ground(self) -> FloatArray:
-        """(N,) True where a vehicle is below its home altitude (the single core would stop)."""
-        return self.plant.x[2] < self.ground_z_enu_m
+    def touched_ground(self) -> FloatArray:
+        """(N,) True where a vehicle has reached its home altitude since it was taken over (a
+        plant step that ends at or below it: where the single core's ground would have stopped
+        it, FlightCore.last_ground_contact_s)."""
+        return self._touched
 
     def step(self, dt_s: float, *request: FloatArray) -> None:
         """Advance dt_s under one request per vehicle, as (N, ...) arrays.
@@ -180,6 +183,7 @@ class BatchFlightCore:
             plant.wind[:] = self.wind.step()
             self._v_prev, self._dt_prev = plant.x[3:6], h
             plant.advance(h)
+            self._touched |= plant.x[2] <= self.ground_z_enu_m
             self.t_s += h
 
     # --- internals ----------------------------------------------------------------------------

@@ -11,6 +11,7 @@ INTERFACE CONTRACT (implemented by this module; used by mock_autopilot.vehicle/r
     core.state -> FlightState                                  # latest estimate + sensors
     core.plant, core.world                                     # the truth, the environment
     core.landed, core.t_s                                      # cheap per-step reads
+    core.last_ground_contact_s                                 # NaN: airborne since placed
     core.hover_thrust_norm                                     # MPC_THR_HOVER's natural value
     core.gains = FlightGains(...)                              # PX4 parameters, changeable
     core.disturbance = quadmodel.Disturbance(...)              # wind / force, changeable
@@ -401,6 +402,11 @@ class FlightCore:
         return self._t
 
     @property
+    def last_ground_contact_s(self) -> float:
+        """When the body last touched the ground (sim time; NaN: not since it was placed)."""
+        return self._ground_t
+
+    @property
     def landed(self) -> bool:
         """The land detector's verdict (cheap; FlightState.landed is the same)."""
         return self._land.landed.state
@@ -472,6 +478,8 @@ class FlightCore:
             plant.advance(h)
             self._t += h
             self._k += 1
+            if plant.ground_contact:
+                self._ground_t = self._t
             if self._noise and self._k % _NOISE_BLOCK == 0:
                 self._noise_block = self._rng.standard_normal((_NOISE_BLOCK, 6))
         self._state = None
@@ -491,6 +499,7 @@ class FlightCore:
         self._estimator = Estimator(params, est_rng, events, rate_hz=ESTIMATOR_HZ)
         self._since_est = 0.0
         airborne = x[2] > self._ground_z + 1e-9
+        self._ground_t = math.nan if airborne else self._t
         hover_force = self.vehicle.mass_kg * self._g / 4.0
         self._plant.set_state(x, [hover_force if airborne else 0.0] * 4)
         self._estimate()

@@ -175,3 +175,16 @@ def test_the_mass_dispersion_changes_the_batch_flight() -> None:
     heavy = case_config({**CASES[1], "mass_scale": 1.15}, "lqi", "helix", 4.0, seed=0)
     a, b = fly_cases([light, heavy])
     assert a["ok"] and b["ok"] and not math.isclose(a["rmse_m"], b["rmse_m"], rel_tol=1e-3)
+
+
+def test_a_vehicle_that_reaches_the_ground_crashes_in_both_paths() -> None:
+    # 1.9 times the mass: hover needs 95 % thrust, the app's file thinks 45 %; it sinks, and
+    # its single flight touches the ground between two control periods and bounces off it
+    heavy = replace(case_config(CASES[1], "lqi", "helix", 4.0, seed=0), mass_scale=1.9)
+    one = fly_case(heavy)
+    batch = fly_cases([heavy, case_config(CASES[2], "lqi", "helix", 4.0, seed=1)])
+    assert not one["ok"] and one["reason"] == batch[0]["reason"] == \
+        "reached the ground at t 1.44 s"
+    # to the last sample, where the single vehicle stands on its ground, the batch's below it
+    assert batch[0]["rmse_m"] == pytest.approx(one["rmse_m"], rel=1e-3)
+    assert batch[1]["ok"]

@@ -176,6 +176,7 @@ def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
     ("[campaign]\n[dispersion]\nweather = 3\n", "weather"),
     ("[campaign]\n[dispersion]\nlink_latency_s = -1\n", "link_latency_s"),
     ("[campaign]\nduration_s = 'long'\n", "duration_s"),
+    ("[campaign]\nchunk = 0\n", "chunk"),
     ("[campaign]\n[dispersion]\ninner_loop_gain_scale = 2.5\n", "inner_loop_gain_scale"),
     ("[campaign\n", "not valid TOML"),
 ])
