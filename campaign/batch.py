@@ -79,7 +79,7 @@ def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
                                                                for _ in range(2)]
     else:
         held = [np.zeros((depth, n, 4)), np.zeros((depth, n)), np.zeros((depth, n))]
-    no_setpoint = np.zeros(n, dtype=bool)
+    no_metrics = np.zeros(n, dtype=bool)
     t1 = plan.track_start_s
     steps = int(math.ceil((plan.end_s - t1) / dt))
     n_rec = sum(1 for k in range(steps) if t1 + k * dt <= plan.track.stop_s)
@@ -117,7 +117,7 @@ def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
                     for v in np.flatnonzero(bad & alive):
                         alive[v] = False
                         n_samples[v] = min(k, n_rec)
-                        no_setpoint[v] = True
+                        no_metrics[v] = True
                         reasons[v] = (f"ValueError: non-finite control {u[v].tolist()}: "
                                       "no setpoint made")
                     u = np.where(bad[:, None], hover_u, u)
@@ -129,6 +129,11 @@ def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
                 refs[k] = x_ref
                 rec_true[k] = xt[:, _TRACKED]
                 rec_est[k] = x[:, _TRACKED]
+            diverged = alive & ~np.all(np.isfinite(xt), axis=1)
+            for v in np.flatnonzero(diverged):  # as the single plant: it raises, no metrics
+                alive[v] = False
+                no_metrics[v] = True
+                reasons[v] = "FloatingPointError: the state became non-finite"
             err = np.sqrt(np.sum((xt[:, S.POS] - x_ref[S.POS]) ** 2, axis=1))
             lost = alive & ~(np.isfinite(err) & (err <= max_error_m))
             ground = alive & ~lost & core.touched_ground
@@ -146,7 +151,7 @@ def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
             core.step(dt, *[h[act, cols] for h in held])
     out = []
     for v in range(n):
-        if no_setpoint[v]:  # as fly_case: the flight stops on the app's error, no metrics
+        if no_metrics[v]:  # as fly_case: the flight stops on an error, no metrics
             out.append({"ok": False, "reason": reasons[v], "rmse_m": None, "max_error_m": None,
                         "rmse_est_m": None})
             continue

@@ -21,9 +21,11 @@ def run(args: argparse.Namespace) -> int:
     except CampaignError as exc:
         print(f"offboard campaign: {exc}", file=sys.stderr)
         return 2
-    if args.chunk is not None:
+    if args.chunk is not None:  # both are part of the campaign's identity (its blocks)
         cfg = replace(cfg, chunk=args.chunk)
-    n = args.n if args.n is not None else cfg.n
+    if args.n is not None:
+        cfg = replace(cfg, n=args.n)
+    n = cfg.n
     engine = (f"dask {args.dask}" if args.dask else
               f"a process pool of {args.workers or os.cpu_count()}")
     t0 = time.perf_counter()

@@ -110,7 +110,7 @@ class CampaignConfig:
     def fingerprint(self) -> str:
         """What a case's results depend on (a rerun may add to DIR only if this matches)."""
         d = {"controllers": self.controllers, "trajectory": self.trajectory,
-             "duration_s": self.duration_s, "seed": self.seed,
+             "duration_s": self.duration_s, "seed": self.seed, "n": self.n,
              "control_rate_hz": self.control_rate_hz, "chunk": self.chunk,
              "dispersions": {k: (v.dist, v.low, v.high, v.mean, v.std)
                              for k, v in sorted(self.dispersions.items())}}

@@ -16,6 +16,7 @@ import json
 import os
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +91,8 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
     A task is a block of cfg.chunk consecutive cases (fixed by the index) and one controller,
     flown together; a block not wholly done is flown again whole, and only what is missing is
     written, so a resumed campaign flies the batches a fresh one flies."""
+    if n is not None and n != cfg.n:  # --n: the blocks are cut from these n cases
+        cfg = replace(cfg, n=n)
     out.mkdir(parents=True, exist_ok=True)
     stamp = out / CONFIG_FILE
     if stamp.exists() and stamp.read_text("utf-8").strip() != cfg.fingerprint():
@@ -98,7 +101,7 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
     stamp.write_text(cfg.fingerprint() + "\n", "utf-8")
     path = out / CASES_FILE
     done = read_done(path)
-    n_cases = cfg.n if n is None else n
+    n_cases = cfg.n
     n_workers = workers or os.cpu_count() or 1
     blocks = list(_chunks(list(range(n_cases)), cfg.chunk))
     tasks = [(b, ctl) for ctl in cfg.controllers for b in blocks

@@ -12,7 +12,7 @@ vehicle here follows its FlightCore to rounding (tests/test_batch_flight.py).
 
 What it leaves out, being for airborne tracking flights: the ground plane and the land
 detector (a vehicle that reaches the ground is reported by ``touched_ground``), battery sag,
-motor faults, gusts, estimator events and an external force; a core that has any of them is
+motor faults, gusts, estimator events, telemetry's IMU noise and an external force; a core that has any of them is
 refused. Every vehicle flies the same kind of request: attitude setpoints (q, yaw rate, thrust)
 or full position setpoints (position, velocity, acceleration, yaw, yaw rate).
 """
@@ -74,6 +74,8 @@ class BatchFlightCore:
                 raise ValueError("BatchFlightCore has no motor faults, battery sag or gusts")
             if p.thrust_scale != (1.0,) * 4 or any(p.disturbance.force_enu_n):
                 raise ValueError("BatchFlightCore has no thrust scale or external force")
+            if c._noise:
+                raise ValueError("BatchFlightCore has no IMU noise on telemetry (sensor_noise)")
             if p.command_mixer is not p.mixer:
                 raise ValueError("BatchFlightCore needs each plant's own mixer")
         self.n = n = len(cores)

@@ -125,6 +125,7 @@ def test_dask_local_cluster_gives_what_the_process_pool_gives(tmp_path: Path) ->
 
 def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
     config = small(tmp_path, n=12)
+    config.write_text(config.read_text().replace("seed = 7", "seed = 7\nchunk = 4"))
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     args = [sys.executable, "-m", "offboard", "campaign", str(config), "--out", str(out),
@@ -145,6 +146,8 @@ def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
         proc.wait(timeout=30)
     partial = len(read_done(cases))
     assert 8 <= partial < 24
+    kept = cases.read_text().splitlines()[:-2]  # a block half written when the kill came
+    cases.write_text("\n".join(kept) + "\n")
     with open(cases, "a", encoding="utf-8") as f:
         f.write('{"case": 11, "contr')  # a line torn by the kill
     rerun = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
@@ -161,6 +164,10 @@ def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
     assert set(results["controllers"]["lqi"]) >= {"success_rate", "rmse_m", "max_error_m",
                                                   "failures"}
     assert set(results["controllers"]["lqi"]["rmse_m"]) == {"p50", "p95", "p99"}
+    for other in (args + ["--chunk", "3"], args + ["--n", "6"]):  # other blocks: refused
+        again = subprocess.run(other, capture_output=True, text=True, env=env, cwd=ROOT,
+                               timeout=60)
+        assert again.returncode == 2 and "another campaign" in again.stderr
     config.write_text(config.read_text().replace("seed = 7", "seed = 8"))
     again = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
     assert again.returncode == 2 and "another campaign" in again.stderr
