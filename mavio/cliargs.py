@@ -8,6 +8,7 @@ import math
 from collections.abc import Callable
 
 from mavio.endpoint import LinkError, parse_url
+from mavio.px4 import PX4_LINK_RATES_HZ
 
 
 def number(lo: float, hi: float, *, integer: bool = False,
@@ -50,3 +51,13 @@ def link_url(text: str) -> str:
     except LinkError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
+
+
+def link_spec(text: str) -> tuple[str, str | None]:
+    """``URL[=MODE]``: a link URL and, optionally, its streams' mode (onboard, normal, gcs)."""
+    url, sep, mode = text.rpartition("=") if "=" in text else (text, "", "")
+    if sep and mode not in PX4_LINK_RATES_HZ:
+        raise argparse.ArgumentTypeError(
+            f"link mode must be one of {', '.join(PX4_LINK_RATES_HZ)}, got {mode!r} in "
+            f"{text!r}")
+    return link_url(url), (mode if sep else None)

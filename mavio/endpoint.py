@@ -3,9 +3,11 @@
 Transports, named by pymavlink-style URLs (also accepted with ``://``):
 
 - ``udpin:HOST:PORT`` (``udp:`` too): bind HOST:PORT and reply to whoever last sent to it (what a
-  GCS or companion does), until pin_peer() fixes the destination;
-- ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral port. With ``lock_peer=True`` the
-  first peer that answers becomes the destination, as PX4 SITL does;
+  GCS or companion does), until pin_peer() fixes the destination; with ``multi_peer`` to every
+  peer heard (an autopilot's link shared by a GCS and an app);
+- ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral port (or ``local_port``). With
+  ``lock_peer=True`` the first peer that answers becomes the destination, as PX4 SITL does
+  (with ``multi_peer``, the peers that follow are added to it);
 - ``tcp:HOST:PORT`` connects; ``tcpin:HOST:PORT`` listens and serves the first client;
 - ``serial:DEVICE[:BAUD]`` or a ``/dev/...`` path: a serial port in raw mode (termios).
 
@@ -110,8 +112,15 @@ class Endpoint:
     """A MAVLink link: send() messages, recv() or iterate over what arrives."""
 
     def __init__(self, url: LinkUrl, *, source_system: int, source_component: int,
-                 lock_peer: bool = False, tlog: TlogWriter | None = None) -> None:
+                 lock_peer: bool = False, tlog: TlogWriter | None = None,
+                 local_port: int = 0, multi_peer: bool = False) -> None:
         self.url = url
+        #: udpout: the local port to bind (0: any), as PX4 SITL binds 14580 and sends to 14540
+        self.local_port = local_port
+        #: UDP: send to every peer heard (a GCS and an app on one link), not only the last
+        self.multi_peer = multi_peer
+        #: UDP peers heard, address -> the system id they last sent as
+        self.peers: dict[tuple[str, int], int] = {}
         self.mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
         self.stats = EndpointStats()
@@ -128,6 +137,7 @@ class Endpoint:
         self._serial_out = bytearray()  #: bytes a non-blocking serial write has not taken yet
         self._closed = asyncio.Event()
         self._peer_locked = False
+        self._pinned = False
         self.signing: Signing | None = None
 
     def enable_signing(self, key: bytes, *, link_id: int = 0, timestamp_file: Any = None,
@@ -155,7 +165,8 @@ class Endpoint:
                 local = (u.host, u.port) if u.kind == "udpin" else ("0.0.0.0", 0)
                 if u.kind == "udpout":
                     self.peer = (u.host, u.port)
-                    local = ("127.0.0.1" if u.host.startswith("127.") else "0.0.0.0", 0)
+                    local = ("127.0.0.1" if u.host.startswith("127.") else "0.0.0.0",
+                             self.local_port)
                 self._udp = _open_udp(local)
                 self.local_address = self._udp.getsockname()[:2]
                 loop.add_reader(self._udp.fileno(), self._udp_readable)
@@ -286,6 +297,8 @@ class Endpoint:
             self.stats.received += 1
             msg.arrival_ns = arrival_ns  # for latency measurements
             msg.source_addr = source  # the datagram's sender (UDP), else None
+            if source is not None:
+                self.peers[source] = msg.get_srcSystem()
             name = msg.get_type()
             self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
             if self.tlog is not None:
@@ -326,6 +339,7 @@ class Endpoint:
         if addr is not None and self._udp is not None:
             self.peer = addr
             self._peer_locked = True
+            self._pinned = True
 
     async def recv(self, timeout_s: float | None = None) -> Any:
         """The next message (None once closed); TimeoutError after timeout_s."""
@@ -367,12 +381,15 @@ class Endpoint:
         if self._udp is not None:
             if self.peer is None:
                 return False
-            try:
-                self._udp.sendto(bytes(buf), self.peer)
-            except (BlockingIOError, InterruptedError):
-                self.stats.dropped_send_full += 1  # the socket buffer is full: UDP drops
-            except OSError:
-                pass  # e.g. ICMP port unreachable reported on a connected peer: keep going
+            data = bytes(buf)
+            for peer in (self.peers if self.multi_peer and self.peers and not self._pinned
+                         else (self.peer,)):
+                try:
+                    self._udp.sendto(data, peer)
+                except (BlockingIOError, InterruptedError):
+                    self.stats.dropped_send_full += 1  # the socket buffer is full: UDP drops
+                except OSError:
+                    pass  # e.g. ICMP port unreachable reported on a connected peer: keep going
             return True
         if self._writer is not None:
             self._writer.write(bytes(buf))
@@ -406,9 +423,11 @@ def _open_udp(local: tuple[str, int]) -> socket.socket:
 
 async def open_endpoint(url: str | LinkUrl, *, source_system: int, source_component: int,
                         lock_peer: bool = False, tlog: TlogWriter | None = None,
-                        baud: int | None = None) -> Endpoint:
+                        baud: int | None = None, local_port: int = 0,
+                        multi_peer: bool = False) -> Endpoint:
     """Parse (if needed) and open an endpoint."""
     link = url if isinstance(url, LinkUrl) else parse_url(url, baud)
     ep = Endpoint(link, source_system=source_system, source_component=source_component,
-                  lock_peer=lock_peer, tlog=tlog)
+                  lock_peer=lock_peer, tlog=tlog, local_port=local_port,
+                  multi_peer=multi_peer)
     return await ep.open()

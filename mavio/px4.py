@@ -77,3 +77,41 @@ PX4_ONBOARD_RATES_HZ: dict[int, float] = {
     mavlink2.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
 }
+
+#: message id -> default rate in Hz on a link in mode "normal" (PX4 mavlink_main.cpp
+#: configure_streams_to_default, MAVLINK_MODE_NORMAL), for the messages this project sends.
+PX4_NORMAL_RATES_HZ: dict[int, float] = {
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE: 15.0,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0,
+    mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    mavlink2.MAVLINK_MSG_ID_ALTITUDE: 1.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET: 2.0,
+    mavlink2.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+}
+
+#: The SITL GCS link: mode normal with the streams px4-rc.mavlink raises to 50 Hz on it.
+PX4_SITL_GCS_RATES_HZ: dict[int, float] = {
+    **PX4_NORMAL_RATES_HZ,
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE: 50.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET: 50.0,
+}
+
+#: Link modes and their default streams.
+PX4_LINK_RATES_HZ: dict[str, dict[int, float]] = {
+    "onboard": PX4_ONBOARD_RATES_HZ, "normal": PX4_NORMAL_RATES_HZ, "gcs": PX4_SITL_GCS_RATES_HZ}
+
+
+def sitl_ports(instance: int) -> dict[str, tuple[int, int]]:
+    """PX4 SITL's UDP links of instance i (px4-rc.mavlink): name -> (local, remote) port."""
+    if not 0 <= instance <= 255:
+        raise ValueError(f"instance must be in 0-255, got {instance!r}")
+    onboard_remote = 14540 + instance if instance <= 9 else 14549
+    return {"onboard": (14580 + instance, onboard_remote), "gcs": (18570 + instance, 14550)}

@@ -16,19 +16,19 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import quadmodel
-from mavio.cliargs import floats, link_url, number
-from mavio.endpoint import LinkError
+from mavio.cliargs import floats, link_spec, link_url, number
+from mavio.endpoint import LinkError, parse_url
+from mavio.px4 import sitl_ports
 from mavio.signing import SigningError, load_key
 from mock_autopilot.estimator import PRESETS
 from mock_autopilot.params import ParamError, ParamStore
-from mock_autopilot.runner import MockAutopilot, MockConfig
+from mock_autopilot.runner import LinkSpec, MockAutopilot, MockConfig
 from mock_autopilot.scenario import (TABLES, Scenario, ScenarioError, load_scenario,
                                      scenario_from_tables, shipped_scenarios)
 from mock_autopilot.telemetry import GeoOrigin
 from quadmodel.params import dataclass_from_table
 
 PROG = "mock-autopilot"
-DEFAULT_UDP_PORT = 14540  #: PX4 SITL's offboard/API link destination
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,11 +133,20 @@ def build_parser() -> argparse.ArgumentParser:
         "telemetry at PX4 rates, flying the paper's nonlinear model at 1 kHz.")
     link = p.add_mutually_exclusive_group()
     link.add_argument("--udp", metavar="PORT", type=number(1, 65535, integer=True),
-                      help="send to 127.0.0.1:PORT like PX4 SITL and serve the peer that answers "
-                      f"(default {DEFAULT_UDP_PORT})")
+                      help="one link: send to 127.0.0.1:PORT like PX4 SITL's onboard link and "
+                      "serve the peers that answer")
     link.add_argument("--connect", metavar="URL", type=link_url,
-                      help="any link URL: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                      help="one link, any URL: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
                       "tcpin:HOST:PORT, /dev/ttyX[:BAUD]")
+    p.add_argument("--link", metavar="URL[=MODE]", type=link_spec, action="append",
+                   help="a link (repeatable): a URL as for --connect, with its streams' mode "
+                   "onboard, normal or gcs (default: onboard for the first link, normal for the "
+                   "others). With --udp/--connect, links beside that one. With none of the "
+                   "three: PX4 SITL's two links, onboard (bind 14580+i, send to 14540+i) and "
+                   "GCS (bind 18570+i, send to 14550)")
+    p.add_argument("--instance", "-i", metavar="I", type=number(0, 255, integer=True),
+                   default=0, help="PX4 SITL instance: port offsets and MAV_SYS_ID 1+I "
+                   "(default 0)")
     p.add_argument("--speed", metavar="N", type=number(0.0, 1000.0, open_lo=True), default=1.0,
                    help="simulated time runs N times faster than wall time (default 1)")
     p.add_argument("--params", metavar="FILE.toml", help="[vehicle] and [autopilot] parameters")
@@ -221,17 +230,38 @@ def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> M
             key = load_key(Path(args.signing_key))
         except SigningError as exc:
             parser.error(f"argument --signing-key: {exc}")
+    extra: list[LinkSpec] = []
+    local_port = 0
+    specs = list(args.link or [])
     if args.connect:
         link, lock = args.connect, False
-    else:
-        link, lock = f"udpout:127.0.0.1:{args.udp or DEFAULT_UDP_PORT}", True
+    elif args.udp:
+        link, lock = f"udpout:127.0.0.1:{args.udp}", True
+    elif specs:  # the first --link is the onboard one
+        (link, mode), specs = specs[0], specs[1:]
+        lock = parse_url(link).kind == "udpout"
+        if mode not in (None, "onboard"):
+            parser.error(f"argument --link: the first link is the onboard link, got mode "
+                         f"{mode}")
+    else:  # PX4 SITL: the onboard and the GCS links of instance i
+        ports = sitl_ports(args.instance)
+        (local_port, remote) = ports["onboard"]
+        link, lock = f"udpout:127.0.0.1:{remote}", True
+        gcs_local, gcs_remote = ports["gcs"]
+        extra.append(LinkSpec(f"udpout:127.0.0.1:{gcs_remote}", "gcs", gcs_local))
+    for url, mode in specs:
+        extra.append(LinkSpec(url, mode or "normal",
+                              lock_peer=parse_url(url).kind == "udpout"))
+    sysid = args.sysid if args.sysid is not None else (
+        1 + args.instance if args.instance else None)
     try:
         return MockConfig(link=link, lock_peer=lock, speed=args.speed,
+                          link_local_port=local_port, extra_links=tuple(extra),
                           vehicle=vehicle,
                           autopilot_params=params.autopilot if params else {},
                           params_source=params.source if params else "",
                           wind_enu_m_s=tuple(args.wind),  # type: ignore[arg-type]
-                          mass_scale=args.mass_scale, seed=args.seed, sysid=args.sysid,
+                          mass_scale=args.mass_scale, seed=args.seed, sysid=sysid,
                           home=home, log_dir=Path(args.log) if args.log else None,
                           sensor_noise=args.sensor_noise, scenario=scenario, aero=aero,
                           signing_key=key,
@@ -258,7 +288,10 @@ async def serve(config: MockConfig, duration_s: float | None = None) -> int:
     except LinkError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 1
-    print(f"{PROG}: PX4 mock sysid {mock.sysid} on {config.link} (local port {mock.port}), "
+    links = [f"{config.link} (local port {mock.port}, onboard)"] + [
+        f"{spec.url} (local port {mock.link_port(k + 1)}, {spec.mode})"
+        for k, spec in enumerate(config.extra_links)]
+    print(f"{PROG}: PX4 mock sysid {mock.sysid} on {'; '.join(links)}, "
           f"speed {config.speed:g}x", file=sys.stderr, flush=True)
     code = 0
     try:

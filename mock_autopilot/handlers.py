@@ -22,11 +22,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavio.px4 import MAIN_AUTO, SUB_AUTO_MISSION, Px4Mode, decode_px4_mode
 from mock_autopilot import params as pm
 from mock_autopilot.flight import AttitudeTarget, PositionTarget, yaw_of
+from mock_autopilot.mission import MissionStore
 from mock_autopilot.telemetry import GeoOrigin, Telemetry
 from mock_autopilot.vehicle import (ACCEPTED, DENIED, FLAG_AUTO, FLAG_CUSTOM, FLAG_GUIDED,
-                                    FLAG_MANUAL, FLAG_STABILIZE, FORCE_MAGIC, SEV_CRITICAL,
-                                    SEV_INFO, TEMPORARILY_REJECTED, UNSUPPORTED, SetpointKind,
-                                    Vehicle)
+                                    FLAG_MANUAL, FLAG_STABILIZE, FORCE_MAGIC, NAV_WAYPOINT,
+                                    SEV_CRITICAL, SEV_INFO, TEMPORARILY_REJECTED, UNSUPPORTED,
+                                    Leg, SetpointKind, Vehicle)
 from quadmodel import frames
 
 M = mavlink2
@@ -100,6 +101,11 @@ class Handlers:
             "HEARTBEAT": lambda msg: None,
             "COMMAND_ACK": lambda msg: None,
         }
+        self.mission = MissionStore()
+        for kind in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
+                     "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL",
+                     "MISSION_SET_CURRENT", "MISSION_ACK"):
+            self._dispatch[kind] = self._mission
 
     def handle(self, msg: Any) -> None:
         """Act on one message; never raises for hostile content."""
@@ -131,6 +137,50 @@ class Handlers:
         if not ok:
             self.stats.count("foreign_target", msg.get_type())
         return ok
+
+    # -- missions -----------------------------------------------------------------------------
+
+    def _mission(self, msg: Any) -> None:
+        """The mission protocol (mock_autopilot.mission); a completed mission upload is handed
+        to the vehicle in local terms."""
+        if not self._for_me(msg):
+            return
+        store = self.mission
+        version = store.version
+        for reply in store.handle(msg):
+            self.send(reply)
+        if store.version != version:
+            self.vehicle.set_mission(self._legs())
+        if msg.get_type() == "MISSION_SET_CURRENT" and store.current < len(store.mission):
+            self.vehicle.set_mission_current(store.current)
+
+    def _legs(self) -> list[Leg]:
+        """The mission's items as the vehicle flies them (local NED; global frames through the
+        home origin, relative altitudes above home)."""
+        home = self.vehicle.home_pos_ned_m
+        home_alt = self.origin.alt_amsl_m - float(home[2])
+        legs = []
+        for it in self.mission.mission:
+            nan = math.nan
+            pos = [nan, nan, nan]
+            if it.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT,
+                            M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                            M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+                relative = it.frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                                        M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+                alt_amsl = home_alt + it.z if relative else it.z
+                local = self.origin.local(it.lat_deg, it.lon_deg, alt_amsl)
+                if it.x != 0 or it.y != 0:  # 0, 0: here (a takeoff or landing in place)
+                    pos[0], pos[1] = float(local[0]), float(local[1])
+                pos[2] = float(local[2])
+            elif it.frame == M.MAV_FRAME_LOCAL_NED:
+                pos = [it.x * 1e-4, it.y * 1e-4, it.z]
+            hold = it.params[0] if it.command == NAV_WAYPOINT and math.isfinite(
+                it.params[0]) else 0.0
+            accept = it.params[1] if it.command == NAV_WAYPOINT and math.isfinite(
+                it.params[1]) else nan
+            legs.append(Leg(it.seq, it.command, (pos[0], pos[1], pos[2]), accept, hold))
+        return legs
 
     def _setup_signing(self, msg: Any) -> None:
         """SETUP_SIGNING: a key only while none is active (PX4 v1.17+), never while armed."""
@@ -192,6 +242,13 @@ class Handlers:
             return v.takeoff(alt, self.origin.alt_amsl_m - float(v.home_pos_ned_m[2]))
         if cmd == M.MAV_CMD_NAV_LAND:
             return v.set_mode(Px4Mode.LAND)
+        if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return v.set_mode(Px4Mode.RTL)
+        if cmd == M.MAV_CMD_MISSION_START:
+            first = int(p[0]) if math.isfinite(p[0]) else 0
+            if 0 < first < len(v.legs):
+                v.set_mission_current(first)
+            return v.set_mode(Px4Mode.MISSION)
         if cmd == M.MAV_CMD_REQUEST_MESSAGE:
             return self._send_message(p[0])
         if cmd == M.MAV_CMD_GET_HOME_POSITION:

@@ -99,6 +99,7 @@ PARAMS: tuple[ParamDef, ...] = tuple(sorted((
     _r("MPC_THR_XY_MARG", 0.3, 0.0, 0.5, "", "Thrust margin kept for horizontal control"),
     _r("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "deg", "Max tilt in the air"),
     _r("MPC_TKO_SPEED", 1.5, 0.1, 5.0, "m/s", "Takeoff climb speed"),
+    _r("MPC_XY_CRUISE", 5.0, 3.0, 20.0, "m/s", "Default horizontal speed in missions"),
     _r("MPC_XY_P", 0.95, 0.0, 2.0, "1/s", "Horizontal position P gain"),
     _r("MPC_XY_VEL_D_ACC", 0.2, 0.0, 2.0, "", "Horizontal velocity D gain"),
     _r("MPC_XY_VEL_I_ACC", 0.4, 0.0, 60.0, "1/s", "Horizontal velocity I gain"),
@@ -111,6 +112,9 @@ PARAMS: tuple[ParamDef, ...] = tuple(sorted((
     _r("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "Max climb velocity"),
     _r("MPC_Z_VEL_P_ACC", 4.0, 0.0, 15.0, "1/s", "Vertical velocity P gain"),
     _i("NAV_DLL_ACT", 0, 0, 6, "", "Data link loss action (stored; not emulated)"),
+    _r("NAV_ACC_RAD", 10.0, 0.05, 200.0, "m", "Default waypoint acceptance radius"),
+    _r("NAV_MC_ALT_RAD", 0.8, 0.05, 200.0, "m", "Waypoint altitude acceptance"),
+    _r("RTL_RETURN_ALT", 60.0, 0.0, 150.0, "m", "Return altitude above home"),
 ), key=lambda d: d.name))
 
 _BY_NAME: dict[str, ParamDef] = {d.name: d for d in PARAMS}

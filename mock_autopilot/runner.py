@@ -4,7 +4,8 @@ Simulated time drives everything. The loop runs physics steps (1 ms of sim time 
 paced to wall time x speed factor, drains and handles incoming messages between batches, and sends
 each telemetry message at the sim time it is due (so its timestamp is exact). If the machine
 cannot keep up, the clock slips (the deficit is dropped, not caught up in a burst) and the
-achieved speed factor shows it. ``MockAutopilot`` is the in-process API (tests, embedded mock);
+achieved speed factor shows it. Each link has its own streams and peers; what is not for the
+mock alone is forwarded between links, as PX4's ``mavlink start -f`` does. ``MockAutopilot`` is the in-process API (tests, embedded mock);
 mock_autopilot.cli wraps it.
 """
 
@@ -24,11 +25,12 @@ import numpy as np
 import quadmodel
 from mavio import Endpoint, TlogWriter, open_endpoint, parse_url
 from mavio.impair import ImpairedLink
+from mavio.px4 import PX4_LINK_RATES_HZ
 from mock_autopilot import flight
 from mock_autopilot.handlers import Handlers
 from mock_autopilot.params import ParamStore
 from mock_autopilot.scenario import Scenario
-from mock_autopilot.telemetry import GeoOrigin, Telemetry
+from mock_autopilot.telemetry import GeoOrigin, Streams, Telemetry
 from mock_autopilot.vehicle import Core, Vehicle
 
 STEP_S = 0.001  #: physics step (1 kHz of sim time)
@@ -41,11 +43,41 @@ CoreFactory = Callable[..., Core]
 
 
 @dataclass(frozen=True, slots=True)
+class LinkSpec:
+    """One more MAVLink link, as PX4 runs one mavlink instance per link (px4-rc.mavlink)."""
+
+    url: str  #: a mavio URL
+    mode: str = "normal"  #: its streams: onboard, normal, or gcs (SITL's GCS link)
+    local_port: int = 0  #: udpout: the port to bind (PX4 SITL: 18570 + i for the GCS link)
+    lock_peer: bool = True  #: udpout: adopt the peers that answer (PX4 SITL)
+
+    def __post_init__(self) -> None:
+        if self.mode not in PX4_LINK_RATES_HZ:
+            raise ValueError(f"link mode must be one of {', '.join(PX4_LINK_RATES_HZ)}, got "
+                             f"{self.mode!r}")
+        if not 0 <= self.local_port <= 65535:
+            raise ValueError(f"link local port must be in 0-65535, got {self.local_port!r}")
+        parse_url(self.url)
+
+
+@dataclass(slots=True)
+class _Link:
+    """An open link: its endpoint, its streams and the frames waiting for the next flush."""
+
+    endpoint: Endpoint
+    streams: Streams
+    name: str
+    out: bytearray = field(default_factory=bytearray)
+    count: int = 0
+
+
+@dataclass(frozen=True, slots=True)
 class MockConfig:
     """Everything a mock needs; defaults give PX4 SITL's behaviour on loopback."""
 
-    link: str = "udpin:127.0.0.1:0"  #: a mavio URL
+    link: str = "udpin:127.0.0.1:0"  #: a mavio URL: the onboard link
     lock_peer: bool = False  #: udpout: serve the first peer that answers (PX4 SITL)
+    link_local_port: int = 0  #: udpout: the local port to bind (PX4 SITL: 14580 + i)
     speed: float = 1.0
     vehicle: quadmodel.VehicleParams | None = None  #: None: quadmodel's default vehicle
     autopilot_params: Mapping[str, object] = field(default_factory=dict)
@@ -62,6 +94,9 @@ class MockConfig:
     #: is None), else none; a scenario's [aero] replaces it
     signing_key: bytes | None = None  #: MAVLink 2 signing from the start (else SETUP_SIGNING)
     signing_timestamp_file: Path | None = None
+    #: more links beside ``link`` (the onboard one): each with its own streams, peers and
+    #: SET_MESSAGE_INTERVAL; messages not for the mock are forwarded between links (PX4 -f)
+    extra_links: tuple[LinkSpec, ...] = ()
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and 0.0 < self.speed <= 1000.0):
@@ -83,7 +118,8 @@ class RunnerStats:
 
 
 class MockAutopilot:
-    """A PX4 stand-in on one MAVLink link. ``async with MockAutopilot(cfg) as mock: ...``"""
+    """A PX4 stand-in on its MAVLink links (``config.link``, the onboard one, and
+    ``config.extra_links``). ``async with MockAutopilot(cfg) as mock: ...``"""
 
     def __init__(self, config: MockConfig | None = None, *,
                  core_factory: CoreFactory | None = None) -> None:
@@ -127,7 +163,9 @@ class MockAutopilot:
         self.vehicle = Vehicle(self.params, self.core)
         self.telemetry = Telemetry(self.vehicle, cfg.home,
                                    mav_type=int(self.params.get("MAV_TYPE")), sysid=self.sysid)
-        self.endpoint: Endpoint | None = None
+        self.endpoint: Endpoint | None = None  #: the primary (onboard) link's
+        self.links: list[_Link] = []
+        self._reply: _Link | None = None  #: the link whose message is being handled
         self.handlers: Handlers | None = None
         self.stats = RunnerStats()
         self._task: asyncio.Task[None] | None = None
@@ -135,8 +173,6 @@ class MockAutopilot:
         self._wall_start = 0.0
         self._sim_start = 0.0
         self.tlog_path: Path | None = None
-        self._out = bytearray()
-        self._out_count = 0
         self._up = self.link.up if sc.link_up.active else None
         self._down = self.link.down if sc.link_down.active else None
 
@@ -152,10 +188,26 @@ class MockAutopilot:
             tlog = TlogWriter(self.tlog_path)
         self.endpoint = await open_endpoint(cfg.link, source_system=self.sysid,
                                             source_component=self.compid,
-                                            lock_peer=cfg.lock_peer, tlog=tlog)
+                                            lock_peer=cfg.lock_peer, tlog=tlog,
+                                            local_port=cfg.link_local_port, multi_peer=True)
+        self.links = [_Link(self.endpoint, self.telemetry.primary, "onboard")]
+        try:
+            for k, spec in enumerate(cfg.extra_links):
+                ep = await open_endpoint(spec.url, source_system=self.sysid,
+                                         source_component=self.compid,
+                                         lock_peer=spec.lock_peer, local_port=spec.local_port,
+                                         multi_peer=True)
+                self.links.append(_Link(ep, Streams(self.telemetry,
+                                                    PX4_LINK_RATES_HZ[spec.mode]),
+                                        f"{spec.mode}{k + 1}"))
+        except Exception:
+            for link in self.links:
+                link.endpoint.close()
+            raise
         if cfg.signing_key is not None:
-            self.endpoint.enable_signing(cfg.signing_key,
-                                         timestamp_file=cfg.signing_timestamp_file)
+            for link in self.links:
+                link.endpoint.enable_signing(cfg.signing_key,
+                                             timestamp_file=cfg.signing_timestamp_file)
         self.handlers = Handlers(self.vehicle, self.params, self.telemetry, cfg.home,
                                  sysid=self.sysid, compid=self.compid, send=self._send,
                                  setup_signing=self._setup_signing)
@@ -169,8 +221,8 @@ class MockAutopilot:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
-        if self.endpoint is not None:
-            self.endpoint.close()
+        for link in self.links:
+            link.endpoint.close()
 
     async def wait(self) -> None:
         """Until the loop ends (it ends only on failure or stop())."""
@@ -190,6 +242,12 @@ class MockAutopilot:
         """The local port of the link (the one to send to when it listens)."""
         assert self.endpoint is not None and self.endpoint.local_address is not None
         return int(self.endpoint.local_address[1])
+
+    def link_port(self, index: int) -> int:
+        """The local port of link ``index`` (0: the onboard link, then extra_links in order)."""
+        ep = self.links[index].endpoint
+        assert ep.local_address is not None
+        return int(ep.local_address[1])
 
     @property
     def url(self) -> str:
@@ -218,12 +276,14 @@ class MockAutopilot:
 
     def _setup_signing(self, key: bytes, initial_timestamp: int) -> bool:
         """SETUP_SIGNING: taken only while no key is active (PX4 v1.17+); False: refused."""
-        ep = self.endpoint
-        if ep is None or ep.signing is not None or not any(key):
+        if not self.links or any(link.endpoint.signing is not None for link in self.links) \
+                or not any(key):
             return False
-        signing = ep.enable_signing(key)
-        ep.mav.signing.timestamp = max(ep.mav.signing.timestamp, int(initial_timestamp))
-        return signing is not None
+        for link in self.links:
+            ep = link.endpoint
+            ep.enable_signing(key)
+            ep.mav.signing.timestamp = max(ep.mav.signing.timestamp, int(initial_timestamp))
+        return True
 
     def counters(self) -> dict[str, Any]:
         """Input/output counters: link, handlers and loop."""
@@ -261,25 +321,52 @@ class MockAutopilot:
     def _drain_input(self) -> None:
         assert self.endpoint is not None and self.handlers is not None
         up = self._up
-        while (msg := self.endpoint.recv_nowait()) is not None:
-            if up is not None:  # the radio: lost, late, doubled or reordered on the way in
-                up.push(msg, self.vehicle.t_s)
-                continue
-            self.handlers.handle(msg)
-            self.stats.messages_handled += 1
+        for link in self.links:
+            ep = link.endpoint
+            while (msg := ep.recv_nowait()) is not None:
+                if up is not None and ep is self.endpoint:  # the radio: lost, late, doubled
+                    up.push(msg, self.vehicle.t_s)  # or reordered on the way in
+                    continue
+                self._handle(msg, link)
         if up is not None:
             self._deliver_up()
+
+    def _handle(self, msg: Any, link: _Link) -> None:
+        """Forward what is not for the mock alone to the other links (PX4 -f), then act on it
+        and reply on the link it came from."""
+        assert self.handlers is not None
+        if len(self.links) > 1 and self._routable(msg):
+            frame = msg.get_msgbuf()
+            for other in self.links:
+                if other is not link:
+                    self._queue_frame(other, bytes(frame))
+        self._reply = link
+        self.telemetry.current = link.streams
+        try:
+            self.handlers.handle(msg)
+        finally:
+            self._reply = None
+            self.telemetry.current = self.telemetry.primary
+        self.stats.messages_handled += 1
+
+    def _routable(self, msg: Any) -> bool:
+        """A message for other systems or for everyone (MAVLink routing), not our echo."""
+        if (msg.get_srcSystem(), msg.get_srcComponent()) == (self.sysid, self.compid):
+            return False  # our own echo
+        target = getattr(msg, "target_system", 0)
+        if target != self.sysid:
+            return True  # another system's, or broadcast (0, or no target field)
+        return getattr(msg, "target_component", 0) not in (0, self.compid)
 
     def _deliver_up(self) -> None:
         assert self.handlers is not None and self._up is not None
         for msg in self._up.pop_due(self.vehicle.t_s):
-            self.handlers.handle(msg)
-            self.stats.messages_handled += 1
+            self._handle(msg, self.links[0])
 
     def _deliver_down(self) -> None:
         assert self._down is not None
         for frame in self._down.pop_due(self.vehicle.t_s):
-            self._queue_frame(frame)
+            self._queue_frame(self.links[0], frame)
 
     def _apply_params(self) -> None:
         if self.params.version != self._gains_version:
@@ -287,49 +374,76 @@ class MockAutopilot:
             self.core.gains = self.params.flight_gains()
 
     def _send(self, msg: Any) -> None:
-        """Queue one message; frames go out together at the next flush (or when a datagram is
-        full), in order. Several MAVLink frames per UDP datagram is what ArduPilot does and
-        every MAVLink parser accepts; it saves most of the per-datagram cost at high speed."""
-        ep = self.endpoint
-        assert ep is not None
+        """A reply (to the link being served) or, outside a request, a message for every
+        link."""
+        if self._reply is not None:
+            self._send_on(self._reply, msg)
+        else:
+            for link in self.links:
+                self._send_on(link, msg)
+
+    def _send_on(self, link: _Link, msg: Any) -> None:
+        """Queue one message on one link; frames go out together at the next flush (or when a
+        datagram is full), in order. Several MAVLink frames per UDP datagram is what ArduPilot
+        does and every MAVLink parser accepts; it saves most of the per-datagram cost at high
+        speed."""
+        ep = link.endpoint
         frame = ep.encode(msg)
         if ep.tlog is not None:
             ep.tlog.write(frame)
-        if self._down is not None:  # the radio on the way out
+        if self._down is not None and ep is self.endpoint:  # the radio on the way out
             self._down.push(frame, self.vehicle.t_s)
             if self._down.next_release_s <= self.vehicle.t_s:
                 self._deliver_down()
             return
-        self._queue_frame(frame)
+        self._queue_frame(link, frame)
 
-    def _queue_frame(self, frame: bytes) -> None:
-        if len(self._out) + len(frame) > DATAGRAM_MAX_BYTES:
-            self._flush()
-        self._out += frame
-        self._out_count += 1
+    def _queue_frame(self, link: _Link, frame: bytes) -> None:
+        if len(link.out) + len(frame) > DATAGRAM_MAX_BYTES:
+            self._flush_link(link)
+        link.out += frame
+        link.count += 1
 
     def _send_all(self, messages: list[Any]) -> None:
         for msg in messages:
             self._send(msg)
 
+    def _send_streams(self, t_s: float) -> None:
+        """Each link's streams that are due, on that link."""
+        for link in self.links:
+            if t_s >= link.streams.next_due_s:
+                for msg in link.streams.due(t_s):
+                    self._send_on(link, msg)
+
     def _flush(self) -> None:
-        ep = self.endpoint
-        if ep is None or not self._out:
+        for link in self.links:
+            self._flush_link(link)
+
+    def _flush_link(self, link: _Link) -> None:
+        ep = link.endpoint
+        if not link.out:
             return
-        if ep.send_raw(bytes(self._out)):
-            ep.stats.sent += self._out_count
+        if ep.send_raw(bytes(link.out)):
+            ep.stats.sent += link.count
         else:
-            ep.stats.send_without_peer += self._out_count
-        self._out.clear()
-        self._out_count = 0
+            ep.stats.send_without_peer += link.count
+        link.out.clear()
+        link.count = 0
 
     async def _run(self) -> None:
         speed = self.config.speed
         vehicle, tel, stats = self.vehicle, self.telemetry, self.stats
         clock = time.perf_counter
+        links = self.links
+        if len(links) == 1:
+            def next_due() -> float:
+                return tel.next_due_s
+        else:
+            def next_due() -> float:
+                return min(link.streams.next_due_s for link in links)
         self._wall_start = wall0 = clock()
         self._sim_start = sim0 = vehicle.t_s
-        self._send_all(tel.due(vehicle.t_s))  # PX4 streams from boot
+        self._send_streams(vehicle.t_s)  # PX4 streams from boot
         self._flush()
         while True:
             self._drain_input()
@@ -352,8 +466,8 @@ class MockAutopilot:
                 vehicle.step(STEP_S)
                 if vehicle.outbox:
                     self._send_all(tel.statustexts())
-                if vehicle.t_s >= tel.next_due_s:
-                    self._send_all(tel.due(vehicle.t_s))
+                if vehicle.t_s >= next_due():
+                    self._send_streams(vehicle.t_s)
                 if up is not None and up.next_release_s <= vehicle.t_s:
                     self._deliver_up()
                 if down is not None and down.next_release_s <= vehicle.t_s:

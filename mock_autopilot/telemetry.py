@@ -61,6 +61,13 @@ class GeoOrigin:
         if not (math.isfinite(self.alt_amsl_m) and -500.0 <= self.alt_amsl_m <= 9000.0):
             raise ValueError(f"home altitude must be in [-500, 9000] m, got {self.alt_amsl_m!r}")
 
+    def local(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> np.ndarray:
+        """The local NED position of a geodetic one (flat earth; geodetic's inverse)."""
+        north = math.radians(lat_deg - self.lat_deg) * EARTH_RADIUS_M
+        east = math.radians(lon_deg - self.lon_deg) * EARTH_RADIUS_M * math.cos(
+            math.radians(self.lat_deg))
+        return np.array([north, east, self.alt_amsl_m - alt_amsl_m])
+
     def geodetic(self, pos_ned_m: np.ndarray) -> tuple[float, float, float]:
         """(lat_deg, lon_deg, alt_amsl_m) of a local NED position (flat earth)."""
         lat = self.lat_deg + math.degrees(float(pos_ned_m[0]) / EARTH_RADIUS_M)
@@ -81,46 +88,15 @@ def _clamp_int(value: float, lo: int, hi: int) -> int:
     return int(min(max(round(value), lo), hi))
 
 
-class Telemetry:
-    """Builds the messages and says which are due; the runner sends them."""
+class Streams:
+    """One link's streams: PX4 configures them per link (its mode's defaults, then
+    SET_MESSAGE_INTERVAL on that link alone)."""
 
-    def __init__(self, vehicle: Vehicle, origin: GeoOrigin, *, mav_type: int,
-                 sysid: int) -> None:
-        self.vehicle = vehicle
-        self.origin = origin
-        self.mav_type = mav_type
-        self.sysid = sysid
+    def __init__(self, telemetry: Telemetry, rates_hz: dict[int, float]) -> None:
+        self.telemetry = telemetry
         self.streams: dict[int, _Stream] = {
-            mid: _Stream(mid, 1.0 / hz, 1.0 / hz, 0.0) for mid, hz in DEFAULT_RATES_HZ.items()}
+            mid: _Stream(mid, 1.0 / hz, 1.0 / hz, 0.0) for mid, hz in rates_hz.items()}
         self.next_due_s = 0.0
-        self._builders: dict[int, Callable[[FlightState, float], Any]] = {
-            M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
-            M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
-            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
-            M.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
-            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
-            M.MAVLINK_MSG_ID_HIGHRES_IMU: self._highres_imu,
-            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
-            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
-            M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
-            M.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int,
-            M.MAVLINK_MSG_ID_TIMESYNC: self._timesync_request,
-            M.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
-            M.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._attitude_target,
-            M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
-            M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
-            M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
-        }
-        self._att_of: FlightState | None = None
-        self._att: tuple[np.ndarray, float, float, float] = (np.eye(3), 0.0, 0.0, 0.0)
-
-    def _attitude_of(self, s: FlightState) -> tuple[np.ndarray, float, float, float]:
-        """(R_ned_frd, roll, pitch, yaw) of a state, computed once per state."""
-        if s is not self._att_of:
-            rot = frames.rot_from_quat(s.q_ned_frd)
-            self._att = (rot, *frames.euler_from_rot(rot))
-            self._att_of = s
-        return self._att
 
     # -- rates ------------------------------------------------------------------------------
 
@@ -128,11 +104,11 @@ class Telemetry:
         """SET_MESSAGE_INTERVAL: -1 disables, 0 restores the default, > 0 sets (µs)."""
         if not math.isfinite(interval_us) or interval_us < -1:
             return DENIED
-        if msg_id not in self._builders:
+        if not self.telemetry.can_build(msg_id):
             return FAILED  # PX4: no such stream
         if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT and interval_us == -1:
             return DENIED  # PX4 always sends HEARTBEAT; only its rate may be changed here
-        t = self.vehicle.t_s
+        t = self.telemetry.vehicle.t_s
         stream = self.streams.get(msg_id)
         if stream is None:
             stream = self.streams[msg_id] = _Stream(msg_id, math.inf, None, t)
@@ -159,18 +135,17 @@ class Telemetry:
         stream = self.streams.get(msg_id)
         return 0.0 if stream is None or stream.interval_s is None else 1.0 / stream.interval_s
 
-    # -- output -----------------------------------------------------------------------------
-
     def due(self, t_s: float) -> list[Any]:
         """The messages due at sim time t_s (at most one per stream per call)."""
         out: list[Any] = []
-        state = self.vehicle.state
+        tel = self.telemetry
+        state = tel.vehicle.state
         soonest = math.inf
         for stream in self.streams.values():
             if stream.interval_s is None:
                 continue
             if stream.next_due_s <= t_s:
-                msg = self._builders[stream.msg_id](state, t_s)
+                msg = tel._builders[stream.msg_id](state, t_s)
                 if msg is not None:
                     out.append(msg)
                 stream.next_due_s += stream.interval_s
@@ -180,14 +155,100 @@ class Telemetry:
         self.next_due_s = soonest
         return out
 
+
+class Telemetry:
+    """Builds the messages and says which are due; the runner sends them."""
+
+    def __init__(self, vehicle: Vehicle, origin: GeoOrigin, *, mav_type: int,
+                 sysid: int, rates_hz: dict[int, float] | None = None) -> None:
+        self.vehicle = vehicle
+        self.origin = origin
+        self.mav_type = mav_type
+        self.sysid = sysid
+        self._builders: dict[int, Callable[[FlightState, float], Any]] = {
+            M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            M.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
+            M.MAVLINK_MSG_ID_HIGHRES_IMU: self._highres_imu,
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
+            M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
+            M.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int,
+            M.MAVLINK_MSG_ID_TIMESYNC: self._timesync_request,
+            M.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
+            M.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._attitude_target,
+            M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
+            M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            M.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
+        }
+        self._att_of: FlightState | None = None
+        self._att: tuple[np.ndarray, float, float, float] = (np.eye(3), 0.0, 0.0, 0.0)
+        #: the primary link's streams; ``current`` is the link whose request is being handled
+        self.primary = Streams(self, DEFAULT_RATES_HZ if rates_hz is None else rates_hz)
+        self.current = self.primary
+
+    @property
+    def streams(self) -> dict[int, _Stream]:
+        return self.primary.streams
+
+    @property
+    def next_due_s(self) -> float:
+        return self.primary.next_due_s
+
+    def set_interval(self, msg_id: int, interval_us: float) -> int:
+        """SET_MESSAGE_INTERVAL on the link being served (Streams.set_interval)."""
+        return self.current.set_interval(msg_id, interval_us)
+
+    def interval_us(self, msg_id: int) -> int:
+        return self.current.interval_us(msg_id)
+
+    def rate_hz(self, msg_id: int) -> float:
+        return self.current.rate_hz(msg_id)
+
+    def due(self, t_s: float) -> list[Any]:
+        """The primary link's messages due at sim time t_s."""
+        return self.primary.due(t_s)
+
+    def can_build(self, msg_id: int) -> bool:
+        return msg_id in self._builders
+
+    def _attitude_of(self, s: FlightState) -> tuple[np.ndarray, float, float, float]:
+        """(R_ned_frd, roll, pitch, yaw) of a state, computed once per state."""
+        if s is not self._att_of:
+            rot = frames.rot_from_quat(s.q_ned_frd)
+            self._att = (rot, *frames.euler_from_rot(rot))
+            self._att_of = s
+        return self._att
+
+    # -- output -----------------------------------------------------------------------------
+
     def statustexts(self) -> list[Any]:
-        """STATUSTEXT for everything the vehicle has said since the last call."""
-        texts = self.vehicle.outbox
-        if not texts:
+        """STATUSTEXT for everything the vehicle has said since the last call, and its mission
+        progress: MISSION_ITEM_REACHED and MISSION_CURRENT (for every link)."""
+        v = self.vehicle
+        texts, events = v.outbox, v.mission_events
+        if not texts and not events:
             return []
-        self.vehicle.outbox = []
-        return [M.MAVLink_statustext_message(s.severity, s.text.encode("ascii", "replace"), 0, 0)
-                for s in texts]
+        v.outbox, v.mission_events = [], []
+        out: list[Any] = [M.MAVLink_statustext_message(s.severity,
+                                                       s.text.encode("ascii", "replace"), 0, 0)
+                          for s in texts]
+        for kind, seq in events:
+            out.append(M.MAVLink_mission_item_reached_message(seq) if kind == "reached" else
+                       self._mission_current_of(seq))
+        return out
+
+    def _mission_current_of(self, seq: int) -> Any:
+        n = len(self.vehicle.legs)
+        return M.MAVLink_mission_current_message(
+            min(seq, max(n - 1, 0)), n,
+            M.MISSION_STATE_ACTIVE if n else M.MISSION_STATE_NO_MISSION, 0)
+
+    def _mission_current(self, s: FlightState, t: float) -> Any:
+        return self._mission_current_of(self.vehicle.mission_current)
 
     def build(self, msg_id: int) -> Any | None:
         """One message on request (REQUEST_MESSAGE); None if it cannot be produced."""

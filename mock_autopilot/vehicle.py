@@ -33,9 +33,10 @@ STATE_STANDBY, STATE_ACTIVE, STATE_CRITICAL = 3, 4, 5
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 FLAG_CUSTOM, FLAG_AUTO, FLAG_GUIDED, FLAG_STABILIZE, FLAG_MANUAL, FLAG_ARMED = 1, 4, 8, 16, 64, 128
 
-#: The modes the mock flies; PX4's others (MANUAL, ALTCTL, STABILIZED, ACRO need RC; MISSION,
-#: RTL, READY) are refused.
-SUPPORTED_MODES = (Px4Mode.OFFBOARD, Px4Mode.HOLD, Px4Mode.LAND, Px4Mode.TAKEOFF, Px4Mode.POSCTL)
+#: The modes the mock flies; PX4's others (MANUAL, ALTCTL, STABILIZED, ACRO need RC; READY) are
+#: refused.
+SUPPORTED_MODES = (Px4Mode.OFFBOARD, Px4Mode.HOLD, Px4Mode.LAND, Px4Mode.TAKEOFF, Px4Mode.POSCTL,
+                   Px4Mode.MISSION, Px4Mode.RTL)
 #: PX4's names in its "Switching to ... is currently not possible" messages.
 MODE_NAMES = {Px4Mode.MANUAL: "Manual", Px4Mode.ALTCTL: "Altitude", Px4Mode.POSCTL: "Position",
               Px4Mode.READY: "Ready", Px4Mode.TAKEOFF: "Takeoff", Px4Mode.HOLD: "Hold",
@@ -46,6 +47,21 @@ FORCE_MAGIC = 21196
 TAKEOFF_ACCEPT_M = 0.15  #: altitude error at which TAKEOFF is complete and HOLD takes over
 TAKEOFF_CHECK_STEPS = 10  #: steps between two looks at the altitude during TAKEOFF
 STATUSTEXT_REPEAT_S = 0.5  #: the same text is not repeated within this much sim time
+GUIDE_EVERY_STEPS = 20  #: MISSION and RTL recompute their setpoint at 50 Hz
+#: MAV_CMD values of the mission items flown (others are passed over)
+NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_LAND, NAV_TAKEOFF = 16, 20, 21, 22
+
+
+@dataclass(frozen=True, slots=True)
+class Leg:
+    """One mission item in local terms: where to go (NaN: keep that coordinate), how to
+    accept it and how long to stay."""
+
+    seq: int
+    command: int
+    pos_ned_m: tuple[float, float, float]
+    accept_m: float = math.nan  #: NaN: NAV_ACC_RAD
+    hold_s: float = 0.0
 
 
 class Core(Protocol):
@@ -94,6 +110,13 @@ class Vehicle:
         self._mode_target: PositionTarget | None = None
         self._takeoff_alt_m: float | None = None
         self._steps = 0
+        self.legs: list[Leg] = []  #: the mission, in local terms
+        self.mission_current = 0  #: the leg being flown (MISSION_CURRENT)
+        self.mission_events: list[tuple[str, int]] = []  #: ("reached" | "current", seq)
+        self._leg_phase = ""  #: MISSION: "climb" (a takeoff first), "go", "hold", "land"
+        self._leg_hold_until = 0.0
+        self._rtl_phase = ""  #: RTL: "climb", "return", "land"
+        self._rtl_z = 0.0  #: RTL: the return altitude (NED down)
         self._enter(self.nav_state)
 
     # -- queries (telemetry) ----------------------------------------------------------------
@@ -189,10 +212,28 @@ class Vehicle:
             self.say(SEV_CRITICAL, "Switching to Offboard is currently not possible")
             self.say(SEV_CRITICAL, "No offboard signal")
             return TEMPORARILY_REJECTED
+        if self.armed and mode == Px4Mode.MISSION and not self.legs:
+            self.say(SEV_CRITICAL, "Switching to Mission is currently not possible")
+            self.say(SEV_CRITICAL, "No valid mission available")
+            return TEMPORARILY_REJECTED
         if mode != self.user_mode or mode != self.nav_state:
             self.user_mode = mode
             self._update_nav()
         return ACCEPTED
+
+    def set_mission(self, legs: list[Leg]) -> None:
+        """A new mission (an upload completed); flying it starts at its first item."""
+        self.legs = list(legs)
+        self.mission_current = 0
+        self.mission_events.append(("current", 0))
+        if self.nav_state == Px4Mode.MISSION:
+            self._enter(Px4Mode.MISSION)
+
+    def set_mission_current(self, seq: int) -> None:
+        self.mission_current = seq
+        self.mission_events.append(("current", seq))
+        if self.nav_state == Px4Mode.MISSION:
+            self._enter(Px4Mode.MISSION)
 
     def takeoff(self, altitude_amsl_m: float | None, home_alt_amsl_m: float) -> int:
         """NAV_TAKEOFF: AUTO TAKEOFF to param7 (AMSL) if given, else MIS_TAKEOFF_ALT."""
@@ -245,6 +286,11 @@ class Vehicle:
         self._update_nav()
         if self.nav_state == Px4Mode.TAKEOFF and self._steps % TAKEOFF_CHECK_STEPS == 0:
             self._check_takeoff_done()
+        if self.armed and self._steps % GUIDE_EVERY_STEPS == 0:
+            if self.nav_state == Px4Mode.MISSION:
+                self._guide_mission()
+            elif self.nav_state == Px4Mode.RTL:
+                self._guide_rtl()
         self._target = self._request()
         self.core.step(dt_s, self._target)
 
@@ -302,9 +348,142 @@ class Vehicle:
             self._mode_target = takeoff_target(s, alt, gains, float(self.home_pos_ned_m[2]))
         elif mode == Px4Mode.LAND:
             self._mode_target = land_target(s, gains)
-        else:  # HOLD, POSCTL; OFFBOARD uses it until its first setpoint
+        else:  # HOLD, POSCTL, and MISSION and RTL until they guide; OFFBOARD until a setpoint
             self._mode_target = hold_target(s, gains)
+        if mode == Px4Mode.MISSION:
+            self._leg_phase = ""
+        if mode == Px4Mode.RTL:
+            self._rtl_phase = ""
         self.core.reset_integrators()
+
+    # -- MISSION and RTL (PX4 navigator, simplified: straight legs at MPC_XY_CRUISE) ----------
+
+    def _goto(self, goal_ned: np.ndarray, speed_m_s: float) -> PositionTarget:
+        """A setpoint that carries the vehicle towards goal at about speed: the position P loop
+        sees a point speed / MPC_XY_P ahead (a carrot), never past the goal."""
+        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        gains = self.params.flight_gains()
+        d = goal_ned - pos
+        reach_xy = speed_m_s / max(gains.mpc_xy_p, 1e-3)
+        dist_xy = math.hypot(d[0], d[1])
+        carrot = goal_ned.copy()
+        if dist_xy > reach_xy:
+            carrot[:2] = pos[:2] + d[:2] * (reach_xy / dist_xy)
+        nan3 = np.full(3, math.nan)
+        return PositionTarget(carrot, nan3, nan3, math.nan, math.nan)
+
+    def _arrived(self, goal_ned: np.ndarray, accept_m: float) -> bool:
+        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        return (math.hypot(goal_ned[0] - pos[0], goal_ned[1] - pos[1]) <= accept_m
+                and abs(goal_ned[2] - pos[2]) <= self.params.getf("NAV_MC_ALT_RAD"))
+
+    def _leg_goal(self, leg: Leg) -> np.ndarray:
+        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        goal = np.array(leg.pos_ned_m, dtype=float)
+        return np.where(np.isfinite(goal), goal, pos)
+
+    def _guide_mission(self) -> None:
+        """Fly the current leg; on arrival say MISSION_ITEM_REACHED and go to the next."""
+        legs = self.legs
+        if self.mission_current >= len(legs):
+            return
+        leg = legs[self.mission_current]
+        gains = self.params.flight_gains()
+        cruise = self.params.getf("MPC_XY_CRUISE")
+        home_z = float(self.home_pos_ned_m[2])
+        if leg.command == NAV_RETURN_TO_LAUNCH:
+            self._reached(leg)
+            self.user_mode = Px4Mode.RTL
+            self._update_nav()
+            return
+        if leg.command not in (NAV_WAYPOINT, NAV_TAKEOFF, NAV_LAND):
+            self._reached(leg)  # not a navigation item the mock flies: passed over
+            self._next_leg()
+            return
+        goal = self._leg_goal(leg)
+        on_ground = self.core.landed or self._leg_phase == "climb"
+        if on_ground and leg.command != NAV_LAND:  # PX4 takes off first, over where it is
+            pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+            alt = max(self.params.getf("MIS_TAKEOFF_ALT"), home_z - float(goal[2]))
+            climb = np.array([pos[0], pos[1], home_z - alt])
+            if leg.command == NAV_TAKEOFF:
+                climb[:2] = goal[:2]
+            self._leg_phase = "climb"
+            self._mode_target = takeoff_target(self.core.state, alt, gains, home_z)
+            if abs(float(pos[2]) - climb[2]) < max(TAKEOFF_ACCEPT_M, self.params.getf(
+                    "NAV_MC_ALT_RAD")):
+                self._leg_phase = "go"
+                if leg.command == NAV_TAKEOFF:
+                    self._reached(leg)
+                    self._next_leg()
+            return
+        if leg.command == NAV_TAKEOFF:  # airborne already: a takeoff item is a climb to it
+            goal[:2] = np.asarray(self.core.state.pos_ned_m, dtype=float)[:2]
+        if leg.command == NAV_LAND:
+            if self._leg_phase != "land":
+                goal[2] = float(self.core.state.pos_ned_m[2])  # go there at this altitude
+                if self._arrived(goal, self._accept(leg)):
+                    self._leg_phase = "land"
+                    self._mode_target = land_target(self.core.state, gains)
+                else:
+                    self._mode_target = self._goto(goal, cruise)
+            return  # landing: the auto-disarm ends the mission
+        if self._leg_phase == "hold":
+            if self.t_s >= self._leg_hold_until:
+                self._next_leg()
+            return
+        self._mode_target = self._goto(goal, cruise)
+        if self._arrived(goal, self._accept(leg)):
+            self._reached(leg)
+            if leg.hold_s > 0.0:
+                self._leg_phase, self._leg_hold_until = "hold", self.t_s + leg.hold_s
+            else:
+                self._next_leg()
+
+    def _accept(self, leg: Leg) -> float:
+        return leg.accept_m if leg.accept_m > 0.0 else self.params.getf("NAV_ACC_RAD")
+
+    def _reached(self, leg: Leg) -> None:
+        self.mission_events.append(("reached", leg.seq))
+
+    def _next_leg(self) -> None:
+        self._leg_phase = ""
+        self.mission_current += 1
+        if self.mission_current >= len(self.legs):  # PX4: loiter at the last point
+            self.mission_current = max(len(self.legs) - 1, 0)
+            self.say(SEV_INFO, "Mission finished, loitering")
+            self.user_mode = Px4Mode.HOLD
+            self._update_nav()
+            return
+        self.mission_events.append(("current", self.mission_current))
+
+    def _guide_rtl(self) -> None:
+        """PX4 RTL: climb to RTL_RETURN_ALT (if below), fly home at that altitude, land."""
+        gains = self.params.flight_gains()
+        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        home = np.asarray(self.home_pos_ned_m, dtype=float)
+        if self._rtl_phase == "land":
+            return
+        if self.core.landed:
+            return
+        return_z = min(float(pos[2]), float(home[2]) - self.params.getf("RTL_RETURN_ALT"))
+        if self._rtl_phase == "":
+            self._rtl_phase = "climb"
+            self.say(SEV_INFO, "RTL: start return at "
+                     f"{float(home[2]) - return_z:.0f} m above home")
+        if self._rtl_phase == "climb":
+            goal = np.array([pos[0], pos[1], return_z])
+            self._mode_target = self._goto(goal, self.params.getf("MPC_XY_CRUISE"))
+            if abs(float(pos[2]) - return_z) <= self.params.getf("NAV_MC_ALT_RAD"):
+                self._rtl_phase = "return"
+                self._rtl_z = return_z
+            return
+        goal = np.array([home[0], home[1], self._rtl_z])
+        self._mode_target = self._goto(goal, self.params.getf("MPC_XY_CRUISE"))
+        if math.hypot(goal[0] - pos[0], goal[1] - pos[1]) <= 1.0:
+            self._rtl_phase = "land"
+            self._mode_target = land_target(self.core.state, gains)
+            self.say(SEV_INFO, "RTL: land at home")
 
     def _check_takeoff_done(self) -> None:
         """PX4 switches to loiter over the takeoff point once the altitude is reached."""

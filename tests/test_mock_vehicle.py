@@ -175,9 +175,17 @@ def test_takeoff_then_hold_then_land_and_auto_disarm() -> None:
 
 def test_unsupported_modes_are_refused() -> None:
     rig = Rig()
-    assert rig.vehicle.set_mode(Px4Mode.MISSION) == TEMPORARILY_REJECTED
-    assert rig.vehicle.set_mode(Px4Mode.STABILIZED) == TEMPORARILY_REJECTED
+    assert rig.vehicle.set_mode(Px4Mode.STABILIZED) == TEMPORARILY_REJECTED  # needs RC
     assert rig.vehicle.nav_state == Px4Mode.HOLD
+    assert rig.vehicle.arm(True) == 0
+    assert rig.vehicle.set_mode(Px4Mode.MISSION) == TEMPORARILY_REJECTED  # armed, no mission
+    assert rig.vehicle.nav_state == Px4Mode.HOLD
+
+
+def test_modes_change_while_disarmed_as_px4_allows() -> None:
+    rig = Rig()
+    for mode in (Px4Mode.MISSION, Px4Mode.RTL, Px4Mode.POSCTL, Px4Mode.OFFBOARD, Px4Mode.HOLD):
+        assert rig.vehicle.set_mode(mode) == 0 and rig.vehicle.nav_state == mode
 
 
 # -- setpoint decoding --------------------------------------------------------------------------

@@ -1,0 +1,149 @@
+"""Missions on the mock as PX4 serves them: upload, download and clear of the mission, fence
+and rally lists, then AUTO.MISSION flown to the end with MISSION_ITEM_REACHED, RTL home and the
+auto-disarm."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import pytest
+from pymavlink.dialects.v20 import common as M
+from test_mock_links import Client, until
+
+from mavio import Px4Mode, open_endpoint
+from mock_autopilot.runner import MockAutopilot, MockConfig
+from mock_autopilot.telemetry import GeoOrigin
+
+HOME = GeoOrigin()
+
+
+def waypoints(n: int = 4, alt_m: float = 8.0) -> list[tuple[float, float, float]]:
+    """A square-ish path of n points about 15 m apart (lat, lon, relative alt)."""
+    out = []
+    for k in range(n):
+        north, east = 15.0 * (1 + (k % 2)), 15.0 * (k // 2)
+        lat = HOME.lat_deg + math.degrees(north / 6371000.0)
+        lon = HOME.lon_deg + math.degrees(east / (6371000.0 * math.cos(math.radians(
+            HOME.lat_deg))))
+        out.append((lat, lon, alt_m))
+    return out
+
+
+def item(seq: int, lat: float, lon: float, alt: float, command: int = M.MAV_CMD_NAV_WAYPOINT,
+         mission_type: int = 0, accept_m: float = 1.0) -> object:
+    return M.MAVLink_mission_item_int_message(
+        1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, 0, 1, 0.0, accept_m, 0.0,
+        math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), alt, mission_type)
+
+
+async def upload(c: Client, items: list[object], mission_type: int = 0) -> int:
+    """The client side of a mission upload; returns the MISSION_ACK result."""
+    start = len(c.got)
+    c.ep.send(M.MAVLink_mission_count_message(1, 1, len(items), mission_type))
+    served: set[int] = set()
+    async with asyncio.timeout(10.0):
+        while True:
+            for _, m in c.got[start:]:
+                if m.get_type() == "MISSION_REQUEST_INT" and m.seq not in served:
+                    served.add(m.seq)
+                    c.ep.send(items[m.seq])
+                if m.get_type() == "MISSION_ACK" and m.mission_type == mission_type:
+                    return int(m.type)
+            start = len(c.got)
+            await asyncio.sleep(0.01)  # waiting on the mock's next request
+
+
+async def download(c: Client, mission_type: int = 0) -> list[object]:
+    start = len(c.got)
+    c.ep.send(M.MAVLink_mission_request_list_message(1, 1, mission_type))
+    await until(lambda: any(m.get_type() == "MISSION_COUNT" for _, m in c.got[start:]))
+    count = next(m.count for _, m in c.got[start:] if m.get_type() == "MISSION_COUNT")
+    out = []
+    for seq in range(count):
+        mark = len(c.got)
+        c.ep.send(M.MAVLink_mission_request_int_message(1, 1, seq, mission_type))
+        await until(lambda: any(m.get_type() == "MISSION_ITEM_INT" and m.seq == seq
+                                for _, m in c.got[mark:]))
+        out.append(next(m for _, m in c.got[mark:] if m.get_type() == "MISSION_ITEM_INT"))
+    c.ep.send(M.MAVLink_mission_ack_message(1, 1, M.MAV_MISSION_ACCEPTED, mission_type))
+    return out
+
+
+async def command(c: Client, cmd: int, *params: float) -> int:
+    mark = len(c.got)
+    p = list(params) + [0.0] * (7 - len(params))
+    c.ep.send(M.MAVLink_command_long_message(1, 1, cmd, 0, *p))
+    await until(lambda: any(m.get_type() == "COMMAND_ACK" and m.command == cmd
+                            for _, m in c.got[mark:]))
+    return next(m.result for _, m in c.got[mark:]
+                if m.get_type() == "COMMAND_ACK" and m.command == cmd)
+
+
+@pytest.mark.asyncio
+async def test_mission_fence_and_rally_lists_upload_download_and_clear() -> None:
+    async with MockAutopilot(MockConfig(speed=2.0)) as mock:
+        c = Client(await open_endpoint(mock.url, source_system=255, source_component=190))
+        try:
+            wps = waypoints()
+            assert await upload(c, [item(k, *w) for k, w in enumerate(wps)]) == \
+                M.MAV_MISSION_ACCEPTED
+            got = await download(c)
+            assert [(m.seq, m.command, m.x, m.y, m.z) for m in got] == [
+                (k, M.MAV_CMD_NAV_WAYPOINT, int(round(w[0] * 1e7)), int(round(w[1] * 1e7)),
+                 w[2]) for k, w in enumerate(wps)]
+            fence = [item(k, *w, command=M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                          mission_type=1) for k, w in enumerate(wps)]
+            assert await upload(c, fence, mission_type=1) == M.MAV_MISSION_ACCEPTED
+            assert len(await download(c, 1)) == 4 and len(await download(c, 2)) == 0
+            assert len(await download(c)) == 4  # the fence did not touch the mission
+            mark = len(c.got)
+            c.ep.send(M.MAVLink_mission_clear_all_message(1, 1, 1))
+            await until(lambda: any(m.get_type() == "MISSION_ACK" for _, m in c.got[mark:]))
+            assert len(await download(c, 1)) == 0 and len(await download(c)) == 4
+            # an item out of sequence is asked for again; a foreign upload item is denied
+            mark = len(c.got)
+            c.ep.send(M.MAVLink_mission_count_message(1, 1, 2, 0))
+            c.ep.send(item(1, *wps[1]))
+            await until(lambda: sum(m.get_type() == "MISSION_REQUEST_INT" and m.seq == 0
+                                    for _, m in c.got[mark:]) >= 2)
+        finally:
+            await c.close()
+
+
+@pytest.mark.asyncio
+async def test_a_mission_is_flown_to_the_end_then_rtl_lands_home_and_disarms() -> None:
+    params = {"RTL_RETURN_ALT": 12.0, "MPC_XY_CRUISE": 5.0}
+    async with MockAutopilot(MockConfig(speed=10.0, autopilot_params=params)) as mock:
+        c = Client(await open_endpoint(mock.url, source_system=255, source_component=190))
+        try:
+            wps = waypoints()
+            assert await upload(c, [item(k, *w) for k, w in enumerate(wps)]) == \
+                M.MAV_MISSION_ACCEPTED
+            await until(lambda: mock.vehicle.state.heading_valid)
+            assert await command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+            assert await command(c, M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_ACCEPTED
+            assert mock.vehicle.nav_state == Px4Mode.MISSION
+            await until(lambda: c.seen("MISSION_ITEM_REACHED") >= 4, timeout_s=60.0)
+            reached = [m.seq for _, m in c.got if m.get_type() == "MISSION_ITEM_REACHED"]
+            assert reached == [0, 1, 2, 3]
+            await until(lambda: mock.vehicle.nav_state == Px4Mode.HOLD, timeout_s=10.0)
+            ned = HOME.local(*wps[3][:2], HOME.alt_amsl_m + wps[3][2])
+            pos = mock.vehicle.state.pos_ned_m
+            assert math.hypot(pos[0] - ned[0], pos[1] - ned[1]) < 2.0  # at the last point
+            assert abs(pos[2] - ned[2]) < 1.0
+            assert await command(c, M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
+            peak = [0.0]
+
+            def home_and_disarmed() -> bool:
+                peak[0] = max(peak[0], -float(mock.vehicle.state.pos_ned_m[2]))
+                return not mock.vehicle.armed
+
+            await until(home_and_disarmed, timeout_s=90.0)
+            pos = mock.vehicle.state.pos_ned_m
+            assert math.hypot(pos[0], pos[1]) < 1.5 and mock.vehicle.core.landed
+            assert peak[0] >= 11.0  # it climbed to RTL_RETURN_ALT on the way
+            currents = [m.seq for _, m in c.got if m.get_type() == "MISSION_CURRENT"]
+            assert currents[-3:] == [1, 2, 3] or {1, 2, 3} <= set(currents)
+        finally:
+            await c.close()
