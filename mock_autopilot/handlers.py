@@ -143,7 +143,11 @@ class Handlers:
     def _mission(self, msg: Any) -> None:
         """The mission protocol (mock_autopilot.mission); a completed mission upload is handed
         to the vehicle in local terms."""
-        if not self._for_me(msg):
+        # PX4's CHECK_SYSID_COMPID_MISSION: our system or 0, and our component, 0 or the
+        # mission planner's (190)
+        if msg.target_system not in (0, self.sysid) or msg.target_component not in (
+                0, self.compid, M.MAV_COMP_ID_MISSIONPLANNER):
+            self.stats.count("foreign_target", msg.get_type())
             return
         store = self.mission
         version = store.version
