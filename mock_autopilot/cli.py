@@ -144,6 +144,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "others). With --udp/--connect, links beside that one. With none of the "
                    "three: PX4 SITL's two links, onboard (bind 14580+i, send to 14540+i) and "
                    "GCS (bind 18570+i, send to 14550)")
+    p.add_argument("--lint", action="store_true",
+                   help="report client messages PX4 accepts but that are likely bugs (thrust "
+                   "outside [0, 1], a non-unit quaternion, SET_ATTITUDE_TARGET ignoring thrust, "
+                   "setpoints below 2 Hz) in STATUSTEXT and in the summary")
     p.add_argument("--instance", "-i", metavar="I", type=number(0, 255, integer=True),
                    default=0, help="PX4 SITL instance: port offsets and MAV_SYS_ID 1+I "
                    "(default 0)")
@@ -257,6 +261,7 @@ def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> M
     try:
         return MockConfig(link=link, lock_peer=lock, speed=args.speed,
                           link_local_port=local_port, extra_links=tuple(extra),
+                          lint=args.lint,
                           vehicle=vehicle,
                           autopilot_params=params.autopilot if params else {},
                           params_source=params.source if params else "",
@@ -317,6 +322,9 @@ async def serve(config: MockConfig, duration_s: float | None = None) -> int:
           f" tx {c.get('sent', 0)} bad {c.get('bad_frames', 0)} rejected "
           f"{c.get('rejected_setpoints', 0)} foreign {c.get('foreign_target', 0)}"
           + (f", log {mock.tlog_path}" if mock.tlog_path else ""), file=sys.stderr, flush=True)
+    for kind, finding in c.get("lint", {}).items():
+        print(f"{PROG}: lint: {kind}: {finding['count']} message(s), e.g. {finding['example']}",
+              file=sys.stderr, flush=True)
     return code
 
 

@@ -26,7 +26,8 @@ from mock_autopilot.mission import MissionStore
 from mock_autopilot.telemetry import GeoOrigin, Telemetry
 from mock_autopilot.vehicle import (ACCEPTED, DENIED, FLAG_AUTO, FLAG_CUSTOM, FLAG_GUIDED,
                                     FLAG_MANUAL, FLAG_STABILIZE, FORCE_MAGIC, NAV_WAYPOINT,
-                                    SEV_CRITICAL, SEV_INFO, TEMPORARILY_REJECTED, UNSUPPORTED,
+                                    SEV_CRITICAL, SEV_INFO, SEV_WARNING, TEMPORARILY_REJECTED,
+                                    UNSUPPORTED,
                                     Leg, SetpointKind, Vehicle)
 from quadmodel import frames
 
@@ -38,7 +39,10 @@ MAX_POS_M = 1.0e4
 MAX_VEL_M_S = 100.0
 MAX_ACC_M_S2 = 100.0
 MAX_RATE_RAD_S = 50.0
-Q_NORM_TOL = 0.1
+Q_NORM_TOL = 1e-3  #: --lint: a quaternion whose norm is further than this from 1
+Q_NORM_MIN = 1e-6  #: a quaternion this short cannot be normalized: rejected
+SETPOINT_MIN_HZ = 2.0  #: PX4: offboard needs setpoints faster than this
+LINT_REPEAT_S = 5.0  #: a lint finding of one kind is said at most this often
 
 # SET_ATTITUDE_TARGET type_mask (ATTITUDE_TARGET_TYPEMASK)
 ATT_ROLL_RATE_IGNORE, ATT_PITCH_RATE_IGNORE, ATT_YAW_RATE_IGNORE = 1, 2, 4
@@ -76,7 +80,8 @@ class Handlers:
     def __init__(self, vehicle: Vehicle, params: pm.ParamStore, telemetry: Telemetry,
                  origin: GeoOrigin, *, sysid: int, compid: int,
                  send: Callable[[Any], object],
-                 setup_signing: Callable[[bytes, int], bool] | None = None) -> None:
+                 setup_signing: Callable[[bytes, int], bool] | None = None,
+                 lint: bool = False) -> None:
         self.vehicle = vehicle
         self._setup_signing_cb = setup_signing
         self.params = params
@@ -86,6 +91,10 @@ class Handlers:
         self.compid = compid
         self.send = send
         self.stats = InputStats()
+        self.lint_enabled = lint
+        self.lint_findings: dict[str, dict[str, object]] = {}  #: kind -> count, example
+        self._lint_said: dict[str, float] = {}
+        self._last_setpoint_s = -math.inf
         self._dispatch: dict[str, Callable[[Any], None]] = {
             "COMMAND_LONG": self._command_long,
             "COMMAND_INT": self._command_int,
@@ -333,13 +342,16 @@ class Handlers:
             # the codec has no thrust_body extension to read it from
             self._reject("SET_ATTITUDE_TARGET: thrust_body not supported")
             return
-        if mask & ATT_THROTTLE_IGNORE:  # PX4#27627: no thrust, no keep-alive
-            self.stats.count("ignored_setpoints", "SET_ATTITUDE_TARGET: no thrust")
-            return
         thrust = float(msg.thrust)
-        if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
-            self._reject("SET_ATTITUDE_TARGET: thrust not in [0, 1]")
+        if mask & ATT_THROTTLE_IGNORE:  # PX4 v1.14-1.16: a keep-alive all the same, thrust 0
+            self.lint("throttle_ignore", "SET_ATTITUDE_TARGET ignores thrust (bit 64): PX4 "
+                      "v1.14-1.16 flies thrust 0")
+            thrust = 0.0
+        if not math.isfinite(thrust):
+            self._reject("SET_ATTITUDE_TARGET: thrust not finite")
             return
+        if not 0.0 <= thrust <= 1.0:  # PX4 passes it on; the allocation saturates it
+            self.lint("thrust_range", f"SET_ATTITUDE_TARGET thrust {thrust:.2f} outside [0, 1]")
         yaw_rate_used = not mask & ATT_YAW_RATE_IGNORE
         rates = np.array([msg.body_roll_rate, msg.body_pitch_rate,
                           msg.body_yaw_rate if yaw_rate_used else 0.0], dtype=float)
@@ -356,12 +368,36 @@ class Handlers:
         if use_att:
             q = np.array(msg.q, dtype=float)
             norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
-            if not (math.isfinite(norm) and abs(norm - 1.0) <= Q_NORM_TOL):
-                self._reject("SET_ATTITUDE_TARGET: quaternion not finite or not unit")
+            if not (math.isfinite(norm) and norm > Q_NORM_MIN):
+                self._reject("SET_ATTITUDE_TARGET: quaternion not finite or zero")
                 return
+            if abs(norm - 1.0) > Q_NORM_TOL:  # PX4 copies it; its attitude control normalizes
+                self.lint("quaternion_norm", f"SET_ATTITUDE_TARGET quaternion norm {norm:.3f}")
             q = q / norm
             kind = "attitude"
+        self._setpoint_rate_lint()
         self.vehicle.offboard_setpoint(kind, AttitudeTarget(q, rates, thrust))
+
+    def lint(self, kind: str, text: str) -> None:
+        """A client message PX4 accepts but that is likely a bug: counted, and with --lint said
+        in STATUSTEXT (once per kind every LINT_REPEAT_S) and in the summary."""
+        if not self.lint_enabled:
+            return
+        entry = self.lint_findings.setdefault(kind, {"count": 0, "example": text})
+        entry["count"] = int(entry["count"]) + 1
+        t = self.vehicle.t_s
+        if t - self._lint_said.get(kind, -math.inf) >= LINT_REPEAT_S:
+            self._lint_said[kind] = t
+            self.vehicle.say(SEV_WARNING, f"lint: {text}")
+
+    def _setpoint_rate_lint(self) -> None:
+        """PX4 wants offboard setpoints faster than 2 Hz: a longer gap in a stream is flagged."""
+        t = self.vehicle.t_s
+        gap = t - self._last_setpoint_s
+        if 1.0 / SETPOINT_MIN_HZ < gap < self.params.getf("COM_OF_LOSS_T") * 5.0:
+            self.lint("setpoint_rate", f"offboard setpoints {gap:.2f} s apart (PX4 wants "
+                      f"> {SETPOINT_MIN_HZ:g} Hz)")
+        self._last_setpoint_s = t
 
     def _set_position_target_local_ned(self, msg: Any) -> None:
         """PX4 handle_message_set_position_target_local_ned (notes 5.2)."""
@@ -410,6 +446,7 @@ class Handlers:
             return
         kind: SetpointKind = ("position" if present[0] else
                               "velocity" if present[1] else "acceleration")
+        self._setpoint_rate_lint()
         self.vehicle.offboard_setpoint(kind, PositionTarget(pos, vel, acc, yaw, yaw_rate))
 
     # -- parameters ---------------------------------------------------------------------------

@@ -97,6 +97,8 @@ class MockConfig:
     #: more links beside ``link`` (the onboard one): each with its own streams, peers and
     #: SET_MESSAGE_INTERVAL; messages not for the mock are forwarded between links (PX4 -f)
     extra_links: tuple[LinkSpec, ...] = ()
+    #: report client messages that PX4 accepts but that are likely bugs (STATUSTEXT, summary)
+    lint: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and 0.0 < self.speed <= 1000.0):
@@ -210,7 +212,7 @@ class MockAutopilot:
                                              timestamp_file=cfg.signing_timestamp_file)
         self.handlers = Handlers(self.vehicle, self.params, self.telemetry, cfg.home,
                                  sysid=self.sysid, compid=self.compid, send=self._send,
-                                 setup_signing=self._setup_signing)
+                                 setup_signing=self._setup_signing, lint=cfg.lint)
         self._task = asyncio.create_task(self._run(), name="mock-autopilot")
         return self
 
@@ -305,6 +307,8 @@ class MockAutopilot:
                        unsupported_commands=h.unsupported_commands, own_echo=h.own_echo,
                        malformed=h.malformed, rejected_setup_signing=h.rejected_setup_signing,
                        reasons=dict(h.reasons))
+            if self.config.lint:
+                out["lint"] = {k: dict(v) for k, v in self.handlers.lint_findings.items()}
         out.update(sim_time_s=self.vehicle.t_s, steps=self.stats.steps, slips=self.stats.slips,
                    achieved_speed=self.achieved_speed, step_cost_us=self.step_cost_us)
         if self.link.active:

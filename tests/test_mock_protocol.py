@@ -168,8 +168,8 @@ async def test_offboard_needs_a_setpoint_stream(start: Start) -> None:
     assert await client.arm() == M.MAV_RESULT_ACCEPTED
     assert await client.set_mode(6) == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("Offboard" in t for t in client.texts)
-    # thrust ignored and no thrust_body: not a keep-alive (PX4#27627)
-    client.setpoint = lambda: attitude_target(0.0, mask=0b111 | 64)
+    # rates and attitude both ignored: not a keep-alive
+    client.setpoint = lambda: attitude_target(0.2, mask=0b11 | 128)
     await client.wait_sim(0.3)
     assert await client.set_mode(6) == M.MAV_RESULT_TEMPORARILY_REJECTED
     client.setpoint = lambda: attitude_target(0.2)
@@ -424,7 +424,7 @@ async def test_garbage_and_nan_input_survive(start: Start) -> None:
     for raw in (good[:10], good[:-1], bytes(corrupted), bytes(unknown), b"\xfd" * 40, b""):
         client.ep.send_raw(raw)
     hostile = [
-        attitude_target(NAN), attitude_target(2.0), attitude_target(0.5, (NAN, 0, 0, 0)),
+        attitude_target(NAN), attitude_target(math.inf), attitude_target(0.5, (NAN, 0, 0, 0)),
         attitude_target(0.5, (0.0, 0.0, 0.0, 0.0)),
         M.MAVLink_set_attitude_target_message(0, 1, 1, 0, [1, 0, 0, 0], 0, 0, math.inf, 0.5),
         position_hold((NAN, 0.0, -2.0)), position_hold((1e9, 0.0, -2.0)),
@@ -452,3 +452,37 @@ async def test_garbage_and_nan_input_survive(start: Start) -> None:
     lpn = await client.wait_type("LOCAL_POSITION_NED")
     p = np.array([lpn.x, lpn.y, lpn.z])
     assert np.all(np.isfinite(p)) and np.linalg.norm(p - pos) < 0.5
+
+
+@pytest.mark.asyncio
+async def test_lint_reports_what_px4_flies_but_is_likely_a_bug(start: Start) -> None:
+    """Thrust 1.3 is flown as PX4 v1.14-1.16 flies it (passed on, the allocation saturates it:
+    full thrust, the vehicle climbs) and --lint reports it; so are a non-unit quaternion and
+    setpoints slower than 2 Hz."""
+    client, mock = await start(lint=True)
+    pos = await take_off(client)
+    client.setpoint = lambda: attitude_target(0.5)
+    await client.wait_sim(0.5)
+    assert await client.set_mode(6) == M.MAV_RESULT_ACCEPTED
+    client.setpoint = lambda: attitude_target(1.3)
+    await client.wait_sim(1.0)
+    climb = -(pos_of(client)[2] - pos[2])
+    assert climb > 1.0, climb  # at full thrust, not refused: PX4 would climb too
+    assert mock.vehicle.nav_state == Px4Mode.OFFBOARD and not mock.vehicle.failsafe
+    client.setpoint = lambda: attitude_target(0.5, (0.9, 0.0, 0.0, 0.0))
+    await client.wait_sim(0.5)
+    client.setpoint_period_ms = 700  # 1.4 Hz: still within COM_OF_LOSS_T, but below 2 Hz
+    await client.wait_sim(2.5)
+    found = mock.counters()["lint"]
+    assert {"thrust_range", "quaternion_norm", "setpoint_rate"} <= set(found), found
+    assert "1.30 outside [0, 1]" in found["thrust_range"]["example"]
+    assert any(t.startswith("lint: SET_ATTITUDE_TARGET thrust 1.30") for t in client.texts)
+
+
+@pytest.mark.asyncio
+async def test_without_lint_nothing_is_reported(start: Start) -> None:
+    client, mock = await start()
+    client.setpoint = lambda: attitude_target(1.3)
+    await client.wait_sim(0.5)
+    assert "lint" not in mock.counters()
+    assert not any(t.startswith("lint:") for t in client.texts)

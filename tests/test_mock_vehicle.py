@@ -199,12 +199,23 @@ def test_set_attitude_target_decoding() -> None:
     assert req.rates_frd_rad_s.tolist() == pytest.approx([0.0, 0.0, 0.3])
     stats = rig.handlers.stats
     rig.feed(att(0.4, mask=7 | 32))  # thrust_body: not decodable here
-    rig.feed(att(0.4, mask=7 | 64))  # no thrust: not a keep-alive
     rig.feed(att(0.4, mask=128 | 1 | 2))  # neither attitude nor rates
     rig.feed(att(0.4, target=2))
-    assert (stats.rejected_setpoints, stats.ignored_setpoints, stats.foreign_target) == (1, 2, 1)
-    rig.feed(att(0.4, q=(0.5, 0.0, 0.0, 0.0)))
-    rig.feed(att(-0.1))
+    assert (stats.rejected_setpoints, stats.ignored_setpoints, stats.foreign_target) == (1, 1, 1)
+    rig.feed(att(0.4, q=(0.0, 0.0, 0.0, 0.0)))  # cannot be normalized
+    rig.feed(att(math.nan))
+    assert stats.rejected_setpoints == 3
+    # what PX4 v1.14-1.16 accepts: flown as PX4 flies it
+    rig.feed(att(0.4, mask=7 | 64))  # thrust ignored: a keep-alive, thrust 0
+    req = rig.vehicle.offboard_request
+    assert isinstance(req, AttitudeTarget) and req.thrust_norm == 0.0
+    rig.feed(att(1.3))  # passed on: the allocation saturates it
+    req = rig.vehicle.offboard_request
+    assert isinstance(req, AttitudeTarget) and req.thrust_norm == pytest.approx(1.3)
+    rig.feed(att(0.4, q=(0.5, 0.0, 0.0, 0.0)))  # copied; attitude control normalizes it
+    req = rig.vehicle.offboard_request
+    assert isinstance(req, AttitudeTarget) and req.q_ned_frd is not None
+    assert req.q_ned_frd.tolist() == pytest.approx([1.0, 0.0, 0.0, 0.0])
     assert stats.rejected_setpoints == 3
 
 
