@@ -489,6 +489,11 @@ class Handlers:
             self.vehicle.say(SEV_CRITICAL, f"[pm] unknown param: {name}"[:50])
             self.stats.count("unknown_messages", "PARAM_SET: unknown name")
             return
+        wire_type = M.MAV_PARAM_TYPE_INT32 if defn.type == "INT32" else M.MAV_PARAM_TYPE_REAL32
+        if int(msg.param_type) != wire_type:  # PX4: "param types mismatch", the set is dropped
+            self.vehicle.say(SEV_CRITICAL, f"param types mismatch param: {name}"[:50])
+            self.stats.count("rejected_setpoints", "PARAM_SET: param_type mismatch")
+            return
         try:
             self.params.set(name, pm.decode_wire(defn, float(msg.param_value)))
         except pm.ParamError as exc:

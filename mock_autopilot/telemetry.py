@@ -101,13 +101,14 @@ class Streams:
     # -- rates ------------------------------------------------------------------------------
 
     def set_interval(self, msg_id: int, interval_us: float) -> int:
-        """SET_MESSAGE_INTERVAL: -1 disables, 0 restores the default, > 0 sets (µs)."""
+        """SET_MESSAGE_INTERVAL: -1 disables, 0 restores the default, > 0 sets (µs), as PX4's
+        MavlinkReceiver::set_message_interval (which refuses HEARTBEAT)."""
         if not math.isfinite(interval_us) or interval_us < -1:
             return DENIED
         if not self.telemetry.can_build(msg_id):
             return FAILED  # PX4: no such stream
-        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT and interval_us == -1:
-            return DENIED  # PX4 always sends HEARTBEAT; only its rate may be changed here
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            return FAILED  # PX4 set_message_interval: HEARTBEAT is neither stopped nor changed
         t = self.telemetry.vehicle.t_s
         stream = self.streams.get(msg_id)
         if stream is None:

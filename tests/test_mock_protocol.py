@@ -75,10 +75,13 @@ async def take_off(client: Client, alt_m: float = 2.5) -> np.ndarray:
     return pos
 
 
-async def fast_heartbeat(client: Client) -> None:
-    """HEARTBEAT at 20 Hz of sim time so mode changes are timed to 50 ms."""
+async def fast_heartbeat(client: Client, mock: MockAutopilot) -> None:
+    """HEARTBEAT at 20 Hz of sim time so mode changes are timed to 50 ms. PX4 refuses a
+    HEARTBEAT rate change over MAVLink, so the test harness sets the stream in-process."""
     assert await client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT,
-                                50000) == M.MAV_RESULT_ACCEPTED
+                                50000) == M.MAV_RESULT_FAILED
+    stream = mock.telemetry.primary.streams[M.MAVLINK_MSG_ID_HEARTBEAT]
+    stream.interval_s, stream.next_due_s = 0.05, mock.vehicle.t_s
 
 
 async def read_param(client: Client, name: str, sysid: int = 1) -> Any:
@@ -181,9 +184,9 @@ async def test_offboard_needs_a_setpoint_stream(start: Start) -> None:
 
 @pytest.mark.asyncio
 async def test_offboard_loss_falls_back_to_hold_and_returns(start: Start) -> None:
-    client, _ = await start()
+    client, mock = await start()
     pos = await take_off(client)
-    await fast_heartbeat(client)
+    await fast_heartbeat(client, mock)
     client.setpoint = lambda: position_hold(pos)
     await client.wait_sim(0.2)
     assert await client.set_mode(6) == M.MAV_RESULT_ACCEPTED
@@ -206,7 +209,7 @@ async def test_offboard_loss_falls_back_to_hold_and_returns(start: Start) -> Non
 
 @pytest.mark.asyncio
 async def test_params_read_set_and_drive_behaviour(start: Start) -> None:
-    client, _ = await start()
+    client, mock = await start()
     client.keep.add("PARAM_VALUE")
     client.send(M.MAVLink_param_request_list_message(1, 1))
     first = await client.wait_type("PARAM_VALUE")
@@ -228,11 +231,17 @@ async def test_params_read_set_and_drive_behaviour(start: Start) -> None:
     assert (await set_param(client, "COM_OF_LOSS_T", 99.0)).param_value == pytest.approx(3.0)
     assert any("COM_OF_LOSS_T" in t for t in client.texts)  # out of range, refused
     assert as_int32((await set_param(client, "COM_OBL_RC_ACT", 4, int32=True)).param_value) == 4
+    # PX4 drops a set whose param_type does not match the parameter's
+    client.send(M.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", 2.0,
+                                            M.MAV_PARAM_TYPE_REAL32))
+    await client.wait_sim(0.3)
+    assert any("param types mismatch param: COM_OBL_RC_ACT" in t for t in client.texts)
+    assert as_int32((await read_param(client, "COM_OBL_RC_ACT")).param_value) == 4
     assert (await read_param(client, "COM_OF_LOSS_T")).param_value == pytest.approx(3.0)
 
     # the new values drive the failsafe: 3 s without setpoints, then Land
     pos = await take_off(client)
-    await fast_heartbeat(client)
+    await fast_heartbeat(client, mock)
     client.setpoint = lambda: position_hold(pos)
     await client.wait_sim(0.2)
     assert await client.set_mode(6) == M.MAV_RESULT_ACCEPTED
@@ -333,8 +342,10 @@ async def test_set_message_interval_changes_a_rate(start: Start) -> None:
     assert await client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 0) == M.MAV_RESULT_ACCEPTED
     assert await measure_rate(client, "LOCAL_POSITION_NED") == pytest.approx(30.0, rel=0.05)
     assert await client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1e5) == M.MAV_RESULT_FAILED
-    hb = M.MAVLINK_MSG_ID_HEARTBEAT  # PX4 never stops its heartbeat
-    assert await client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, hb, -1) == M.MAV_RESULT_DENIED
+    hb = M.MAVLINK_MSG_ID_HEARTBEAT  # PX4 neither stops its heartbeat nor changes its rate
+    for interval in (-1, 0, 1e5):
+        assert await client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, hb, interval) == \
+            M.MAV_RESULT_FAILED
     n0 = client.counts.get("HEARTBEAT", 0)
     await client.wait_sim(3.0)
     assert client.counts.get("HEARTBEAT", 0) - n0 >= 2
