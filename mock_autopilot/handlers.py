@@ -38,6 +38,12 @@ NAN_BITS_INT = 0x7FF80000  #: COMMAND_INT x/y holding the bits of a NaN (PX4 den
 MAX_POS_M = 1.0e4
 MAX_VEL_M_S = 100.0
 MAX_ACC_M_S2 = 100.0
+#: MAV_FRAME values with latitude and longitude (the relative ones: altitude above home)
+GLOBAL_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                 M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+                 M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
+RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                   M.MAV_FRAME_GLOBAL_TERRAIN_ALT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
 MAX_RATE_RAD_S = 50.0
 Q_NORM_TOL = 1e-3  #: --lint: a quaternion whose norm is further than this from 1
 Q_NORM_MIN = 1e-6  #: a quaternion this short cannot be normalized: rejected
@@ -101,6 +107,7 @@ class Handlers:
             "SET_MODE": self._set_mode,
             "SET_ATTITUDE_TARGET": self._set_attitude_target,
             "SET_POSITION_TARGET_LOCAL_NED": self._set_position_target_local_ned,
+            "SET_POSITION_TARGET_GLOBAL_INT": self._set_position_target_global_int,
             "PARAM_REQUEST_LIST": self._param_request_list,
             "PARAM_REQUEST_READ": self._param_request_read,
             "PARAM_SET": self._param_set,
@@ -227,11 +234,36 @@ class Handlers:
             return
         if looks_like_int:
             result = DENIED
+        elif cmd == M.MAV_CMD_DO_REPOSITION:
+            result = self._reposition(msg, p)
         else:
             result = self._run_command(cmd, p)
         if result == UNSUPPORTED:
             self.stats.count("unsupported_commands", f"command {cmd}")
         self._ack(msg, cmd, result)
+
+    def _reposition(self, msg: Any, p: list[float]) -> int:
+        """DO_REPOSITION (MAVSDK goto_location): COMMAND_INT in its frame (degE7, AMSL or
+        relative altitude), COMMAND_LONG with degrees and AMSL; NaN keeps a coordinate."""
+        if msg.get_type() == "COMMAND_INT":
+            frame = int(msg.frame)
+            if frame not in GLOBAL_FRAMES:
+                return UNSUPPORTED
+            lat, lon, alt = msg.x * 1e-7, msg.y * 1e-7, float(msg.z)
+            relative = frame in RELATIVE_FRAMES
+        else:
+            lat, lon, alt, relative = p[4], p[5], p[6], False
+        if not all(math.isfinite(v) or math.isnan(v) for v in (lat, lon, alt, p[0])):
+            return DENIED
+        home_alt = self.origin.alt_amsl_m - float(self.vehicle.home_pos_ned_m[2])
+        alt_amsl = home_alt + alt if relative else alt
+        local = self.origin.local(lat if math.isfinite(lat) else self.origin.lat_deg,
+                                  lon if math.isfinite(lon) else self.origin.lon_deg,
+                                  alt_amsl if math.isfinite(alt_amsl) else 0.0)
+        goal = np.array([local[0] if math.isfinite(lat) else math.nan,
+                         local[1] if math.isfinite(lon) else math.nan,
+                         local[2] if math.isfinite(alt_amsl) else math.nan])
+        return self.vehicle.reposition(goal, p[0] if math.isfinite(p[0]) else math.nan)
 
     def _ack(self, msg: Any, cmd: int, result: int) -> None:
         """COMMAND_ACK to the requester, after the STATUSTEXT explaining it."""
@@ -255,6 +287,8 @@ class Handlers:
             return v.takeoff(alt, self.origin.alt_amsl_m - float(v.home_pos_ned_m[2]))
         if cmd == M.MAV_CMD_NAV_LAND:
             return v.set_mode(Px4Mode.LAND)
+        if cmd == M.MAV_CMD_DO_CHANGE_SPEED:
+            return v.change_speed(p[1])
         if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return v.set_mode(Px4Mode.RTL)
         if cmd == M.MAV_CMD_MISSION_START:
@@ -398,6 +432,30 @@ class Handlers:
             self.lint("setpoint_rate", f"offboard setpoints {gap:.2f} s apart (PX4 wants "
                       f"> {SETPOINT_MIN_HZ:g} Hz)")
         self._last_setpoint_s = t
+
+    def _set_position_target_global_int(self, msg: Any) -> None:
+        """PX4 handle_message_set_position_target_global_int: the position through the home
+        origin into local NED, then the same as SET_POSITION_TARGET_LOCAL_NED."""
+        if not self._for_me(msg, broadcast_ok=True):
+            return
+        frame = int(msg.coordinate_frame)
+        if frame not in GLOBAL_FRAMES or frame in (M.MAV_FRAME_GLOBAL,
+                                                   M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                                                   M.MAV_FRAME_GLOBAL_TERRAIN_ALT):
+            self._reject(f"SET_POSITION_TARGET_GLOBAL_INT: frame {frame} not supported")
+            return
+        home_alt = self.origin.alt_amsl_m - float(self.vehicle.home_pos_ned_m[2])
+        alt = float(msg.alt)
+        alt_amsl = home_alt + alt if frame in RELATIVE_FRAMES else alt
+        if not math.isfinite(alt_amsl):
+            self._reject("SET_POSITION_TARGET_GLOBAL_INT: altitude not finite")
+            return
+        x, y, z = self.origin.local(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt_amsl)
+        local = M.MAVLink_set_position_target_local_ned_message(
+            msg.time_boot_ms, msg.target_system, msg.target_component, M.MAV_FRAME_LOCAL_NED,
+            msg.type_mask, float(x), float(y), float(z), msg.vx, msg.vy, msg.vz, msg.afx,
+            msg.afy, msg.afz, msg.yaw, msg.yaw_rate)
+        self._set_position_target_local_ned(local)
 
     def _set_position_target_local_ned(self, msg: Any) -> None:
         """PX4 handle_message_set_position_target_local_ned (notes 5.2)."""

@@ -117,6 +117,9 @@ class Vehicle:
         self._leg_hold_until = 0.0
         self._rtl_phase = ""  #: RTL: "climb", "return", "land"
         self._rtl_z = 0.0  #: RTL: the return altitude (NED down)
+        self._goto_goal: np.ndarray | None = None  #: DO_REPOSITION: where HOLD goes
+        self._goto_speed = math.nan
+        self.cruise_m_s = math.nan  #: DO_CHANGE_SPEED (NaN: MPC_XY_CRUISE)
         self._enter(self.nav_state)
 
     # -- queries (telemetry) ----------------------------------------------------------------
@@ -235,6 +238,33 @@ class Vehicle:
         if self.nav_state == Px4Mode.MISSION:
             self._enter(Px4Mode.MISSION)
 
+    def reposition(self, goal_ned_m: np.ndarray, speed_m_s: float) -> int:
+        """DO_REPOSITION: HOLD, flying to goal (NaN: keep that coordinate) at speed (NaN: the
+        cruise speed), then holding there."""
+        if not self.armed or self.core.landed:
+            self.say(SEV_CRITICAL, "Reposition denied: not in the air")
+            return TEMPORARILY_REJECTED
+        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        goal = np.where(np.isfinite(goal_ned_m), goal_ned_m, pos)
+        result = self.set_mode(Px4Mode.HOLD)
+        if result == ACCEPTED:
+            self._goto_goal, self._goto_speed = goal, speed_m_s
+        return result
+
+    def change_speed(self, speed_m_s: float) -> int:
+        """DO_CHANGE_SPEED: the horizontal speed of missions and repositions (-1: no change)."""
+        if speed_m_s == -1.0:
+            return ACCEPTED
+        if not (math.isfinite(speed_m_s) and 0.0 < speed_m_s <= 20.0):
+            return DENIED
+        self.cruise_m_s = speed_m_s
+        return ACCEPTED
+
+    @property
+    def cruise(self) -> float:
+        c = self.cruise_m_s
+        return c if math.isfinite(c) else self.params.getf("MPC_XY_CRUISE")
+
     def takeoff(self, altitude_amsl_m: float | None, home_alt_amsl_m: float) -> int:
         """NAV_TAKEOFF: AUTO TAKEOFF to param7 (AMSL) if given, else MIS_TAKEOFF_ALT."""
         if altitude_amsl_m is not None:
@@ -291,6 +321,9 @@ class Vehicle:
                 self._guide_mission()
             elif self.nav_state == Px4Mode.RTL:
                 self._guide_rtl()
+            elif self.nav_state == Px4Mode.HOLD and self._goto_goal is not None:
+                speed = self._goto_speed if self._goto_speed > 0.0 else self.cruise
+                self._mode_target = self._goto(self._goto_goal, speed)
         self._target = self._request()
         self.core.step(dt_s, self._target)
 
@@ -350,6 +383,7 @@ class Vehicle:
             self._mode_target = land_target(s, gains)
         else:  # HOLD, POSCTL, and MISSION and RTL until they guide; OFFBOARD until a setpoint
             self._mode_target = hold_target(s, gains)
+        self._goto_goal = None
         if mode == Px4Mode.MISSION:
             self._leg_phase = ""
         if mode == Px4Mode.RTL:
@@ -389,7 +423,7 @@ class Vehicle:
             return
         leg = legs[self.mission_current]
         gains = self.params.flight_gains()
-        cruise = self.params.getf("MPC_XY_CRUISE")
+        cruise = self.cruise
         home_z = float(self.home_pos_ned_m[2])
         if leg.command == NAV_RETURN_TO_LAUNCH:
             self._reached(leg)
@@ -473,13 +507,13 @@ class Vehicle:
                      f"{float(home[2]) - return_z:.0f} m above home")
         if self._rtl_phase == "climb":
             goal = np.array([pos[0], pos[1], return_z])
-            self._mode_target = self._goto(goal, self.params.getf("MPC_XY_CRUISE"))
+            self._mode_target = self._goto(goal, self.cruise)
             if abs(float(pos[2]) - return_z) <= self.params.getf("NAV_MC_ALT_RAD"):
                 self._rtl_phase = "return"
                 self._rtl_z = return_z
             return
         goal = np.array([home[0], home[1], self._rtl_z])
-        self._mode_target = self._goto(goal, self.params.getf("MPC_XY_CRUISE"))
+        self._mode_target = self._goto(goal, self.cruise)
         if math.hypot(goal[0] - pos[0], goal[1] - pos[1]) <= 1.0:
             self._rtl_phase = "land"
             self._mode_target = land_target(self.core.state, gains)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import math
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
 from test_mock_links import Client, until
@@ -145,5 +146,63 @@ async def test_a_mission_is_flown_to_the_end_then_rtl_lands_home_and_disarms() -
             assert peak[0] >= 11.0  # it climbed to RTL_RETURN_ALT on the way
             currents = [m.seq for _, m in c.got if m.get_type() == "MISSION_CURRENT"]
             assert currents[-3:] == [1, 2, 3] or {1, 2, 3} <= set(currents)
+        finally:
+            await c.close()
+
+
+@pytest.mark.asyncio
+async def test_reposition_change_speed_and_global_setpoints() -> None:
+    """MAVSDK's goto_location (DO_REPOSITION as COMMAND_INT, relative altitude) after
+    DO_CHANGE_SPEED, then SET_POSITION_TARGET_GLOBAL_INT in OFFBOARD."""
+    async with MockAutopilot(MockConfig(speed=10.0)) as mock:
+        c = Client(await open_endpoint(mock.url, source_system=255, source_component=190))
+        try:
+            await until(lambda: mock.vehicle.state.heading_valid)
+            assert await command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+            assert await command(c, M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == \
+                M.MAV_RESULT_ACCEPTED
+            await until(lambda: mock.vehicle.nav_state == Px4Mode.HOLD
+                        and -mock.vehicle.state.pos_ned_m[2] > 2.0, timeout_s=30.0)
+            assert await command(c, M.MAV_CMD_DO_CHANGE_SPEED, 1, 3.0) == M.MAV_RESULT_ACCEPTED
+            assert mock.vehicle.cruise == 3.0
+            lat, lon, _ = waypoints(1)[0]  # 15 m north of home
+            mark = len(c.got)
+            c.ep.send(M.MAVLink_command_int_message(
+                1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_DO_REPOSITION, 0, 0, -1,
+                1, 0, math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), 6.0))
+            await until(lambda: any(m.get_type() == "COMMAND_ACK" and m.command ==
+                                    M.MAV_CMD_DO_REPOSITION for _, m in c.got[mark:]))
+            goal = HOME.local(lat, lon, HOME.alt_amsl_m + 6.0)
+
+            def near(target: object, tol: float = 0.5) -> bool:
+                return bool(np.linalg.norm(mock.vehicle.state.pos_ned_m - target) < tol)
+
+            await until(lambda: near(goal), timeout_s=30.0)
+            assert mock.vehicle.nav_state == Px4Mode.HOLD
+            # offboard with global setpoints: 10 m east of the reposition point, 4 m up
+            lat2, lon2, _ = waypoints(3)[2]
+            target = HOME.local(lat2, lon2, HOME.alt_amsl_m + 4.0)
+
+            def global_sp() -> object:
+                return M.MAVLink_set_position_target_global_int_message(
+                    0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000,
+                    int(round(lat2 * 1e7)), int(round(lon2 * 1e7)), 4.0, 0, 0, 0, 0, 0, 0,
+                    0.0, 0.0)
+
+            for _ in range(5):
+                c.ep.send(global_sp())
+                await asyncio.sleep(0.01)  # a few setpoints before the switch, as PX4 wants
+            assert await command(c, M.MAV_CMD_DO_SET_MODE, 1, 6) == M.MAV_RESULT_ACCEPTED
+
+            async def stream() -> None:
+                while True:
+                    c.ep.send(global_sp())
+                    await asyncio.sleep(0.01)  # 100 Hz of wall time, 10 Hz of sim time
+
+            task = asyncio.create_task(stream())
+            try:
+                await until(lambda: near(target), timeout_s=30.0)
+            finally:
+                task.cancel()
         finally:
             await c.close()
