@@ -38,6 +38,18 @@ async def _line_with(stream: asyncio.StreamReader, text: str, seen: list[str]) -
     raise AssertionError(f"MAVProxy exited before printing {text!r}: {''.join(seen)}")
 
 
+async def _stop(proc: asyncio.subprocess.Process) -> None:
+    """SIGINT, as a user quits MAVProxy; killed if it does not exit within 15 s."""
+    if proc.returncode is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            async with asyncio.timeout(15):
+                await proc.wait()
+        except TimeoutError:
+            proc.kill()
+            await proc.wait()
+
+
 @pytest.mark.asyncio
 async def test_mavproxy_connects_and_lists_the_parameters(tmp_path: Path) -> None:
     port = _free_udp_port()
@@ -58,14 +70,7 @@ async def test_mavproxy_connects_and_lists_the_parameters(tmp_path: Path) -> Non
         assert f"Received {len(PARAMS)} parameters" in line, line
     finally:
         await mock.stop()
-        if proc.returncode is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                async with asyncio.timeout(15):
-                    await proc.wait()
-            except TimeoutError:
-                proc.kill()
-                await proc.wait()
+        await _stop(proc)
     saved = {}
     for row in (tmp_path / "mav.parm").read_text().splitlines():
         name, value = row.split()[:2]
@@ -108,14 +113,7 @@ async def test_mavproxy_loads_and_lists_a_mission(tmp_path: Path) -> None:
             await _line_with(proc.stdout, "Saved 4 waypoints", seen)
     finally:
         await mock.stop()
-        if proc.returncode is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                async with asyncio.timeout(15):
-                    await proc.wait()
-            except TimeoutError:
-                proc.kill()
-                await proc.wait()
+        await _stop(proc)
     assert [(it.command, it.frame, round(it.lat_deg, 7), round(it.lon_deg, 7), it.z)
             for it in store.mission] == [(16, 3, round(lat, 7), round(lon, 7), alt)
                                         for lat, lon, alt in wps]
