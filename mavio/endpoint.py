@@ -355,6 +355,19 @@ class Endpoint:
         except asyncio.QueueEmpty:
             return None
 
+    def drain_nowait(self) -> list[Any]:
+        """Every message queued now, oldest first (a burst to handle at once)."""
+        out = []
+        while True:
+            try:
+                msg = self._queue.get_nowait()
+            except asyncio.QueueEmpty:
+                return out
+            if msg is None:  # closed: leave the end mark for recv
+                self._queue.put_nowait(None)
+                return out
+            out.append(msg)
+
     async def __aiter__(self) -> AsyncIterator[Any]:
         while (msg := await self.recv()) is not None:
             yield msg

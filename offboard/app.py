@@ -118,6 +118,7 @@ def flight_weights(kind: SetpointKind) -> Weights:
 @dataclass
 class LoopStats:
     missed: int = 0
+    stale_skipped: int = 0  #: estimates not acted on, a newer one having come with them
     setpoints_sent: int = 0
     last_t_s: float | None = None
 
@@ -156,6 +157,7 @@ class Flight:
         self._offboard_confirmed = False
         self._armed_seen = False  #: the autopilot's heartbeat showed it armed
         self._frd_reported = False
+        self._pending_est: tuple[Estimate, int] | None = None  #: the burst's newest estimate
         self._landed_seen = False  #: the app saw the vehicle land and disarm
         self._abort: str | None = None
         self._recovery = "land"  #: after a failure: "land" (HOLD, then LAND), "hold" or "none"
@@ -229,12 +231,24 @@ class Flight:
     # -- receive and control ------------------------------------------------------------------
 
     async def _receive(self) -> None:
-        async for msg in self.ep:
-            try:
-                self._handle(msg)
-            except Exception as exc:  # a bug must not leave the vehicle without a supervisor
-                self.streaming = False
-                self.abort(f"internal error while handling {msg.get_type()}: {exc!r}")
+        """Handle what arrived, a burst at a time: when the loop falls behind the telemetry (a
+        slow companion computer, a sped-up mock), only the newest estimate of the burst is
+        acted on. A setpoint computed from a stale state would only add delay; the older
+        estimates still keep the clock, the missed-cycle count and the estimator resets."""
+        while (msg := await self.ep.recv()) is not None:
+            for m in (msg, *self.ep.drain_nowait()):
+                try:
+                    self._handle(m)
+                except Exception as exc:  # a bug must not leave the vehicle without a supervisor
+                    self.streaming = False
+                    self.abort(f"internal error while handling {m.get_type()}: {exc!r}")
+            pending, self._pending_est = self._pending_est, None
+            if pending is not None:
+                try:
+                    self._act(*pending)
+                except Exception as exc:
+                    self.streaming = False
+                    self.abort(f"internal error while acting on an estimate: {exc!r}")
 
     def _handle(self, msg: Any) -> None:
         self.link.feed(msg)
@@ -260,7 +274,10 @@ class Flight:
                            "fusion), and the scheduled gains and the references need a heading in "
                            "NED; fix the heading source (EKF2_MAG_TYPE, EKF2_EV_CTRL) and retry")
             elif est is not None:
-                self._on_estimate(est, getattr(msg, "arrival_ns", time.perf_counter_ns()))
+                if self._pending_est is not None:
+                    self.stats.stale_skipped += 1  # a newer one came in the same burst
+                self._on_estimate(est)
+                self._pending_est = (est, getattr(msg, "arrival_ns", time.perf_counter_ns()))
 
     def _on_heartbeat(self) -> None:
         self._wake.set()  # waits on armed/mode re-check on every heartbeat too
@@ -295,7 +312,8 @@ class Flight:
         rate = (clock[-1][1] - clock[0][1]) / (clock[-1][0] - clock[0][0])
         return rtt * rate if math.isfinite(rate) and rate > 0.0 else 0.0
 
-    def _on_estimate(self, est: Estimate, arrival_ns: int) -> None:
+    def _on_estimate(self, est: Estimate) -> None:
+        """Every estimate: the autopilot's clock, missed cycles, estimator resets."""
         self._last_est_wall = time.monotonic()
         clock = self._clock
         clock.append((self._last_est_wall, est.t_s))
@@ -307,11 +325,14 @@ class Flight:
             st.missed += int(round((est.t_s - st.last_t_s) / period)) - 1
         st.last_t_s = est.t_s
         self._wake.set()
+        if self.streaming and est.reset is not None:
+            self._reanchor(est)
+
+    def _act(self, est: Estimate, arrival_ns: int) -> None:
+        """The newest estimate of a burst: the control step and its setpoint."""
         if not self.streaming:
             return
         x = est.x
-        if est.reset is not None:
-            self._reanchor(est)
         in_flight = (self.phase in CONTROL_PHASES and self.link.state.armed
                      and self.link.state.mode == Px4Mode.OFFBOARD and self.reference is not None)
         if in_flight and self.config.setpoint == "position":
@@ -771,7 +792,7 @@ class Flight:
             "signing": (self.ep.signing.counters.as_dict() if self.ep.signing is not None
                         else None),
             "loop": latency_summary(self.log.record.latency_us, self.telemetry_rate_hz,
-                                    self.stats.missed),
+                                    self.stats.missed, self.stats.stale_skipped),
             "config": {"trajectory": self.config.trajectory.name,
                        "setpoint": self.config.setpoint, "schedule": self.config.schedule,
                        "integral": self.config.integral,

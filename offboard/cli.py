@@ -539,7 +539,8 @@ def _print_summary(s: dict[str, Any], log_dir: Path) -> None:
             ("telemetry received", s["telemetry_received"]),
             ("loop latency p50/p99", f"{f(loop.get('latency_us_p50'))}/"
                                      f"{f(loop.get('latency_us_p99'))} us"),
-            ("missed cycles", loop.get("missed")), ("outputs", str(log_dir))]
+            ("missed cycles", loop.get("missed")),
+            ("stale estimates skipped", loop.get("stale_skipped")), ("outputs", str(log_dir))]
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         print(f"{key:>{width}}  {value}")

@@ -105,12 +105,13 @@ def tracking_summary(t: FloatArray, x: FloatArray, x_ref: FloatArray,
     }
 
 
-def latency_summary(latency_us: list[float], rate_hz: float, missed: int) -> dict[str, Any]:
+def latency_summary(latency_us: list[float], rate_hz: float, missed: int,
+                    stale_skipped: int = 0) -> dict[str, Any]:
     lat = np.asarray([v for v in latency_us if math.isfinite(v)])
     return {"rate_hz": rate_hz,
             "latency_us_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_us_p99": float(np.percentile(lat, 99)) if lat.size else None,
-            "missed": int(missed)}
+            "missed": int(missed), "stale_skipped": int(stale_skipped)}
 
 
 def write_summary(path: Path, summary: dict[str, Any]) -> None:

@@ -1,6 +1,6 @@
 """The batch simulator against the single-vehicle path it vectorizes: the wind, the estimator,
 the frames, the predictor and whole dispersed flights (both controllers) agree vehicle by
-vehicle; a batch is deterministic; what the batch does not model is refused."""
+vehicle; what the batch does not model is refused (its determinism: test_campaign)."""
 
 from __future__ import annotations
 
@@ -53,8 +53,8 @@ def test_each_vehicle_of_a_batch_flies_its_single_vehicle_flight(controller: str
             assert b[key] == pytest.approx(one[key], rel=1e-9, abs=1e-12), key
         assert b["ss_error"] == pytest.approx(one["ss_error"], rel=1e-7, abs=1e-12)
     assert len({b["rmse_m"] for b in batch}) == 3  # three different flights
-    # deterministic: the same batch again gives the same numbers, bit for bit
-    assert [b["rmse_m"] for b in fly_cases(cases)] == [b["rmse_m"] for b in batch]
+    # (that a batch gives the same numbers again, bit for bit, test_campaign shows across
+    # engines and resumes)
 
 
 def test_a_vehicle_lost_in_a_batch_is_lost_where_its_single_flight_is() -> None:

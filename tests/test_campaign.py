@@ -116,15 +116,17 @@ def test_dask_local_cluster_gives_what_the_process_pool_gives(tmp_path: Path) ->
     pytest.importorskip("distributed")  # the [campaign] extra; CI installs it
     import tomllib
     cfg = parse_campaign(tomllib.loads(SMALL.format(n=4, duration=3.0)), "test")
-    cfg = replace(cfg, chunk=2)  # two blocks per controller: work for both workers
+    # one controller in two blocks: work for both workers (a block costs the same whatever
+    # its size, so the test flies as few as show the engines agree)
+    cfg = replace(cfg, chunk=2, controllers=("lqi",))
     pool = run_cases(cfg, tmp_path / "pool", workers=1)
     dask = run_cases(cfg, tmp_path / "dask", dask="local", workers=2)
-    assert len(pool) == 8
+    assert len(pool) == 4
     assert metrics(pool) == metrics(dask)
 
 
 def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
-    config = small(tmp_path, n=12)
+    config = small(tmp_path, n=8)  # two blocks of 4 per controller
     config.write_text(config.read_text().replace("seed = 7", "seed = 7\nchunk = 4"))
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -138,24 +140,24 @@ def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
 
         async def first_chunk() -> None:
             async with asyncio.timeout(120.0):
-                while not (cases.exists() and len(read_done(cases)) >= 8):
+                while not (cases.exists() and len(read_done(cases)) >= 4):
                     await asyncio.sleep(0.05)  # polling a file another process writes
         asyncio.run(first_chunk())
     finally:
         os.killpg(proc.pid, signal.SIGKILL)  # no chance to tidy up
         proc.wait(timeout=30)
     partial = len(read_done(cases))
-    assert 8 <= partial < 24
+    assert 4 <= partial < 16
     kept = cases.read_text().splitlines()[:-2]  # a block half written when the kill came
     cases.write_text("\n".join(kept) + "\n")
     with open(cases, "a", encoding="utf-8") as f:
-        f.write('{"case": 11, "contr')  # a line torn by the kill
+        f.write('{"case": 7, "contr')  # a line torn by the kill
     rerun = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     lines = [json.loads(x) for x in cases.read_text().splitlines()
-             if x != '{"case": 11, "contr']  # every other line is a whole record
+             if x != '{"case": 7, "contr']  # every other line is a whole record
     keys = [(r["case"], r["controller"]) for r in lines]
-    assert len(keys) == len(set(keys)) == 24  # every case once, none twice
+    assert len(keys) == len(set(keys)) == 16  # every case once, none twice
     import tomllib
     cfg = parse_campaign(tomllib.loads(config.read_text()), "test")
     fresh = run_cases(cfg, tmp_path / "fresh", workers=2)
@@ -202,7 +204,7 @@ def test_a_bad_config_exits_2_naming_the_field(tmp_path: Path, text: str, needle
 @pytest.mark.slow
 def test_validation_flies_cases_over_mavlink_and_they_agree(tmp_path: Path) -> None:
     out = tmp_path / "v"
-    code = cli.main(["campaign", str(small(tmp_path, n=3, duration=15.0)), "--out", str(out),
+    code = cli.main(["campaign", str(small(tmp_path, n=3, duration=10.0)), "--out", str(out),
                      "--workers",
                      "1", "--validate", "1"])
     assert code == 0

@@ -360,6 +360,41 @@ async def test_acks_for_another_client_are_not_ours(tmp_path: Path) -> None:
     assert seen[0] == 7 and len(seen) >= 2
 
 
+# -- a loop that falls behind ------------------------------------------------------------------
+
+
+@pytest.mark.asyncio
+async def test_a_burst_of_late_telemetry_is_answered_from_its_newest_estimate(
+        tmp_path: Path) -> None:
+    """A radio that buffers through a fade, or a companion computer that stalls, hands the app
+    many estimates at once: one setpoint, from the newest, not a queue of stale ones."""
+    async with Harness(tmp_path, trajectory=Helix(), duration_s=10.0) as h:
+        await h.until(lambda: h.flight.phase == "track")
+        held: list[tuple[bytes, Any]] = []
+        odometry_s: list[float] = []  # the held estimates' times
+        parser = M.MAVLink(None)
+
+        def hold(data: bytes, addr: Any) -> None:
+            held.append((data, addr))
+            odometry_s.extend(m.time_usec * 1e-6 for m in parser.parse_buffer(data) or []
+                              if m.get_type() == "ODOMETRY")
+        deliver = h.ep._datagram
+        h.ep._datagram = hold  # type: ignore[method-assign]
+        await h.until(lambda: len(odometry_s) >= 8, timeout_s=10.0)
+        rows0, skipped0 = len(h.flight.log.record.t_s), h.flight.stats.stale_skipped
+        h.ep._datagram = deliver  # type: ignore[method-assign]
+        for data, addr in held:  # the whole burst at once, before the app's next turn
+            deliver(data, addr)
+        await h.until(lambda: len(h.flight.log.record.t_s) > rows0, timeout_s=10.0)
+        # the first step after the burst is on its newest estimate (or on a live one that came
+        # in the same turn of the loop), none on the stale ones before it
+        assert h.flight.log.record.t_s[rows0] >= odometry_s[-1] - 1e-4
+        assert h.flight.stats.stale_skipped - skipped0 >= len(odometry_s) - 1
+        result = await h.result()
+    assert result.ok, result.reason
+    assert result.summary["loop"]["stale_skipped"] >= len(odometry_s) - 1
+
+
 # -- hover thrust ---------------------------------------------------------------------------------
 
 
