@@ -25,7 +25,8 @@ from mock_autopilot.flight import AttitudeTarget, PositionTarget, yaw_of
 from mock_autopilot.mission import MissionStore
 from mock_autopilot.telemetry import GeoOrigin, Telemetry
 from mock_autopilot.vehicle import (ACCEPTED, DENIED, FLAG_AUTO, FLAG_CUSTOM, FLAG_GUIDED,
-                                    FLAG_MANUAL, FLAG_STABILIZE, FORCE_MAGIC, NAV_WAYPOINT,
+                                    DO_CHANGE_SPEED, FLAG_MANUAL, FLAG_STABILIZE, FORCE_MAGIC,
+                                    NAV_WAYPOINT,
                                     SEV_CRITICAL, SEV_INFO, SEV_WARNING, TEMPORARILY_REJECTED,
                                     UNSUPPORTED,
                                     Leg, SetpointKind, Vehicle)
@@ -199,7 +200,8 @@ class Handlers:
                 it.params[0]) else 0.0
             accept = it.params[1] if it.command == NAV_WAYPOINT and math.isfinite(
                 it.params[1]) else nan
-            legs.append(Leg(it.seq, it.command, (pos[0], pos[1], pos[2]), accept, hold))
+            speed = it.params[1] if it.command == DO_CHANGE_SPEED else nan
+            legs.append(Leg(it.seq, it.command, (pos[0], pos[1], pos[2]), accept, hold, speed))
         return legs
 
     def _setup_signing(self, msg: Any) -> None:

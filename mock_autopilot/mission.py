@@ -134,12 +134,15 @@ class MissionStore:
         if is_int:
             x, y = int(msg.x), int(msg.y)
         else:
-            if not _finite(msg.x, msg.y):
+            if int(msg.frame) != M.MAV_FRAME_MISSION and not _finite(msg.x, msg.y):
                 return [self._ack(client, M.MAV_MISSION_INVALID, up.mission_type)]
             global_frame = int(msg.frame) not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_MISSION)
             scale = 1e7 if global_frame else 1e4  # PX4 keeps local x, y in 1e-4 m
-            x, y = int(round(float(msg.x) * scale)), int(round(float(msg.y) * scale))
-        if not _finite(float(msg.z)):
+            x, y = (int(round(float(v) * scale)) if _finite(float(v)) else 0
+                    for v in (msg.x, msg.y))
+        if int(msg.frame) != M.MAV_FRAME_MISSION and not _finite(float(msg.z)):
+            # a position needs its altitude; MAV_FRAME_MISSION items (DO_CHANGE_SPEED, ...)
+            # carry plain parameters, NaN for unused
             return [self._ack(client, M.MAV_MISSION_INVALID_PARAM7, up.mission_type)]
         up.items.append(MissionItem(seq, int(msg.frame), int(msg.command), int(msg.current),
                                     int(msg.autocontinue), params, x, y, float(msg.z)))

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavio import Px4Mode
 from mavio.px4 import PX4_ONBOARD_RATES_HZ
 from mock_autopilot.flight import AttitudeTarget, FlightState
 from mock_autopilot.vehicle import ACCEPTED, DENIED, FAILED, Vehicle
@@ -29,11 +30,16 @@ UINT16_MAX = 65535
 
 DEFAULT_RATES_HZ = PX4_ONBOARD_RATES_HZ
 
-#: AUTOPILOT_VERSION.capabilities (what the mock accepts).
+#: AUTOPILOT_VERSION.capabilities: PX4's (Mavlink::send_autopilot_capabilities) less what the
+#: mock does not implement (FTP, SET_ACTUATOR_TARGET, FLIGHT_TERMINATION).
 CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+MISSION_STATUS_PERIOD_S = 1.0  #: PX4's mission manager: MISSION_CURRENT at its slow rate
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  #: reported as PX4 v1.15.0 release
 
 #: SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR).
@@ -166,6 +172,8 @@ class Telemetry:
         self.origin = origin
         self.mav_type = mav_type
         self.sysid = sysid
+        self._mission_status_due_s = 0.0
+        self._reached_seen, self._reached_repeats = -1, 0
         self._builders: dict[int, Callable[[FlightState, float], Any]] = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -228,25 +236,47 @@ class Telemetry:
 
     def statustexts(self) -> list[Any]:
         """STATUSTEXT for everything the vehicle has said since the last call, and its mission
-        progress: MISSION_ITEM_REACHED and MISSION_CURRENT (for every link)."""
+        progress (for every link): MISSION_ITEM_REACHED and MISSION_CURRENT as they happen, and
+        as PX4's mission manager does at its slow rate, MISSION_CURRENT every second and the
+        last item reached again, ten times."""
         v = self.vehicle
         texts, events = v.outbox, v.mission_events
-        if not texts and not events:
-            return []
-        v.outbox, v.mission_events = [], []
-        out: list[Any] = [M.MAVLink_statustext_message(s.severity,
-                                                       s.text.encode("ascii", "replace"), 0, 0)
-                          for s in texts]
-        for kind, seq in events:
-            out.append(M.MAVLink_mission_item_reached_message(seq) if kind == "reached" else
-                       self._mission_current_of(seq))
+        out: list[Any] = []
+        if texts or events:
+            v.outbox, v.mission_events = [], []
+            out = [M.MAVLink_statustext_message(s.severity, s.text.encode("ascii", "replace"),
+                                                0, 0) for s in texts]
+            for kind, seq in events:
+                out.append(M.MAVLink_mission_item_reached_message(seq) if kind == "reached" else
+                           self._mission_current_of(seq))
+        if v.t_s >= self._mission_status_due_s:
+            self._mission_status_due_s = v.t_s + MISSION_STATUS_PERIOD_S
+            out.append(self._mission_current_of(v.mission_current))
+            if v.mission_reached != self._reached_seen:
+                self._reached_seen, self._reached_repeats = v.mission_reached, 0
+            if v.legs and v.mission_reached >= 0 and self._reached_repeats < 10:
+                self._reached_repeats += 1
+                out.append(M.MAVLink_mission_item_reached_message(v.mission_reached))
         return out
 
     def _mission_current_of(self, seq: int) -> Any:
-        n = len(self.vehicle.legs)
+        """MISSION_CURRENT as PX4 (MavlinkMissionManager): total UINT16_MAX without a mission;
+        the state NOT_STARTED until an item is reached, then COMPLETE once the last is done,
+        else ACTIVE in MISSION, PAUSED in HOLD and UNKNOWN otherwise."""
+        v = self.vehicle
+        n = len(v.legs)
+        state = M.MISSION_STATE_UNKNOWN
+        if n:
+            if v.mission_reached < 0:
+                state = M.MISSION_STATE_NOT_STARTED
+            elif v.mission_finished:
+                state = M.MISSION_STATE_COMPLETE
+            elif v.nav_state == Px4Mode.MISSION:
+                state = M.MISSION_STATE_ACTIVE
+            elif v.nav_state == Px4Mode.HOLD:
+                state = M.MISSION_STATE_PAUSED
         return M.MAVLink_mission_current_message(
-            min(seq, max(n - 1, 0)), n,
-            M.MISSION_STATE_ACTIVE if n else M.MISSION_STATE_NO_MISSION, 0)
+            min(seq, max(n - 1, 0)), n if n else UINT16_MAX, state, 0)
 
     def _mission_current(self, s: FlightState, t: float) -> Any:
         return self._mission_current_of(self.vehicle.mission_current)

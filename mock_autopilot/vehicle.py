@@ -50,6 +50,7 @@ STATUSTEXT_REPEAT_S = 0.5  #: the same text is not repeated within this much sim
 GUIDE_EVERY_STEPS = 20  #: MISSION and RTL recompute their setpoint at 50 Hz
 #: MAV_CMD values of the mission items flown (others are passed over)
 NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_LAND, NAV_TAKEOFF = 16, 20, 21, 22
+DO_CHANGE_SPEED = 178
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +63,7 @@ class Leg:
     pos_ned_m: tuple[float, float, float]
     accept_m: float = math.nan  #: NaN: NAV_ACC_RAD
     hold_s: float = 0.0
+    speed_m_s: float = math.nan  #: DO_CHANGE_SPEED's speed (param2)
 
 
 class Core(Protocol):
@@ -112,6 +114,8 @@ class Vehicle:
         self._steps = 0
         self.legs: list[Leg] = []  #: the mission, in local terms
         self.mission_current = 0  #: the leg being flown (MISSION_CURRENT)
+        self.mission_reached = -1  #: the last item reached (-1: none since the upload)
+        self.mission_finished = False  #: its last item done (MISSION_STATE_COMPLETE)
         self.mission_events: list[tuple[str, int]] = []  #: ("reached" | "current", seq)
         self._leg_phase = ""  #: MISSION: "climb" (a takeoff first), "go", "hold", "land"
         self._leg_hold_until = 0.0
@@ -227,13 +231,13 @@ class Vehicle:
     def set_mission(self, legs: list[Leg]) -> None:
         """A new mission (an upload completed); flying it starts at its first item."""
         self.legs = list(legs)
-        self.mission_current = 0
+        self.mission_current, self.mission_reached, self.mission_finished = 0, -1, False
         self.mission_events.append(("current", 0))
         if self.nav_state == Px4Mode.MISSION:
             self._enter(Px4Mode.MISSION)
 
     def set_mission_current(self, seq: int) -> None:
-        self.mission_current = seq
+        self.mission_current, self.mission_finished = seq, False
         self.mission_events.append(("current", seq))
         if self.nav_state == Px4Mode.MISSION:
             self._enter(Px4Mode.MISSION)
@@ -430,6 +434,8 @@ class Vehicle:
             self.user_mode = Px4Mode.RTL
             self._update_nav()
             return
+        if leg.command == DO_CHANGE_SPEED:  # the legs after it fly at its speed
+            self.change_speed(leg.speed_m_s)
         if leg.command not in (NAV_WAYPOINT, NAV_TAKEOFF, NAV_LAND):
             self._reached(leg)  # not a navigation item the mock flies: passed over
             self._next_leg()
@@ -478,6 +484,7 @@ class Vehicle:
         return leg.accept_m if leg.accept_m > 0.0 else self.params.getf("NAV_ACC_RAD")
 
     def _reached(self, leg: Leg) -> None:
+        self.mission_reached = leg.seq
         self.mission_events.append(("reached", leg.seq))
 
     def _next_leg(self) -> None:
@@ -485,6 +492,7 @@ class Vehicle:
         self.mission_current += 1
         if self.mission_current >= len(self.legs):  # PX4: loiter at the last point
             self.mission_current = max(len(self.legs) - 1, 0)
+            self.mission_finished = True
             self.say(SEV_INFO, "Mission finished, loitering")
             self.user_mode = Px4Mode.HOLD
             self._update_nav()

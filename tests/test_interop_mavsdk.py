@@ -1,35 +1,29 @@
-"""Interop: MAVSDK-Python (mavsdk 3.x, the gRPC API with its bundled mavsdk_server) flies the mock.
+"""Interop: MAVSDK's gRPC API (mavsdk-grpc, imported as mavsdk_grpc; it was the mavsdk package
+up to 3.x, with its bundled mavsdk_server) flies the mock.
 
 MAVSDK's C++ core is a real third-party PX4 client: it must find the mock, see it healthy and
 armable, arm it, enter OFFBOARD with attitude setpoints, climb, leave OFFBOARD (Hold), land and
 see it disarm, all unchanged (notes/px4-offboard.md section 7). MAVSDK's own timeouts run on wall
-time, so the mock runs at a moderate speed factor.
+time, so the mock runs at a moderate speed factor. The native binding (mavsdk 4.x) has its own
+test, test_interop_mavsdk4.py.
 """
 
 from __future__ import annotations
 
 import asyncio
-import importlib.metadata
 import socket
-import warnings
 from collections.abc import AsyncIterator, Callable
 from typing import Any, TypeVar
 
 import pytest
 
 try:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # mavsdk 3.17 warns that the package was renamed
-        from mavsdk import System
-        from mavsdk.offboard import Attitude
-        from mavsdk.telemetry import LandedState
-    MAVSDK_VERSION = importlib.metadata.version("mavsdk")
+    from mavsdk_grpc import System
+    from mavsdk_grpc.offboard import Attitude
+    from mavsdk_grpc.telemetry import LandedState
 except ImportError as exc:
-    pytest.skip(f"MAVSDK-Python cannot be imported ({exc}); pip install '.[test]' installs "
-                "mavsdk>=3,<4", allow_module_level=True)
-if not MAVSDK_VERSION.startswith("3."):
-    pytest.skip(f"needs MAVSDK-Python 3.x (the gRPC API), found {MAVSDK_VERSION}",
-                allow_module_level=True)
+    pytest.skip(f"MAVSDK's gRPC API cannot be imported ({exc}); pip install '.[test]' installs "
+                "mavsdk-grpc", allow_module_level=True)
 
 from mock_autopilot.runner import MockAutopilot, MockConfig
 
@@ -57,7 +51,7 @@ async def first(stream: AsyncIterator[T], pred: Callable[[T], bool], timeout_s: 
 
 
 @pytest.mark.asyncio
-@pytest.mark.filterwarnings("ignore::DeprecationWarning:mavsdk")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:mavsdk_grpc")
 async def test_mavsdk_flies_the_mock() -> None:
     udp_port = _free_port(socket.SOCK_DGRAM)
     drone = System(port=_free_port(socket.SOCK_STREAM))

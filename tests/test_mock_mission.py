@@ -125,10 +125,15 @@ async def test_a_mission_is_flown_to_the_end_then_rtl_lands_home_and_disarms() -
             assert await command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
             assert await command(c, M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_ACCEPTED
             assert mock.vehicle.nav_state == Px4Mode.MISSION
-            await until(lambda: c.seen("MISSION_ITEM_REACHED") >= 4, timeout_s=60.0)
-            reached = [m.seq for _, m in c.got if m.get_type() == "MISSION_ITEM_REACHED"]
-            assert reached == [0, 1, 2, 3]
+            def reached() -> list[int]:  # in order, without PX4's repeats of the last one
+                seqs = [m.seq for _, m in c.got if m.get_type() == "MISSION_ITEM_REACHED"]
+                return [q for k, q in enumerate(seqs) if k == 0 or q != seqs[k - 1]]
+            await until(lambda: 3 in reached(), timeout_s=60.0)
+            assert reached() == [0, 1, 2, 3]
             await until(lambda: mock.vehicle.nav_state == Px4Mode.HOLD, timeout_s=10.0)
+            # MISSION_CURRENT at PX4's slow rate says the mission is complete
+            await until(lambda: any(m.get_type() == "MISSION_CURRENT" and m.mission_state ==
+                                    M.MISSION_STATE_COMPLETE for _, m in c.got), timeout_s=10.0)
             ned = HOME.local(*wps[3][:2], HOME.alt_amsl_m + wps[3][2])
             pos = mock.vehicle.state.pos_ned_m
             assert math.hypot(pos[0] - ned[0], pos[1] - ned[1]) < 2.0  # at the last point
