@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
-from collections.abc import AsyncIterator, Callable
-from typing import Any, TypeVar
+from typing import Any
 
 import pytest
 
@@ -25,36 +24,19 @@ except ImportError as exc:
     pytest.skip(f"MAVSDK's gRPC API cannot be imported ({exc}); pip install '.[test]' installs "
                 "mavsdk-grpc", allow_module_level=True)
 
+from interop import first, free_port
+
 from mock_autopilot.runner import MockAutopilot, MockConfig
 
 SPEED = 4.0
 HOVER = 0.5  # MPC_THR_HOVER default
-T = TypeVar("T")
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-async def first(stream: AsyncIterator[T], pred: Callable[[T], bool], timeout_s: float,
-                what: str) -> T:
-    try:
-        async with asyncio.timeout(timeout_s):
-            async for item in stream:
-                if pred(item):
-                    return item
-    except TimeoutError:
-        raise AssertionError(f"MAVSDK: timed out after {timeout_s} s waiting for {what}") from None
-    raise AssertionError(f"MAVSDK: stream ended waiting for {what}")
 
 
 @pytest.mark.asyncio
 @pytest.mark.filterwarnings("ignore::DeprecationWarning:mavsdk_grpc")
 async def test_mavsdk_flies_the_mock() -> None:
-    udp_port = _free_port(socket.SOCK_DGRAM)
-    drone = System(port=_free_port(socket.SOCK_STREAM))
+    udp_port = free_port()
+    drone = System(port=free_port(socket.SOCK_STREAM))
     mock = MockAutopilot(MockConfig(link=f"udpout:127.0.0.1:{udp_port}", lock_peer=True,
                                     speed=SPEED))
     try:

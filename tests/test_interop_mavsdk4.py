@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
-from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any, TypeVar
+from collections.abc import Awaitable, Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -28,35 +27,18 @@ except ImportError as exc:
     pytest.skip(f"MAVSDK 4.x (the native binding) cannot be imported ({exc}); "
                 "pip install '.[test]' installs it", allow_module_level=True)
 
+from interop import first, free_port
+
 from mock_autopilot.runner import MockAutopilot, MockConfig
 
 SPEED = 4.0
-T = TypeVar("T")
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-async def first(stream: AsyncIterator[T], pred: Callable[[T], bool], timeout_s: float,
-                what: str) -> T:
-    try:
-        async with asyncio.timeout(timeout_s):
-            async for item in stream:
-                if pred(item):
-                    return item
-    except TimeoutError:
-        raise AssertionError(f"MAVSDK: timed out after {timeout_s} s waiting for {what}") from None
-    raise AssertionError(f"MAVSDK: stream ended waiting for {what}")
 
 
 class Session:
     """The mock and a MAVSDK ground station connected to it, with the plugins the tests use."""
 
     async def __aenter__(self) -> Session:
-        port = _free_udp_port()
+        port = free_port()
         self.mock = await MockAutopilot(MockConfig(link=f"udpout:127.0.0.1:{port}",
                                                    lock_peer=True, speed=SPEED)).start()
         self.mavsdk = Mavsdk(Configuration.create_with_component_type(
