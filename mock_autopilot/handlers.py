@@ -22,7 +22,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavio.px4 import MAIN_AUTO, SUB_AUTO_MISSION, Px4Mode, decode_px4_mode
 from mock_autopilot import params as pm
 from mock_autopilot.flight import AttitudeTarget, PositionTarget, yaw_of
-from mock_autopilot.mission import MissionStore
+from mock_autopilot.geofence import fence_from_items
+from mock_autopilot.mission import FENCE, MISSION, MissionStore
 from mock_autopilot.telemetry import GeoOrigin, Telemetry
 from mock_autopilot.vehicle import (ACCEPTED, DENIED, FLAG_AUTO, FLAG_CUSTOM, FLAG_GUIDED,
                                     DO_CHANGE_SPEED, FLAG_MANUAL, FLAG_STABILIZE, FORCE_MAGIC,
@@ -119,6 +120,8 @@ class Handlers:
             "COMMAND_ACK": lambda msg: None,
         }
         self.mission = MissionStore()
+        self._mission_list = self.mission.lists[MISSION]  #: the lists the vehicle was given
+        self._fence_list = self.mission.lists[FENCE]
         for kind in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
                      "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL",
                      "MISSION_SET_CURRENT", "MISSION_ACK"):
@@ -171,7 +174,16 @@ class Handlers:
         for reply in store.handle(msg):
             self.send(reply)
         if store.version != version:
-            self.vehicle.set_mission(self._legs())
+            if store.lists[FENCE] is not self._fence_list:
+                self._fence_list = store.lists[FENCE]
+                fence, problems = fence_from_items(self._fence_list, lambda lat, lon: (
+                    self.origin.local(lat, lon, self.origin.alt_amsl_m)))
+                self.vehicle.set_geofence(fence)
+                for text in problems:
+                    self.vehicle.say(SEV_WARNING, f"Geofence: {text} ignored")
+            if store.lists[MISSION] is not self._mission_list:
+                self._mission_list = store.lists[MISSION]
+                self.vehicle.set_mission(self._legs())
         if msg.get_type() == "MISSION_SET_CURRENT" and store.current < len(store.mission):
             self.vehicle.set_mission_current(store.current)
 

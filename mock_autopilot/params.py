@@ -67,6 +67,10 @@ PARAMS: tuple[ParamDef, ...] = tuple(sorted((
        "Offboard loss action: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold, "
        "6 Terminate, 7 Disarm (no RC: 0-2 fall back to Hold, 3 to Land)"),
     _r("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "Offboard signal loss time-out"),
+    _i("GF_ACTION", 2, 0, 5, "", "Geofence breach action: 0 none, 1 warn, 2 Hold, 3 Return, "
+       "4 terminate, 5 Land"),
+    _r("GF_MAX_HOR_DIST", 0.0, 0.0, 10000.0, "m", "Max horizontal distance from home (0: off)"),
+    _r("GF_MAX_VER_DIST", 0.0, 0.0, 10000.0, "m", "Max altitude above home (0: off)"),
     _i("MAV_COMP_ID", 1, 1, 250, "", "MAVLink component id (applied at start)"),
     _i("MAV_SYS_ID", 1, 1, 250, "", "MAVLink system id (applied at start)"),
     _i("MAV_TYPE", 2, 0, 43, "", "MAV_TYPE in HEARTBEAT (2 quadrotor; applied at start)"),

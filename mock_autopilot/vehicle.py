@@ -22,6 +22,7 @@ from mavio.px4 import Px4Mode
 from mock_autopilot.flight import (AttitudeTarget, ControlRequest, FlightGains, FlightState,
                                    Idle, PositionTarget, hold_target, land_target,
                                    takeoff_target)
+from mock_autopilot.geofence import Geofence
 from mock_autopilot.params import ParamStore
 
 SetpointKind = Literal["position", "velocity", "acceleration", "attitude", "body_rate"]
@@ -48,6 +49,9 @@ TAKEOFF_ACCEPT_M = 0.15  #: altitude error at which TAKEOFF is complete and HOLD
 TAKEOFF_CHECK_STEPS = 10  #: steps between two looks at the altitude during TAKEOFF
 STATUSTEXT_REPEAT_S = 0.5  #: the same text is not repeated within this much sim time
 GUIDE_EVERY_STEPS = 20  #: MISSION and RTL recompute their setpoint at 50 Hz
+FENCE_CHECK_STEPS = 50  #: the geofence is checked at 20 Hz
+#: GF_ACTION -> what a breach does (PX4 geofence_params: 4 terminates, 5 lands)
+GF_ACTIONS = {0: "none", 1: "warning", 2: "Hold", 3: "Return", 4: "terminate", 5: "Land"}
 #: MAV_CMD values of the mission items flown (others are passed over)
 NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_LAND, NAV_TAKEOFF = 16, 20, 21, 22
 DO_CHANGE_SPEED = 178
@@ -116,6 +120,9 @@ class Vehicle:
         self.mission_current = 0  #: the leg being flown (MISSION_CURRENT)
         self.mission_reached = -1  #: the last item reached (-1: none since the upload)
         self.mission_finished = False  #: its last item done (MISSION_STATE_COMPLETE)
+        self.geofence = Geofence()  #: the uploaded fence (mock_autopilot.geofence)
+        self.fence_breaches = 0  #: breaches acted on
+        self._outside_fence = False
         self.mission_events: list[tuple[str, int]] = []  #: ("reached" | "current", seq)
         self._leg_phase = ""  #: MISSION: "climb" (a takeoff first), "go", "hold", "land"
         self._leg_hold_until = 0.0
@@ -328,6 +335,8 @@ class Vehicle:
             elif self.nav_state == Px4Mode.HOLD and self._goto_goal is not None:
                 speed = self._goto_speed if self._goto_speed > 0.0 else self.cruise
                 self._mode_target = self._goto(self._goto_goal, speed)
+        if self.armed and self._steps % FENCE_CHECK_STEPS == 0:
+            self._check_fence()
         self._target = self._request()
         self.core.step(dt_s, self._target)
 
@@ -346,6 +355,36 @@ class Vehicle:
             limit = self.params.getf("COM_DISARM_PRFLT")
             if limit > 0.0 and self.t_s - self._armed_at_s >= limit:
                 self._disarm("Disarmed by auto preflight disarming")
+
+    def set_geofence(self, fence: Geofence) -> None:
+        """A new fence (an upload completed or a clear); a breach is judged afresh."""
+        self.geofence, self._outside_fence = fence, False
+
+    def _check_fence(self) -> None:
+        """PX4's geofence: a breach in flight triggers GF_ACTION once, until back inside."""
+        if self.core.landed:
+            self._outside_fence = False
+            return
+        why = self.geofence.breach(self.core.state.pos_ned_m, self.home_pos_ned_m,
+                                   self.params.getf("GF_MAX_HOR_DIST"),
+                                   self.params.getf("GF_MAX_VER_DIST"))
+        if why is None or self._outside_fence:
+            self._outside_fence = why is not None
+            return
+        self._outside_fence = True
+        action = GF_ACTIONS.get(int(self.params.get("GF_ACTION")), "Hold")
+        if action == "none":
+            return
+        self.fence_breaches += 1
+        self.say(SEV_CRITICAL, f"Geofence breached ({why}): {action}")
+        if action == "terminate":  # flight termination: the motors stop
+            self._disarm("Flight termination: geofence")
+            return
+        mode = {"Hold": Px4Mode.HOLD, "Return": Px4Mode.RTL, "Land": Px4Mode.LAND}.get(action)
+        if mode is not None:
+            self._goto_goal = None
+            self.user_mode = mode
+            self._update_nav(force_enter=True)
 
     def _disarm(self, reason: str) -> None:
         self.armed = False

@@ -211,3 +211,60 @@ async def test_reposition_change_speed_and_global_setpoints() -> None:
                 task.cancel()
         finally:
             await c.close()
+
+
+def fence_circle(seq: int, north_m: float, east_m: float, radius_m: float,
+                 inclusion: bool = True) -> object:
+    lat, lon, _ = HOME.geodetic(np.array([north_m, east_m, 0.0]))
+    cmd = (M.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION if inclusion
+           else M.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION)
+    return M.MAVLink_mission_item_int_message(
+        1, 1, seq, M.MAV_FRAME_GLOBAL_INT, cmd, 0, 1, radius_m, 0.0, 0.0, 0.0,
+        int(round(lat * 1e7)), int(round(lon * 1e7)), 0.0, 1)
+
+
+@pytest.mark.asyncio
+async def test_an_uploaded_geofence_is_enforced_with_its_breach_action() -> None:
+    """A 20 m inclusion circle around home: flying out of it brings GF_ACTION (default Hold:
+    the vehicle stops just outside); back inside and out again with GF_ACTION 3, Return: home,
+    land and disarm."""
+    async with MockAutopilot(MockConfig(speed=10.0)) as mock:
+        c = Client(await open_endpoint(mock.url, source_system=255, source_component=190))
+        try:
+            assert await upload(c, [fence_circle(0, 0.0, 0.0, 20.0)], mission_type=1) == \
+                M.MAV_MISSION_ACCEPTED
+            await until(lambda: mock.vehicle.state.heading_valid)
+            assert await command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+            assert await command(c, M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == \
+                M.MAV_RESULT_ACCEPTED
+            await until(lambda: mock.vehicle.nav_state == Px4Mode.HOLD
+                        and -mock.vehicle.state.pos_ned_m[2] > 2.0, timeout_s=30.0)
+
+            def reposition(north_m: float) -> None:
+                lat, lon, _ = HOME.geodetic(np.array([north_m, 0.0, 0.0]))
+                c.ep.send(M.MAVLink_command_int_message(
+                    1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_DO_REPOSITION, 0, 0,
+                    -1, 1, 0, math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), 3.0))
+
+            def north() -> float:
+                return float(mock.vehicle.state.pos_ned_m[0])
+
+            reposition(40.0)  # out of the fence
+            await until(lambda: mock.vehicle.fence_breaches == 1, timeout_s=30.0)
+            assert 20.0 < north() < 23.0 and mock.vehicle.nav_state == Px4Mode.HOLD
+            await until(lambda: any(m.get_type() == "STATUSTEXT" and
+                                    "Geofence breached (outside the fence): Hold" in m.text
+                                    for _, m in c.got))
+            t_stop = mock.vehicle.t_s
+            await until(lambda: mock.vehicle.t_s > t_stop + 3.0)
+            assert north() < 25.0  # held there, not flown on to 40 m
+            mock.params.set("GF_ACTION", 3)
+            reposition(10.0)  # back inside: the breach is over
+            await until(lambda: north() < 15.0, timeout_s=30.0)
+            reposition(40.0)
+            await until(lambda: mock.vehicle.fence_breaches == 2, timeout_s=30.0)
+            assert mock.vehicle.nav_state == Px4Mode.RTL
+            await until(lambda: not mock.vehicle.armed, timeout_s=60.0)
+            assert math.hypot(*mock.vehicle.state.pos_ned_m[:2]) < 1.5
+        finally:
+            await c.close()
