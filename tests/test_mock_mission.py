@@ -81,6 +81,15 @@ async def command(c: Client, cmd: int, *params: float) -> int:
                 if m.get_type() == "COMMAND_ACK" and m.command == cmd)
 
 
+async def take_off(c: Client, mock: MockAutopilot) -> None:
+    """Arm and NAV_TAKEOFF to MIS_TAKEOFF_ALT; returns once in HOLD above 2 m."""
+    await until(lambda: mock.vehicle.state.heading_valid)
+    assert await command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert await command(c, M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == M.MAV_RESULT_ACCEPTED
+    await until(lambda: mock.vehicle.nav_state == Px4Mode.HOLD
+                and -mock.vehicle.state.pos_ned_m[2] > 2.0, timeout_s=30.0)
+
+
 @pytest.mark.asyncio
 async def test_mission_fence_and_rally_lists_upload_download_and_clear() -> None:
     async with MockAutopilot(MockConfig(speed=2.0)) as mock:
@@ -162,12 +171,7 @@ async def test_reposition_change_speed_and_global_setpoints() -> None:
     async with MockAutopilot(MockConfig(speed=10.0)) as mock:
         c = Client(await open_endpoint(mock.url, source_system=255, source_component=190))
         try:
-            await until(lambda: mock.vehicle.state.heading_valid)
-            assert await command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
-            assert await command(c, M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == \
-                M.MAV_RESULT_ACCEPTED
-            await until(lambda: mock.vehicle.nav_state == Px4Mode.HOLD
-                        and -mock.vehicle.state.pos_ned_m[2] > 2.0, timeout_s=30.0)
+            await take_off(c, mock)
             assert await command(c, M.MAV_CMD_DO_CHANGE_SPEED, 1, 3.0) == M.MAV_RESULT_ACCEPTED
             assert mock.vehicle.cruise == 3.0
             lat, lon, _ = waypoints(1)[0]  # 15 m north of home
@@ -233,12 +237,7 @@ async def test_an_uploaded_geofence_is_enforced_with_its_breach_action() -> None
         try:
             assert await upload(c, [fence_circle(0, 0.0, 0.0, 20.0)], mission_type=1) == \
                 M.MAV_MISSION_ACCEPTED
-            await until(lambda: mock.vehicle.state.heading_valid)
-            assert await command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
-            assert await command(c, M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == \
-                M.MAV_RESULT_ACCEPTED
-            await until(lambda: mock.vehicle.nav_state == Px4Mode.HOLD
-                        and -mock.vehicle.state.pos_ned_m[2] > 2.0, timeout_s=30.0)
+            await take_off(c, mock)
 
             def reposition(north_m: float) -> None:
                 lat, lon, _ = HOME.geodetic(np.array([north_m, 0.0, 0.0]))
