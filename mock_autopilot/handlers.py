@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavio.messages import MAVLINK_MSG_ID_PROTOCOL_VERSION
 from mavio.px4 import MAIN_AUTO, SUB_AUTO_MISSION, Px4Mode, decode_px4_mode
 from mock_autopilot import params as pm
 from mock_autopilot.flight import AttitudeTarget, PositionTarget, yaw_of
@@ -316,6 +317,8 @@ class Handlers:
             return self._send_message(M.MAVLINK_MSG_ID_HOME_POSITION)
         if cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._send_message(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        if cmd == M.MAV_CMD_REQUEST_PROTOCOL_VERSION:
+            return self._send_message(MAVLINK_MSG_ID_PROTOCOL_VERSION)
         if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             if not math.isfinite(p[0]) or not 0 <= p[0] < 2 ** 24:
                 return DENIED

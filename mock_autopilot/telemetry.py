@@ -18,6 +18,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavio import Px4Mode
+from mavio.messages import MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_version_message
 from mavio.px4 import PX4_ONBOARD_RATES_HZ
 from mock_autopilot.flight import AttitudeTarget, FlightState
 from mock_autopilot.vehicle import ACCEPTED, DENIED, FAILED, Vehicle
@@ -191,6 +192,7 @@ class Telemetry:
             M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            MAVLINK_MSG_ID_PROTOCOL_VERSION: self._protocol_version,
             M.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
         }
         self._att_of: FlightState | None = None
@@ -428,6 +430,11 @@ class Telemetry:
         return M.MAVLink_battery_status_message(
             0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, voltages, ca,
             consumed, -1, remaining, 0, state, [0, 0, 0, 0], 0, 0)
+
+    def _protocol_version(self, s: FlightState, t: float) -> Any:
+        """MAVLink 2 in use, 1 and 2 spoken (PX4's Mavlink::send_protocol_version); the mock
+        has no spec or library hashes to report."""
+        return MAVLink_protocol_version_message(200, 100, 200, [0] * 8, [0] * 8)
 
     def _autopilot_version(self, s: FlightState, t: float) -> Any:
         return M.MAVLink_autopilot_version_message(
