@@ -1,14 +1,17 @@
-"""Interop: MAVProxy (headless) connects to the mock, sees a PX4 vehicle and lists its parameters.
+"""Interop: MAVProxy (headless) against the mock: it connects, sees a PX4 vehicle and lists its
+parameters; it loads and lists a mission and a fence, sets and fetches a parameter and changes
+modes.
 
-MAVProxy runs as a subprocess with --non-interactive, listening where the mock sends (as it would
-for PX4 SITL's GCS link), with only its param and mode modules. It downloads the parameters with
-PARAM_REQUEST_LIST and saves them to mav.parm in its state directory.
+MAVProxy runs as a subprocess listening where the mock sends (as it would for PX4 SITL's GCS
+link), with only the modules each test needs, and is driven as a user drives it: commands typed
+on its stdin, its output read line by line.
 """
 
 from __future__ import annotations
 
 import asyncio
 import importlib.util
+import os
 import signal
 import socket
 import sys
@@ -16,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from mavio import Px4Mode
 from mock_autopilot.params import PARAMS
 from mock_autopilot.runner import MockAutopilot, MockConfig
 
@@ -81,18 +85,22 @@ async def test_mavproxy_connects_and_lists_the_parameters(tmp_path: Path) -> Non
 
 
 @pytest.mark.asyncio
-async def test_mavproxy_loads_and_lists_a_mission(tmp_path: Path) -> None:
-    from test_mock_mission import waypoints
+async def test_mavproxy_missions_fences_parameters_and_modes(tmp_path: Path) -> None:
+    """wp load and wp list of 4 waypoints, fence load and fence list of a circle, param set and
+    param fetch, mode changes: each seen on the mock and in MAVProxy's output."""
+    from test_mock_mission import HOME, waypoints
     wps = waypoints()
     rows = ["QGC WPL 110"] + ["\t".join(map(str, [k, 0, 3, 16, 0, 1.0, 0, 0, f"{lat:.7f}",
                                                   f"{lon:.7f}", alt, 1]))
                               for k, (lat, lon, alt) in enumerate(wps)]
     (tmp_path / "m.txt").write_text("\n".join(rows) + "\n")
+    circle = [0, 0, 0, 5003, 30.0, 0, 0, 0, f"{HOME.lat_deg:.7f}", f"{HOME.lon_deg:.7f}", 0, 1]
+    (tmp_path / "f.txt").write_text("QGC WPL 110\n" + "\t".join(map(str, circle)) + "\n")
     port = _free_udp_port()
     proc = await asyncio.create_subprocess_exec(  # interactive: commands on its stdin
         sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}",
-        f"--state-basedir={tmp_path}", "--default-modules=param,mode,wp", cwd=tmp_path,
-        stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
+        f"--state-basedir={tmp_path}", "--default-modules=param,mode,wp,fence,cmdlong",
+        cwd=tmp_path, env={**os.environ, "PYTHONUNBUFFERED": "1"}, stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.STDOUT)
     mock = MockAutopilot(MockConfig(link=f"udpout:127.0.0.1:{port}", lock_peer=True, speed=2.0))
     seen: list[str] = []
@@ -101,16 +109,44 @@ async def test_mavproxy_loads_and_lists_a_mission(tmp_path: Path) -> None:
         await mock.start()
         assert mock.handlers is not None
         store = mock.handlers.mission
+
+        async def say(command: bytes) -> None:  # a line typed at MAVProxy's prompt
+            assert proc.stdin is not None
+            proc.stdin.write(command)
+            await proc.stdin.drain()
         async with asyncio.timeout(60):
             await _line_with(proc.stdout, "Detected vehicle 1:1", seen)
-            proc.stdin.write(f"wp load {tmp_path / 'm.txt'}\n".encode())
-            await proc.stdin.drain()
+            await _line_with(proc.stdout, "Received", seen)  # its parameter list, to set one
+            await say(f"wp load {tmp_path / 'm.txt'}\n".encode())
             await _line_with(proc.stdout, "Loaded 4 waypoints", seen)
             while len(store.mission) < 4:  # the upload ends on the mock's MISSION_ACK
                 await asyncio.sleep(0.05)
-            proc.stdin.write(b"wp list\n")
-            await proc.stdin.drain()
+            await say(b"wp list\n")
             await _line_with(proc.stdout, "Saved 4 waypoints", seen)
+            # the fence: uploaded, enforced, and listed back
+            await say(f"fence load {tmp_path / 'f.txt'}\n".encode())
+            await _line_with(proc.stdout, "Loaded 1 fence items", seen)
+            while len(mock.vehicle.geofence.zones) < 1:
+                await asyncio.sleep(0.05)  # the upload ends on the mock's MISSION_ACK
+            assert mock.vehicle.geofence.zones[0].radius_m == pytest.approx(30.0)
+            await say(b"fence list\n")
+            await _line_with(proc.stdout, "Saved fence items", seen)
+            # a parameter set, then fetched back
+            await say(b"param set MPC_XY_CRUISE 7.5\n")
+            while mock.params.get("MPC_XY_CRUISE") != pytest.approx(7.5):
+                await asyncio.sleep(0.05)  # PARAM_SET reaching the mock
+            await say(b"param fetch MPC_XY_CRUISE\n")
+            fetched = await _line_with(proc.stdout, "MPC_XY_CRUISE = ", seen)
+            # mode changes while disarmed, as PX4 allows them. MAVProxy 1.8's `mode NAME` cannot
+            # change a PX4 vehicle's mode (it hands pymavlink's (base, main, sub) tuple to
+            # set_mode: "required argument is not a float"), so they go as MAVProxy's users
+            # send them then: DO_SET_MODE and NAV_RETURN_TO_LAUNCH with its `long` command
+            for line, mode in (("long DO_SET_MODE 1 4 4", Px4Mode.MISSION),
+                               ("long NAV_RETURN_TO_LAUNCH", Px4Mode.RTL),
+                               ("long DO_SET_MODE 1 4 3", Px4Mode.HOLD)):
+                await say(f"{line}\n".encode())
+                while mock.vehicle.user_mode != mode:
+                    await asyncio.sleep(0.05)  # the mode command reaching the mock
     finally:
         await mock.stop()
         await _stop(proc)
@@ -119,3 +155,6 @@ async def test_mavproxy_loads_and_lists_a_mission(tmp_path: Path) -> None:
                                         for lat, lon, alt in wps]
     listed = [row.split() for row in seen if row.startswith("16 3 ")]
     assert len(listed) == 4 and float(listed[1][2]) == pytest.approx(wps[1][0], abs=1e-6)
+    fence_rows = [row.split() for row in seen if row.startswith("5003 ")]
+    assert fence_rows and fence_rows[-1][5] == "p1=30.0"  # a circle of 30 m
+    assert "7.5" in fetched, fetched
