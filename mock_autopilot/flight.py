@@ -223,10 +223,13 @@ def takeoff_target(state: FlightState, alt_m: float, gains: FlightGains = Flight
                           climb_rate_max_m_s=gains.mpc_tko_speed_m_s)
 
 
-def land_target(state: FlightState, gains: FlightGains = FlightGains()) -> PositionTarget:
-    """LAND: descend at MPC_LAND_SPEED over the current position, keeping the heading."""
+def land_target(state: FlightState, gains: FlightGains = FlightGains(),
+                over_ne_m: tuple[float, float] | None = None) -> PositionTarget:
+    """LAND: descend at MPC_LAND_SPEED over the current position (or over_ne_m: RTL lands at
+    home), keeping the heading."""
     pos = np.asarray(state.pos_ned_m, dtype=float)
-    return PositionTarget(np.array([pos[0], pos[1], math.nan]),
+    north, east = (float(pos[0]), float(pos[1])) if over_ne_m is None else over_ne_m
+    return PositionTarget(np.array([north, east, math.nan]),
                           np.array([math.nan, math.nan, gains.mpc_land_speed_m_s]), _nan3(),
                           yaw_of(state.q_ned_frd), math.nan,
                           descent_rate_max_m_s=gains.mpc_land_speed_m_s)

@@ -70,6 +70,31 @@ class Geofence:
         return None
 
 
+GLOBAL_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                 M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+RETURN_POINT = M.MAV_CMD_NAV_FENCE_RETURN_POINT  # 5000: stored, not a zone
+
+
+def fence_upload_result(items: Sequence[MissionItem]) -> int | None:
+    """PX4's refusals of a fence upload (MavlinkMissionManager): an item in a frame without
+    latitude and longitude (MAV_MISSION_UNSUPPORTED_FRAME), a polygon of fewer than 3
+    vertices or one cut short (MAV_MISSION_ERROR); None accepts it."""
+    k = 0
+    while k < len(items):
+        it = items[k]
+        if it.frame not in GLOBAL_FRAMES:
+            return int(M.MAV_MISSION_UNSUPPORTED_FRAME)
+        if it.command in (POLYGON_INCLUSION, POLYGON_EXCLUSION):
+            count = int(it.params[0]) if math.isfinite(it.params[0]) else 0
+            group = items[k:k + count]
+            if count < 3 or len(group) < count or any(g.command != it.command for g in group):
+                return int(M.MAV_MISSION_ERROR)
+            k += count
+        else:
+            k += 1
+    return None
+
+
 def fence_from_items(items: Sequence[MissionItem],
                      local: Callable[[float, float], np.ndarray]) -> tuple[Geofence, list[str]]:
     """The Geofence of a fence list (MAV_MISSION_TYPE_FENCE), with a text for each item it
@@ -103,6 +128,8 @@ def fence_from_items(items: Sequence[MissionItem],
             zones.append(Zone(it.command == POLYGON_INCLUSION,
                               vertices_ne_m=vertices))  # type: ignore[arg-type]
             k += count
+        elif it.command == RETURN_POINT:
+            k += 1
         else:
             problems.append(f"fence item {it.seq}: command {it.command} is not a fence item")
             k += 1

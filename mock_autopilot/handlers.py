@@ -23,7 +23,7 @@ from mavio.messages import MAVLINK_MSG_ID_PROTOCOL_VERSION
 from mavio.px4 import MAIN_AUTO, SUB_AUTO_MISSION, Px4Mode, decode_px4_mode
 from mock_autopilot import params as pm
 from mock_autopilot.flight import AttitudeTarget, PositionTarget, yaw_of
-from mock_autopilot.geofence import fence_from_items
+from mock_autopilot.geofence import fence_from_items, fence_upload_result
 from mock_autopilot.mission import FENCE, MISSION, MissionStore
 from mock_autopilot.telemetry import GeoOrigin, Telemetry
 from mock_autopilot.vehicle import (ACCEPTED, DENIED, FLAG_AUTO, FLAG_CUSTOM, FLAG_GUIDED,
@@ -120,7 +120,7 @@ class Handlers:
             "HEARTBEAT": lambda msg: None,
             "COMMAND_ACK": lambda msg: None,
         }
-        self.mission = MissionStore()
+        self.mission = MissionStore({FENCE: fence_upload_result})
         self._mission_list = self.mission.lists[MISSION]  #: the lists the vehicle was given
         self._fence_list = self.mission.lists[FENCE]
         for kind in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",

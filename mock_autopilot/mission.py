@@ -14,6 +14,7 @@ MISSION_CLEAR_ALL empties a list. Replies are addressed to the client that asked
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,7 +63,10 @@ class _Upload:
 class MissionStore:
     """The three lists and the transfers in progress."""
 
-    def __init__(self) -> None:
+    def __init__(self, validators: dict[int, Callable[[list[MissionItem]], int | None]]
+                 | None = None) -> None:
+        #: per list type, a check of a whole upload: a MAV_MISSION result refusing it, or None
+        self.validators = dict(validators or {})
         self.lists: dict[int, list[MissionItem]] = {t: [] for t in MISSION_TYPES}
         self.current = 0  #: the mission item being flown (MISSION_CURRENT.seq)
         self.version = 0  #: bumped when a list changes
@@ -148,6 +152,11 @@ class MissionStore:
                                     int(msg.autocontinue), params, x, y, float(msg.z)))
         if len(up.items) < up.count:
             return [self._request(client, len(up.items), up.mission_type)]
+        check = self.validators.get(up.mission_type)
+        refusal = check(up.items) if check is not None else None
+        if refusal is not None:  # the old list stays, as PX4 keeps it on a failed upload
+            self._upload = None
+            return [self._ack(client, refusal, up.mission_type)]
         self.lists[up.mission_type] = up.items
         if up.mission_type == MISSION:
             self.current = 0

@@ -453,6 +453,7 @@ class MockAutopilot:
             self._drain_input()
             self._apply_params()
             self._send_all(tel.statustexts())
+            self._send_all(tel.mission_status())
             self._flush()
             now = clock()
             behind_s = sim0 + (now - wall0) * speed - vehicle.t_s

@@ -238,19 +238,25 @@ class Telemetry:
 
     def statustexts(self) -> list[Any]:
         """STATUSTEXT for everything the vehicle has said since the last call, and its mission
-        progress (for every link): MISSION_ITEM_REACHED and MISSION_CURRENT as they happen, and
-        as PX4's mission manager does at its slow rate, MISSION_CURRENT every second and the
-        last item reached again, ten times."""
+        progress as it happens: MISSION_ITEM_REACHED and MISSION_CURRENT (for every link)."""
         v = self.vehicle
         texts, events = v.outbox, v.mission_events
+        if not texts and not events:
+            return []
+        v.outbox, v.mission_events = [], []
+        out: list[Any] = [M.MAVLink_statustext_message(s.severity,
+                                                       s.text.encode("ascii", "replace"), 0, 0)
+                          for s in texts]
+        for kind, seq in events:
+            out.append(M.MAVLink_mission_item_reached_message(seq) if kind == "reached" else
+                       self._mission_current_of(seq))
+        return out
+
+    def mission_status(self) -> list[Any]:
+        """What PX4's mission manager sends at its slow rate, for every link: MISSION_CURRENT
+        every second, and the last item reached again, ten times."""
+        v = self.vehicle
         out: list[Any] = []
-        if texts or events:
-            v.outbox, v.mission_events = [], []
-            out = [M.MAVLink_statustext_message(s.severity, s.text.encode("ascii", "replace"),
-                                                0, 0) for s in texts]
-            for kind, seq in events:
-                out.append(M.MAVLink_mission_item_reached_message(seq) if kind == "reached" else
-                           self._mission_current_of(seq))
         if v.t_s >= self._mission_status_due_s:
             self._mission_status_due_s = v.t_s + MISSION_STATUS_PERIOD_S
             out.append(self._mission_current_of(v.mission_current))

@@ -122,6 +122,7 @@ class Vehicle:
         self.mission_finished = False  #: its last item done (MISSION_STATE_COMPLETE)
         self.geofence = Geofence()  #: the uploaded fence (mock_autopilot.geofence)
         self.fence_breaches = 0  #: breaches acted on
+        self.breach_pos_ned_m = np.full(3, math.nan)  #: where the last breach was seen
         self._outside_fence = False
         self.mission_events: list[tuple[str, int]] = []  #: ("reached" | "current", seq)
         self._leg_phase = ""  #: MISSION: "climb" (a takeoff first), "go", "hold", "land"
@@ -239,6 +240,7 @@ class Vehicle:
         """A new mission (an upload completed); flying it starts at its first item."""
         self.legs = list(legs)
         self.mission_current, self.mission_reached, self.mission_finished = 0, -1, False
+        self.cruise_m_s = math.nan  # a new plan flies at MPC_XY_CRUISE until it says otherwise
         self.mission_events.append(("current", 0))
         if self.nav_state == Px4Mode.MISSION:
             self._enter(Px4Mode.MISSION)
@@ -263,8 +265,12 @@ class Vehicle:
         return result
 
     def change_speed(self, speed_m_s: float) -> int:
-        """DO_CHANGE_SPEED: the horizontal speed of missions and repositions (-1: no change)."""
+        """DO_CHANGE_SPEED: the horizontal speed of missions and repositions (-1: no change;
+        0, -2 or any other value below 0: back to MPC_XY_CRUISE)."""
         if speed_m_s == -1.0:
+            return ACCEPTED
+        if math.isfinite(speed_m_s) and speed_m_s <= 0.0:
+            self.cruise_m_s = math.nan
             return ACCEPTED
         if not (math.isfinite(speed_m_s) and 0.0 < speed_m_s <= 20.0):
             return DENIED
@@ -372,6 +378,7 @@ class Vehicle:
             self._outside_fence = why is not None
             return
         self._outside_fence = True
+        self.breach_pos_ned_m = np.array(self.core.state.pos_ned_m, dtype=float)
         action = GF_ACTIONS.get(int(self.params.get("GF_ACTION")), "Hold")
         if action == "none":
             return
@@ -506,7 +513,11 @@ class Vehicle:
                     self._mode_target = land_target(self.core.state, gains)
                 else:
                     self._mode_target = self._goto(goal, cruise)
-            return  # landing: the auto-disarm ends the mission
+            elif self.core.landed and not self.mission_finished:  # PX4: reached once landed
+                self._reached(leg)
+                self.mission_finished = True
+                self.say(SEV_INFO, "Mission finished, landed")
+            return  # landing: the auto-disarm ends the flight
         if self._leg_phase == "hold":
             if self.t_s >= self._leg_hold_until:
                 self._next_leg()
@@ -563,7 +574,8 @@ class Vehicle:
         self._mode_target = self._goto(goal, self.cruise)
         if math.hypot(goal[0] - pos[0], goal[1] - pos[1]) <= 1.0:
             self._rtl_phase = "land"
-            self._mode_target = land_target(self.core.state, gains)
+            self._mode_target = land_target(self.core.state, gains,
+                                            (float(home[0]), float(home[1])))
             self.say(SEV_INFO, "RTL: land at home")
 
     def _check_takeoff_done(self) -> None:

@@ -234,7 +234,8 @@ class Flight:
         """Handle what arrived, a burst at a time: when the loop falls behind the telemetry (a
         slow companion computer, a sped-up mock), only the newest estimate of the burst is
         acted on. A setpoint computed from a stale state would only add delay; the older
-        estimates still keep the clock, the missed-cycle count and the estimator resets."""
+        estimates still keep the clock, the missed-cycle count, the estimator resets and the
+        safety limits."""
         while (msg := await self.ep.recv()) is not None:
             for m in (msg, *self.ep.drain_nowait()):
                 try:
@@ -274,8 +275,8 @@ class Flight:
                            "fusion), and the scheduled gains and the references need a heading in "
                            "NED; fix the heading source (EKF2_MAG_TYPE, EKF2_EV_CTRL) and retry")
             elif est is not None:
-                if self._pending_est is not None:
-                    self.stats.stale_skipped += 1  # a newer one came in the same burst
+                if self._pending_est is not None:  # a newer one came in the same burst
+                    self._check_stale(self._pending_est[0])
                 self._on_estimate(est)
                 self._pending_est = (est, getattr(msg, "arrival_ns", time.perf_counter_ns()))
 
@@ -327,6 +328,17 @@ class Flight:
         self._wake.set()
         if self.streaming and est.reset is not None:
             self._reanchor(est)
+
+    def _check_stale(self, est: Estimate) -> None:
+        """An estimate a newer one superseded: no control step, but the safety limits still
+        judge it (a tilt or an excursion inside a burst must not go unseen)."""
+        if not self.streaming:
+            return
+        self.stats.stale_skipped += 1
+        if (self.phase in CONTROL_PHASES and self.link.state.armed
+                and self.link.state.mode == Px4Mode.OFFBOARD and self.reference is not None):
+            self._check_safety(est.x, self.controller.reference(
+                self.reference.sample(est.t_s))[0])
 
     def _act(self, est: Estimate, arrival_ns: int) -> None:
         """The newest estimate of a burst: the control step and its setpoint."""

@@ -1,12 +1,13 @@
 """The geofence's geometry and rules (mock_autopilot.geofence), on their own: polygons and
-circles, inclusion and exclusion as PX4 combines them, the distance limits, bad fence items."""
+circles, inclusion and exclusion as PX4 combines them, the distance limits, bad fence items and
+the uploads PX4 refuses."""
 
 from __future__ import annotations
 
 import numpy as np
 from pymavlink.dialects.v20 import common as M
 
-from mock_autopilot.geofence import Geofence, Zone, fence_from_items
+from mock_autopilot.geofence import Geofence, Zone, fence_from_items, fence_upload_result
 from mock_autopilot.mission import MissionItem
 
 SQUARE = ((0.0, 0.0), (10.0, 0.0), (10.0, 10.0), (0.0, 10.0))  # north, east [m]
@@ -57,3 +58,18 @@ def test_fence_items_become_zones_and_bad_ones_are_named() -> None:
     assert fence.zones[1].radius_m == 1.0 and not fence.zones[1].inclusion
     assert [p.split(":")[0] for p in problems] == ["fence item 5", "fence item 6",
                                                    "fence item 7", "fence item 8"]
+
+
+def test_a_fence_upload_is_refused_as_px4_refuses_it() -> None:
+    poly = M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+    square = [item(k, poly, n, e, 4) for k, (n, e) in enumerate(SQUARE)]
+    ret = item(4, M.MAV_CMD_NAV_FENCE_RETURN_POINT, 1.0, 1.0, 0.0)
+    assert fence_upload_result(square + [ret]) is None
+    assert fence_upload_result(square[:2]) == M.MAV_MISSION_ERROR  # cut short
+    assert fence_upload_result([item(0, poly, 0, 0, 2), item(1, poly, 1, 1, 2)]) == \
+        M.MAV_MISSION_ERROR  # fewer than 3 vertices
+    local = MissionItem(0, M.MAV_FRAME_LOCAL_NED, M.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, 0, 1,
+                        (10.0, 0.0, 0.0, 0.0), 0, 0, 0.0)
+    assert fence_upload_result([local]) == M.MAV_MISSION_UNSUPPORTED_FRAME
+    fence, problems = fence_from_items(square + [ret], lambda lat, lon: np.array([lat, lon, 0.0]))
+    assert len(fence.zones) == 1 and problems == []  # the return point is no zone, no problem

@@ -43,16 +43,19 @@ class Session:
                                                    lock_peer=True, speed=SPEED)).start()
         self.mavsdk = Mavsdk(Configuration.create_with_component_type(
             ComponentType.GROUND_STATION))
-        await self.mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        system = await self.mavsdk.first_autopilot(timeout_s=20.0)
-        assert system is not None, "MAVSDK found no autopilot"
-        self.action, self.telemetry = ActionAsync(system), TelemetryAsync(system)
-        self.offboard, self.mission = OffboardAsync(system), MissionAsync(system)
-        await first(self.telemetry.subscribe_health(),
-                    lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable,
-                    20, "health ok")
-        self.home = await first(self.telemetry.subscribe_home(),
-                                lambda h: math.isfinite(h.latitude_deg), 10, "home")
+        try:
+            await self.mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+            system = await self.mavsdk.first_autopilot(timeout_s=20.0)
+            assert system is not None, "MAVSDK found no autopilot"
+            self.action, self.telemetry = ActionAsync(system), TelemetryAsync(system)
+            self.offboard, self.mission = OffboardAsync(system), MissionAsync(system)
+            await first(self.telemetry.subscribe_health(), lambda h: h.is_global_position_ok
+                        and h.is_home_position_ok and h.is_armable, 20, "health ok")
+            self.home = await first(self.telemetry.subscribe_home(),
+                                    lambda h: math.isfinite(h.latitude_deg), 10, "home")
+        except BaseException:
+            await self.__aexit__()
+            raise
         return self
 
     async def __aexit__(self, *exc: object) -> None:
@@ -79,7 +82,8 @@ class Session:
     async def disarmed_at_home(self) -> None:
         await first(self.telemetry.subscribe_armed(), lambda armed: not armed, 90,
                     "auto-disarm after landing")
-        assert np.hypot(*self.ned_m()[:2]) < 1.0 and self.mock.core.landed
+        print(f"disarmed {np.hypot(*self.ned_m()[:2]):.2f} m from home")
+        assert np.hypot(*self.ned_m()[:2]) < 0.3 and self.mock.core.landed  # RTL lands at home
 
 
 async def call(what: str, coro: Awaitable[Any]) -> Any:
@@ -91,10 +95,9 @@ async def call(what: str, coro: Awaitable[Any]) -> Any:
 
 
 @pytest.mark.asyncio
-async def test_mavsdk4_action_goto_offboard_and_return_to_launch() -> None:
+async def test_mavsdk4_action_goto_offboard_and_land() -> None:
     async with Session() as s:
         await call("set_takeoff_altitude", s.action.set_takeoff_altitude(4.0))
-        await call("set_return_to_launch_altitude", s.action.set_return_to_launch_altitude(8.0))
         await call("arm", s.action.arm())
         await call("takeoff", s.action.takeoff())
         await first(s.telemetry.subscribe_position(), lambda p: p.relative_altitude_m > 3.7,
@@ -130,13 +133,13 @@ async def test_mavsdk4_action_goto_offboard_and_return_to_launch() -> None:
         await call("offboard stop", s.offboard.stop())
         await first(s.telemetry.subscribe_flight_mode(), lambda m: m.name == "HOLD", 10,
                     "HOLD after offboard")
-        # return_to_launch: climb to 8 m, home, land, disarm
-        await call("return_to_launch", s.action.return_to_launch())
-        await first(s.telemetry.subscribe_flight_mode(),
-                    lambda m: m.name == "RETURN_TO_LAUNCH", 10, "RTL")
-        await first(s.telemetry.subscribe_position(), lambda p: p.relative_altitude_m > 7.7,
-                    30, "the climb to RTL_RETURN_ALT")
-        await s.disarmed_at_home()
+        # land where it is, then the auto-disarm
+        here = s.ned_m()
+        await call("land", s.action.land())
+        await first(s.telemetry.subscribe_flight_mode(), lambda m: m.name == "LAND", 10, "LAND")
+        await first(s.telemetry.subscribe_armed(), lambda armed: not armed, 90,
+                    "auto-disarm after landing")
+        assert np.hypot(*(s.ned_m() - here)[:2]) < 1.0 and s.mock.core.landed
         assert s.mock.counters()["rejected_setpoints"] == 0
 
 
@@ -178,12 +181,17 @@ async def test_mavsdk4_mission_of_four_waypoints_then_return_to_launch() -> None
                 while not await s.mission.is_mission_finished():
                     await asyncio.sleep(0.1)  # MAVSDK's own view of the end
         except TimeoutError:
+            watcher.cancel()
             raise AssertionError(f"the mission did not finish; reached {reached}") from None
         # MAVSDK's progress moves past item k as the vehicle reaches it (within its 1 m radius)
+        print("items reached at", [tuple(round(v, 2) for v in at) for at in reached])
         assert len(reached) == 4
         for (north, east), at in zip(corners, reached):
             assert math.hypot(at[0] - north, at[1] - east) < 1.5, (north, east, at)
+        # return_to_launch: climb to the 8 m set through MAVSDK, home, land, disarm
         await call("return_to_launch", s.action.return_to_launch())
         await first(s.telemetry.subscribe_flight_mode(),
                     lambda m: m.name == "RETURN_TO_LAUNCH", 10, "RTL")
+        await first(s.telemetry.subscribe_position(), lambda p: p.relative_altitude_m > 7.7,
+                    30, "the climb to RTL_RETURN_ALT")
         await s.disarmed_at_home()

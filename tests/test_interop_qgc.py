@@ -93,9 +93,10 @@ async def test_qgroundcontrols_connect_sequence_is_answered_with_no_timeout() ->
         try:
             await answered(c, "HEARTBEAT", lambda m: m.autopilot == M.MAV_AUTOPILOT_PX4)
             # 1. the autopilot's version and capabilities
+            t = asyncio.get_running_loop().time()
             assert await request_message(c, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == \
                 M.MAV_RESULT_ACCEPTED
-            version = await answered(c, "AUTOPILOT_VERSION")
+            version = await answered(c, "AUTOPILOT_VERSION", after=t)
             caps = version.capabilities  # type: ignore[attr-defined]
             for cap in (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2, M.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
                         M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE,
@@ -104,9 +105,10 @@ async def test_qgroundcontrols_connect_sequence_is_answered_with_no_timeout() ->
                 assert caps & cap, cap
             assert version.flight_sw_version >> 24 == 1  # type: ignore[attr-defined]
             # 2. the protocol version: MAVLink 2
+            t = asyncio.get_running_loop().time()
             assert await request_message(c, MAVLINK_MSG_ID_PROTOCOL_VERSION) == \
                 M.MAV_RESULT_ACCEPTED
-            proto = await answered(c, "PROTOCOL_VERSION")
+            proto = await answered(c, "PROTOCOL_VERSION", after=t)
             assert proto.max_version == 200 and proto.min_version == 100  # type: ignore[attr-defined]
             # 3. component metadata and standard modes: refused at once, and QGC moves on
             for msg_id in (COMPONENT_METADATA, AVAILABLE_MODES):
@@ -132,9 +134,10 @@ async def test_qgroundcontrols_connect_sequence_is_answered_with_no_timeout() ->
             rally = await download(c, 2)
             assert [m.command for m in rally] == [M.MAV_CMD_NAV_RALLY_POINT]  # type: ignore[attr-defined]
             # 6. connected: the home position on request, and a stream rate on its link
+            t = asyncio.get_running_loop().time()
             assert await request_message(c, M.MAVLINK_MSG_ID_HOME_POSITION) == \
                 M.MAV_RESULT_ACCEPTED
-            home = await answered(c, "HOME_POSITION")
+            home = await answered(c, "HOME_POSITION", after=t)
             assert math.isclose(home.latitude * 1e-7, mock.config.home.lat_deg,  # type: ignore[attr-defined]
                                 abs_tol=1e-6)
             t = asyncio.get_running_loop().time()

@@ -32,9 +32,9 @@ def waypoints(n: int = 4, alt_m: float = 8.0) -> list[tuple[float, float, float]
 
 
 def item(seq: int, lat: float, lon: float, alt: float, command: int = M.MAV_CMD_NAV_WAYPOINT,
-         mission_type: int = 0, accept_m: float = 1.0) -> object:
+         mission_type: int = 0, accept_m: float = 1.0, param1: float = 0.0) -> object:
     return M.MAVLink_mission_item_int_message(
-        1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, 0, 1, 0.0, accept_m, 0.0,
+        1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, 0, 1, param1, accept_m, 0.0,
         math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), alt, mission_type)
 
 
@@ -103,7 +103,7 @@ async def test_mission_fence_and_rally_lists_upload_download_and_clear() -> None
                 (k, M.MAV_CMD_NAV_WAYPOINT, int(round(w[0] * 1e7)), int(round(w[1] * 1e7)),
                  w[2]) for k, w in enumerate(wps)]
             fence = [item(k, *w, command=M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
-                          mission_type=1) for k, w in enumerate(wps)]
+                          mission_type=1, param1=4) for k, w in enumerate(wps)]  # 4 vertices
             assert await upload(c, fence, mission_type=1) == M.MAV_MISSION_ACCEPTED
             assert len(await download(c, 1)) == 4 and len(await download(c, 2)) == 0
             assert len(await download(c)) == 4  # the fence did not touch the mission
@@ -156,7 +156,7 @@ async def test_a_mission_is_flown_to_the_end_then_rtl_lands_home_and_disarms() -
 
             await until(home_and_disarmed, timeout_s=90.0)
             pos = mock.vehicle.state.pos_ned_m
-            assert math.hypot(pos[0], pos[1]) < 1.5 and mock.vehicle.core.landed
+            assert math.hypot(pos[0], pos[1]) < 0.3 and mock.vehicle.core.landed
             assert peak[0] >= 11.0  # it climbed to RTL_RETURN_ALT on the way
             currents = [m.seq for _, m in c.got if m.get_type() == "MISSION_CURRENT"]
             assert currents[-3:] == [1, 2, 3] or {1, 2, 3} <= set(currents)
@@ -231,7 +231,7 @@ def fence_circle(seq: int, north_m: float, east_m: float, radius_m: float,
 async def test_an_uploaded_geofence_is_enforced_with_its_breach_action() -> None:
     """A 20 m inclusion circle around home: flying out of it brings GF_ACTION (default Hold:
     the vehicle stops just outside); back inside and out again with GF_ACTION 3, Return: home,
-    land and disarm."""
+    land and disarm. A polygon of two vertices is refused, and the fence stays."""
     async with MockAutopilot(MockConfig(speed=10.0)) as mock:
         c = Client(await open_endpoint(mock.url, source_system=255, source_component=190))
         try:
@@ -239,24 +239,34 @@ async def test_an_uploaded_geofence_is_enforced_with_its_breach_action() -> None
                 M.MAV_MISSION_ACCEPTED
             await take_off(c, mock)
 
-            def reposition(north_m: float) -> None:
+            def reposition(north_m: float) -> None:  # at 2 m/s
                 lat, lon, _ = HOME.geodetic(np.array([north_m, 0.0, 0.0]))
                 c.ep.send(M.MAVLink_command_int_message(
                     1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_DO_REPOSITION, 0, 0,
-                    -1, 1, 0, math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), 3.0))
+                    2.0, 1, 0, math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), 3.0))
 
             def north() -> float:
                 return float(mock.vehicle.state.pos_ned_m[0])
 
             reposition(40.0)  # out of the fence
             await until(lambda: mock.vehicle.fence_breaches == 1, timeout_s=30.0)
-            assert 20.0 < north() < 23.0 and mock.vehicle.nav_state == Px4Mode.HOLD
+            breach = float(mock.vehicle.breach_pos_ned_m[0])
+            print(f"breach seen at north {breach:.2f} m")
+            assert 20.0 < breach < 20.3  # checked at 20 Hz: within 0.1 m at 2 m/s
+            assert mock.vehicle.nav_state == Px4Mode.HOLD
             await until(lambda: any(m.get_type() == "STATUSTEXT" and
                                     "Geofence breached (outside the fence): Hold" in m.text
                                     for _, m in c.got))
             t_stop = mock.vehicle.t_s
             await until(lambda: mock.vehicle.t_s > t_stop + 3.0)
-            assert north() < 25.0  # held there, not flown on to 40 m
+            print(f"held at north {north():.2f} m")
+            assert north() < breach + 3.0  # held there (its braking distance), not flown to 40 m
+            poly = M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+            bad = [M.MAVLink_mission_item_int_message(1, 1, k, M.MAV_FRAME_GLOBAL_INT, poly, 0, 1,
+                                                      2, 0, 0, 0, 473977420 + k, 85455940, 0, 1)
+                   for k in range(2)]
+            assert await upload(c, bad, mission_type=1) == M.MAV_MISSION_ERROR
+            assert mock.vehicle.geofence.zones[0].radius_m == 20.0  # the old fence stays
             mock.params.set("GF_ACTION", 3)
             reposition(10.0)  # back inside: the breach is over
             await until(lambda: north() < 15.0, timeout_s=30.0)
@@ -264,6 +274,8 @@ async def test_an_uploaded_geofence_is_enforced_with_its_breach_action() -> None
             await until(lambda: mock.vehicle.fence_breaches == 2, timeout_s=30.0)
             assert mock.vehicle.nav_state == Px4Mode.RTL
             await until(lambda: not mock.vehicle.armed, timeout_s=60.0)
-            assert math.hypot(*mock.vehicle.state.pos_ned_m[:2]) < 1.5
+            print(f"returned, landed {math.hypot(*mock.vehicle.state.pos_ned_m[:2]):.2f} m "
+                  "from home")
+            assert math.hypot(*mock.vehicle.state.pos_ned_m[:2]) < 0.3
         finally:
             await c.close()
