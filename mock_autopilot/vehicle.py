@@ -508,9 +508,10 @@ class Vehicle:
         if leg.command == NAV_LAND:
             if self._leg_phase != "land":
                 goal[2] = float(self.core.state.pos_ned_m[2])  # go there at this altitude
-                if self._arrived(goal, self._accept(leg)):
+                if self._arrived(goal, self._accept(leg)):  # descend over the item (PX4)
                     self._leg_phase = "land"
-                    self._mode_target = land_target(self.core.state, gains)
+                    self._mode_target = land_target(self.core.state, gains,
+                                                    (float(goal[0]), float(goal[1])))
                 else:
                     self._mode_target = self._goto(goal, cruise)
             elif self.core.landed and not self.mission_finished:  # PX4: reached once landed

@@ -279,3 +279,25 @@ async def test_an_uploaded_geofence_is_enforced_with_its_breach_action() -> None
             assert math.hypot(*mock.vehicle.state.pos_ned_m[:2]) < 0.3
         finally:
             await c.close()
+
+
+def test_a_mission_ending_in_a_landing_completes_on_the_ground() -> None:
+    """The vehicle alone, stepped: waypoint, then NAV_LAND; the land item is reached once on the
+    ground (PX4's mission result), so MISSION_CURRENT says COMPLETE, then the auto-disarm."""
+    from mock_autopilot.vehicle import Leg
+    mock = MockAutopilot(MockConfig())
+    v = mock.vehicle
+    v.set_mission([Leg(0, M.MAV_CMD_NAV_WAYPOINT, (6.0, 0.0, -4.0), 1.0),
+                   Leg(1, M.MAV_CMD_NAV_LAND, (6.0, 2.0, 0.0))])
+    while not v.armable:
+        v.step(0.001)
+    assert v.arm(True) == 0 and v.set_mode(Px4Mode.MISSION) == 0
+    for _ in range(60000):
+        v.step(0.001)
+        if not v.armed:
+            break
+    assert not v.armed and v.mission_finished and v.mission_reached == 1
+    status = mock.telemetry.mission_status()[0]
+    assert status.mission_state == M.MISSION_STATE_COMPLETE and status.seq == 1
+    pos = v.state.pos_ned_m
+    assert math.hypot(pos[0] - 6.0, pos[1] - 2.0) < 1.0  # landed at the land item
