@@ -30,7 +30,6 @@ from offboard.flightlog import FlightLog, write_summary
 from offboard.link import OUR_COMPID, OUR_SYSID
 from offboard.preflight import table as check_table
 from offboard.simulate import SimConfig
-from offboard.study import StudyConfig, run_study
 from quadmodel.params import ParamsError, load_vehicle
 from trajectories import make_trajectory
 from trajectories.file import FileTrajectory, TrajectoryFileError
@@ -274,6 +273,7 @@ def _study(args: argparse.Namespace) -> int:
     except (ParamsError, ValueError) as exc:
         print(f"offboard study: {exc}", file=sys.stderr)
         return 2
+    from offboard.study import StudyConfig, run_study  # the study's plots load matplotlib
     config = replace(StudyConfig(), sim=sim)
     results = run_study(args.out, config, vehicle_file, plots=args.plot,
                         progress=lambda name: print(f"  ran {name}", file=sys.stderr))

@@ -14,7 +14,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-import control as ct
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
@@ -130,7 +129,10 @@ class DesignModel:
 
 def lqr_gain(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray,
              integral_c: FloatArray | None = None) -> FloatArray:
-    """K minimizing Eq. 24 (or Eq. 31 with integral_c: K = (K1 K2), Eq. 28), by python-control."""
+    """K minimizing Eq. 24 (or Eq. 31 with integral_c: K = (K1 K2), Eq. 28), by python-control.
+    python-control (with the scipy.signal and matplotlib it loads, about 2 s) is imported
+    here, at the first design, so that a command line that designs nothing starts fast."""
+    import control as ct
     k, _, _ = ct.lqr(a, b, q, r, integral_action=integral_c)
     return np.asarray(k, dtype=float)
 
