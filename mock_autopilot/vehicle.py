@@ -257,7 +257,7 @@ class Vehicle:
         if not self.armed or self.core.landed:
             self.say(SEV_CRITICAL, "Reposition denied: not in the air")
             return TEMPORARILY_REJECTED
-        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        pos = self._pos_ned_m()
         goal = np.where(np.isfinite(goal_ned_m), goal_ned_m, pos)
         result = self.set_mode(Px4Mode.HOLD)
         if result == ACCEPTED:
@@ -362,6 +362,10 @@ class Vehicle:
             if limit > 0.0 and self.t_s - self._armed_at_s >= limit:
                 self._disarm("Disarmed by auto preflight disarming")
 
+    def _pos_ned_m(self) -> np.ndarray:
+        """The core's position, NED from the origin [m], as a float array."""
+        return np.asarray(self.core.state.pos_ned_m, dtype=float)
+
     def set_geofence(self, fence: Geofence) -> None:
         """A new fence (an upload completed or a clear); a breach is judged afresh."""
         self.geofence, self._outside_fence = fence, False
@@ -445,7 +449,7 @@ class Vehicle:
     def _goto(self, goal_ned: np.ndarray, speed_m_s: float) -> PositionTarget:
         """A setpoint that carries the vehicle towards goal at about speed: the position P loop
         sees a point speed / MPC_XY_P ahead (a carrot), never past the goal."""
-        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        pos = self._pos_ned_m()
         gains = self.params.flight_gains()
         d = goal_ned - pos
         reach_xy = speed_m_s / max(gains.mpc_xy_p, 1e-3)
@@ -457,12 +461,12 @@ class Vehicle:
         return PositionTarget(carrot, nan3, nan3, math.nan, math.nan)
 
     def _arrived(self, goal_ned: np.ndarray, accept_m: float) -> bool:
-        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        pos = self._pos_ned_m()
         return (math.hypot(goal_ned[0] - pos[0], goal_ned[1] - pos[1]) <= accept_m
                 and abs(goal_ned[2] - pos[2]) <= self.params.getf("NAV_MC_ALT_RAD"))
 
     def _leg_goal(self, leg: Leg) -> np.ndarray:
-        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        pos = self._pos_ned_m()
         goal = np.array(leg.pos_ned_m, dtype=float)
         return np.where(np.isfinite(goal), goal, pos)
 
@@ -489,7 +493,7 @@ class Vehicle:
         goal = self._leg_goal(leg)
         on_ground = self.core.landed or self._leg_phase == "climb"
         if on_ground and leg.command != NAV_LAND:  # PX4 takes off first, over where it is
-            pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+            pos = self._pos_ned_m()
             alt = max(self.params.getf("MIS_TAKEOFF_ALT"), home_z - float(goal[2]))
             climb = np.array([pos[0], pos[1], home_z - alt])
             if leg.command == NAV_TAKEOFF:
@@ -504,7 +508,7 @@ class Vehicle:
                     self._next_leg()
             return
         if leg.command == NAV_TAKEOFF:  # airborne already: a takeoff item is a climb to it
-            goal[:2] = np.asarray(self.core.state.pos_ned_m, dtype=float)[:2]
+            goal[:2] = self._pos_ned_m()[:2]
         if leg.command == NAV_LAND:
             if self._leg_phase != "land":
                 goal[2] = float(self.core.state.pos_ned_m[2])  # go there at this altitude
@@ -553,7 +557,7 @@ class Vehicle:
     def _guide_rtl(self) -> None:
         """PX4 RTL: climb to RTL_RETURN_ALT (if below), fly home at that altitude, land."""
         gains = self.params.flight_gains()
-        pos = np.asarray(self.core.state.pos_ned_m, dtype=float)
+        pos = self._pos_ned_m()
         home = np.asarray(self.home_pos_ned_m, dtype=float)
         if self._rtl_phase == "land":
             return
