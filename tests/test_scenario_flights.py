@@ -38,8 +38,13 @@ def run(module: str, args: list[str], timeout_s: float = 300.0) -> subprocess.Co
 @pytest.mark.parametrize("scenario", list(BOUNDS))
 def test_lqi_flies_every_shipped_scenario(tmp_path: Path, scenario: str) -> None:
     summary = tmp_path / "s.json"
+    # field-gps has a 50 ms radio, which the app compensates from the measured round trip; at
+    # --speed 10 the app's own wall-clock latency (about 1 ms on a slow 2-core machine) is 10 ms
+    # of simulated delay, ten times the field's, and its RMSE measured the machine (0.76-1.45 m).
+    # At --speed 5 that part is halved; the world and the bounds are the same.
+    speed = "5" if scenario == "field-gps" else "10"
     proc = run("offboard", ["--scenario", scenario, "--traj", "helix", "--duration", "25",
-                            "--speed", "10", "--seed", "0", "--summary", str(summary),
+                            "--speed", speed, "--seed", "0", "--summary", str(summary),
                             "--log", str(tmp_path / "log"), "--no-plot"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     s = json.loads(summary.read_text())
