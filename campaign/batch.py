@@ -26,7 +26,7 @@ from offboard.estimate import paper_state_batch
 from offboard.predictor import BatchDelayPredictor
 from offboard.setpoints import position_setpoint
 from quadmodel import state as S
-from quadmodel.frames import quat_ned_frd_from_euler_enu_batch
+from quadmodel.frames import quat_ned_frd_from_euler_enu_batch, tilt_at_heading_batch
 
 _TRACKED = list(S.TRACKED)
 
@@ -121,7 +121,10 @@ def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
                         reasons[v] = (f"ValueError: non-finite control {u[v].tolist()}: "
                                       "no setpoint made")
                     u = np.where(bad[:, None], hover_u, u)
-                request = [quat_ned_frd_from_euler_enu_batch(u[:, 1:4]), np.zeros(n),
+                phi, theta = tilt_at_heading_batch(u[:, 1], u[:, 2], x[:, S.PSI], u[:, 3])
+                request = [quat_ned_frd_from_euler_enu_batch(np.column_stack((phi, theta,
+                                                                              u[:, 3]))),
+                           np.zeros(n),
                            np.clip(hover * u[:, 0] / g, 0.0, 1.0)]
             xt = core.x
             if k < n_rec:

@@ -138,12 +138,12 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
             t_ctl = t + delay
             out = ctl.update(t_ctl, predictor.predict(x, t, delay), plan.track.sample(t_ctl))
             predictor.command_sent(t, out.u)
-            asp = make_setpoint("attitude", out.u, hover, g)
+            asp = make_setpoint("attitude", out.u, hover, g, heading_rad=float(x[S.PSI]))
             target = AttitudeTarget(asp.q_ned_frd, asp.rates_frd_rad_s, asp.thrust_norm)
             x_ref = ctl.reference(ref)[0]
         else:
             out = ctl.update(t, x, ref)
-            asp = make_setpoint("attitude", out.u, hover, g)
+            asp = make_setpoint("attitude", out.u, hover, g, heading_rad=float(x[S.PSI]))
             target = AttitudeTarget(asp.q_ned_frd, asp.rates_frd_rad_s, asp.thrust_norm)
             x_ref = out.x_ref
         x_true = np.asarray(core.plant.x)

@@ -45,7 +45,7 @@ from offboard.setpoints import (AttitudeSetpoint, PositionSetpoint, hold_setpoin
 from quadmodel import state as S
 from quadmodel.frames import euler_enu_from_quat_ned_frd
 from quadmodel.params import VehicleFile
-from trajectories import Shifted, SmoothStart, SmoothStop, Trajectory, Transfer
+from trajectories import Shifted, SmoothStart, SmoothStop, Sysid, Trajectory, Transfer
 
 #: attitude, rates: the LQI through SET_ATTITUDE_TARGET; position: the reference as
 #: SET_POSITION_TARGET_LOCAL_NED, flown by the autopilot's own position controller (the baseline)
@@ -151,7 +151,13 @@ class Flight:
         self.phase = "connect"
         self.streaming = False
         self.reference: Trajectory | None = None
-        self.hover_thrust = config.hover_thrust or 0.5
+        thrust_file = config.vehicle.thrust
+        #: the hover thrust's source: the argument, the vehicle file (identified), else the
+        #: autopilot's MPC_THR_HOVER (read on connecting)
+        self.hover_thrust_source = ("argument" if config.hover_thrust is not None else
+                                    "vehicle file" if thrust_file is not None else "MPC_THR_HOVER")
+        self.hover_thrust = config.hover_thrust or (
+            thrust_file.hover_thrust_norm if thrust_file is not None else 0.5)
         self.origin_enu_m = np.zeros(3)
         self._expect_mode_change = False
         self._offboard_confirmed = False
@@ -186,6 +192,9 @@ class Flight:
         #: the autopilot's ATTITUDE_TARGET (what its controller commands): u and the setpoint
         self._att_target: tuple[np.ndarray, AttitudeSetpoint] | None = None
         self._clock: deque[tuple[float, float]] = deque()  #: (wall s, autopilot s) samples
+        #: an identification flight: its excitation is added to the command while tracking
+        self._sysid = config.trajectory if isinstance(config.trajectory, Sysid) else None
+        self._track_start_s = math.inf
 
     # -- limits and safety --------------------------------------------------------------------
 
@@ -368,19 +377,28 @@ class Flight:
         elif in_flight:
             assert self.reference is not None
             delay = self.loop_delay_s
-            if self.predictor is not None and delay > 0.0:
+            compensate = self.predictor is not None and delay > 0.0
+            if compensate:
                 # act on the state the setpoint will meet: t + the link's round trip
                 t_ctl = est.t_s + delay
+                assert self.predictor is not None
                 out = self.controller.update(t_ctl, self.predictor.predict(x, est.t_s, delay),
                                              self.reference.sample(t_ctl))
-                self.predictor.command_sent(est.t_s, out.u)
                 x_ref_now = self.controller.reference(self.reference.sample(est.t_s))[0]
             else:
                 out = self.controller.update(est.t_s, x, self.reference.sample(est.t_s))
                 x_ref_now = out.x_ref
+            u = out.u
+            if self._sysid is not None and self.phase == "track":  # the identification input
+                u, _ = self._limit(u + np.array(self._sysid.excitation(
+                    est.t_s - self._track_start_s, self.config.vehicle.vehicle.gravity_m_s2)))
+            if compensate:
+                assert self.predictor is not None
+                self.predictor.command_sent(est.t_s, u)
             try:
-                sp = make_setpoint(self.config.setpoint, out.u, self.hover_thrust,
-                                   self.config.vehicle.vehicle.gravity_m_s2)
+                sp = make_setpoint(self.config.setpoint, u, self.hover_thrust,
+                                   self.config.vehicle.vehicle.gravity_m_s2,
+                                   heading_rad=float(x[S.PSI]))
             except ValueError as exc:
                 self.abort(str(exc))
                 return
@@ -389,7 +407,7 @@ class Flight:
                 self.hover.add(est.t_s, float(x[S.VZ]), sp.thrust_norm, float(x[S.PHI]),
                                float(x[S.THETA]))
             latency = (time.perf_counter_ns() - arrival_ns) / 1e3
-            self.log.add(est.t_s, self.phase, x, x_ref_now, out.u, sp, out.saturated, latency)
+            self.log.add(est.t_s, self.phase, x, x_ref_now, u, sp, out.saturated, latency)
             self._check_safety(x, x_ref_now)
         elif self.phase not in CONTROL_PHASES:  # on the ground, before take-off
             self.controller.reset()  # no integration outside OFFBOARD flight
@@ -531,7 +549,7 @@ class Flight:
             await self._set_streams()
         else:
             await self._pick_streamed_estimate()
-        if self.config.hover_thrust is None:
+        if self.hover_thrust_source == "MPC_THR_HOVER":
             value = await self.link.read_param("MPC_THR_HOVER")
             if not (math.isfinite(value) and 0.05 < value < 0.95):
                 raise FlightError(f"MPC_THR_HOVER = {value} is not a usable hover thrust; "
@@ -564,6 +582,9 @@ class Flight:
         if self.config.setpoint == "position":  # what the autopilot's controller commands
             with contextlib.suppress(FlightError):
                 await self._set_rate(mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET, 50.0)
+        elif self._sysid is not None:  # the setpoint the attitude loop flew, for identify
+            with contextlib.suppress(FlightError):
+                await self._set_rate(mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET, rate)
         if self.config.trim_streams:  # PX4 applies SET_MESSAGE_INTERVAL to the link it came on
             unused = list(UNUSED_STREAMS)
             if self._estimate_source == "ODOMETRY":
@@ -656,6 +677,7 @@ class Flight:
         self._enter_phase("takeoff")
         await self._until(lambda: self._t() >= plan.track_start_s, "take-off")
         self.reference = plan.track
+        self._track_start_s = plan.track_start_s
         self._enter_phase("track")
         await self._until(lambda: self._t() >= plan.track.stop_s, "the trajectory's end")
         # Come smoothly to rest on the trajectory, hold there, then land.
@@ -687,7 +709,7 @@ class Flight:
         rows = check_plan(self.plan(est.x[S.POS], float(est.x[S.PSI]), est.t_s),
                           envelope(self.config, params), mass_kg=veh.mass_kg,
                           gravity_m_s2=veh.gravity_m_s2, hover_thrust=self.hover_thrust,
-                          origin_enu_m=est.x[S.POS])
+                          origin_enu_m=est.x[S.POS], excitation=self._sysid)
         self.check_rows = rows
         if bad := violations(rows):
             raise PreflightError(describe(bad[0]) + (
@@ -809,6 +831,8 @@ class Flight:
                        "setpoint": self.config.setpoint, "schedule": self.config.schedule,
                        "integral": self.config.integral,
                        "feedforward": self.config.feedforward,
-                       "hover_thrust": self.hover_thrust, "vehicle": self.config.vehicle.source},
+                       "hover_thrust": self.hover_thrust,
+                       "hover_thrust_source": self.hover_thrust_source,
+                       "vehicle": self.config.vehicle.source},
         }
 

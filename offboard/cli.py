@@ -31,10 +31,10 @@ from offboard.link import OUR_COMPID, OUR_SYSID
 from offboard.preflight import table as check_table
 from offboard.simulate import SimConfig
 from quadmodel.params import ParamsError, load_vehicle
-from trajectories import make_trajectory
+from trajectories import Sysid, make_trajectory
 from trajectories.file import FileTrajectory, TrajectoryFileError
 
-TRAJECTORIES = ("helix", "lissajous", "hover", "line")
+TRAJECTORIES = ("helix", "lissajous", "hover", "line", "sysid")
 #: Named trajectory options -> (trajectory field, applies to).
 TRAJ_OPTIONS = {
     "radius": ("radius_m", ("helix",)),
@@ -70,8 +70,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--baud", metavar="N", type=number(50, 4_000_000, integer=True),
                         help="serial baud rate (default 57600)")
     parser.add_argument("--traj", default="helix", metavar="NAME|FILE",
-                        help="helix, lissajous, hover, line, a FILE.csv (t,x,y,z,yaw) or a "
-                             "flight FILE.toml (default: %(default)s)")
+                        help="helix, lissajous, hover, line, sysid (the identification flight, "
+                             "docs/identify.md), a FILE.csv (t,x,y,z,yaw) or a flight FILE.toml "
+                             "(default: %(default)s)")
     for opt, (fld, kinds) in TRAJ_OPTIONS.items():
         parser.add_argument(f"--{opt.replace('_', '-')}", type=number(-1e4, 1e4),
                             metavar="X", help=f"{'/'.join(kinds)}: {fld}")
@@ -133,12 +134,16 @@ def _parser() -> argparse.ArgumentParser:
     mock.add_argument("--wind", type=floats(3, "E,N,U in m/s"), metavar="E,N,U")
     mock.add_argument("--mass-scale", type=number(0.2, 5.0), default=1.0, metavar="K",
                       help="the mock's mass / the vehicle file's (default 1)")
+    mock.add_argument("--mock-params", type=Path, metavar="FILE.toml",
+                      help="the mock's params file (its own [vehicle] and PX4 [autopilot] "
+                           "parameters, docs/mock_autopilot.md) instead of --vehicle: a plant "
+                           "that differs from the controller's design file")
     mock.add_argument("--scenario", metavar="NAME|FILE",
                       help="the mock's world: calm (default), gusty, field-gps, motor-degraded, "
                       "ekf-reset, battery-sag or a scenario TOML file (docs/mock_autopilot.md)")
     mock.add_argument("--seed", type=number(0, 2 ** 32 - 1, integer=True), default=0,
                       metavar="N", help="seed of the mock's world, estimate and radio (default 0)")
-    sub = parser.add_subparsers(dest="command", metavar="study|compare|campaign")
+    sub = parser.add_subparsers(dest="command", metavar="study|compare|campaign|identify")
     study = sub.add_parser(
         "study", help="reproduce the paper's simulation cases and write results and figures",
         description="Run the paper's cases in-process (helix and Lissajous; LQR and LQI; "
@@ -202,6 +207,23 @@ def _parser() -> argparse.ArgumentParser:
                       help="also fly K random cases over MAVLink and report the agreement")
     camp.add_argument("--no-plot", dest="plot", action="store_false",
                       help="skip the PNG figures")
+    ident = sub.add_parser(
+        "identify", help="identify the vehicle's design-model constants from flight logs and "
+        "write a vehicle file (docs/identify.md)",
+        description="Fit the autopilot's attitude loops (ka, kr and a delay per axis), the hover "
+                    "thrust and the drag to one or more .tlog files (best: from offboard --traj "
+                    "sysid), report the fit quality and write a vehicle file for --vehicle.")
+    ident.add_argument("logs", type=Path, nargs="+", metavar="LOG.tlog")
+    ident.add_argument("--out", type=Path, required=True, metavar="VEHICLE.toml",
+                       help="the identified vehicle file to write")
+    ident.add_argument("--vehicle", type=Path, default=None, metavar="BASE.toml",
+                       help="the file whose [vehicle] (mass, rotors) is kept (default: the "
+                            "shipped default set)")
+    ident.add_argument("--report", type=Path, default=None, metavar="DIR",
+                       help="report folder: identify.json, identify.md, identify.png (default: "
+                            "beside --out, named after it)")
+    ident.add_argument("--no-plot", dest="plot", action="store_false",
+                       help="skip the PNG figure")
     return parser
 
 
@@ -222,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
         return _study(args)
     if args.command == "compare":
         return _compare(args)
+    if args.command == "identify":
+        return _identify(args)
     if args.command == "campaign":  # the one command that flies the mock's core in-process
         from campaign.cli import run as run_campaign
         return run_campaign(args)
@@ -280,6 +304,45 @@ def _study(args: argparse.Namespace) -> int:
     print((args.out / "results.md").read_text("utf-8"))
     print(f"wrote {args.out / 'results.json'}, results.md and figures "
           f"in {results['wall_time_s']:.1f} s")
+    return 0
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from offboard.identify import (IdentifyError, identify, report, report_markdown,
+                                   vehicle_toml)
+    from offboard.logdata import LogError, read_log
+    report_dir = args.report or args.out.with_name(args.out.stem + "-report")
+    try:
+        base = load_vehicle(args.vehicle)
+        if args.out.suffix != ".toml":
+            raise UsageError(f"--out {args.out}: the vehicle file must end in .toml")
+        data = [read_log(p) for p in args.logs]
+        ident = identify(data, base.vehicle.gravity_m_s2)
+    except (ParamsError, UsageError, LogError, IdentifyError) as exc:
+        print(f"offboard identify: {exc}", file=sys.stderr)
+        return 2
+    text = vehicle_toml(ident, base, str(args.vehicle or "the shipped default"))
+    try:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text, "utf-8")
+        load_vehicle(args.out)  # what --vehicle will read
+        report_dir.mkdir(parents=True, exist_ok=True)
+        figures = report(ident)
+        figures["inputs"] = {d.path: {"setpoint": d.sp_source, "estimate": d.estimate_source}
+                             for d in data}
+        write_summary(report_dir / "identify.json", figures)
+        md = report_markdown(ident)
+        (report_dir / "identify.md").write_text(md, "utf-8")
+        if args.plot:
+            from offboard.plots import identify_figure
+            identify_figure(report_dir / "identify.png", ident)
+    except OSError as exc:
+        print(f"offboard identify: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
+    print(md)
+    for d in data:
+        print(f"{d.path}: setpoint from {d.sp_source}, estimate from {d.estimate_source}")
+    print(f"wrote {args.out} and the report in {report_dir}")
     return 0
 
 
@@ -369,6 +432,15 @@ def flight_config(args: argparse.Namespace) -> tuple[FlightConfig, str]:
         kwargs["compensate_delay"] = False
     if args.check:
         kwargs["check_only"] = True
+    if isinstance(trajectory, Sysid):  # the excitation sets the length of the flight
+        need = trajectory.duration_s
+        kwargs.setdefault("duration_s", need)
+        if kwargs["duration_s"] < need:
+            raise UsageError(f"--duration {kwargs['duration_s']:g} s is shorter than the "
+                             f"identification excitation ({need:.1f} s)")
+        if kwargs.get("setpoint", "attitude") != "attitude":
+            raise UsageError("--traj sysid excites the autopilot's attitude loops: it flies "
+                             "--setpoint attitude only")
     if args.dedicated_link or (args.udp is None and args.connect is None):
         kwargs["dedicated_link"] = True  # the embedded mock's link is the app's alone
     try:
@@ -467,7 +539,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
         mock_cm = EmbeddedMock(ep.local_address[1], speed=args.speed, wind_enu_m_s=args.wind,
                                mass_scale=args.mass_scale, seed=args.seed, log_dir=log_dir,
                                vehicle=args.vehicle, scenario=args.scenario,
-                               signing_key=args.signing_key)
+                               signing_key=args.signing_key, params=args.mock_params)
         if args.verbose:
             print(f"offboard: embedded mock autopilot (speed {args.speed:g}) sending to "
                   f"127.0.0.1:{ep.local_address[1]}", file=sys.stderr)

@@ -20,7 +20,7 @@ class EmbeddedMock:
     def __init__(self, port: int, *, speed: float = 1.0, wind_enu_m_s: tuple[float, ...] | None = None,
                  mass_scale: float = 1.0, seed: int = 0, log_dir: Path | None = None,
                  vehicle: Path | None = None, scenario: str | None = None,
-                 signing_key: Path | None = None) -> None:
+                 signing_key: Path | None = None, params: Path | None = None) -> None:
         self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
                      "--speed", f"{speed:g}", "--mass-scale", f"{mass_scale:g}",
                      "--seed", str(seed)]
@@ -28,7 +28,9 @@ class EmbeddedMock:
             self.args += ["--wind", ",".join(f"{w:g}" for w in wind_enu_m_s)]
         if log_dir is not None:
             self.args += ["--log", str(log_dir / "mock")]
-        if vehicle is not None:  # the same vehicle file as the controller's, then mass-scaled
+        if params is not None:  # a plant and PX4 parameters of their own (mock --params)
+            self.args += ["--params", str(params)]
+        elif vehicle is not None:  # the same vehicle file as the controller's, then mass-scaled
             self.args += ["--vehicle", str(vehicle)]
         if scenario is not None:  # the mock validates it; a bad one ends it with exit code 2
             self.args += ["--scenario", scenario]

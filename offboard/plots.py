@@ -5,8 +5,10 @@ Red dotted lines are references and blue lines the flown trajectory, as in the p
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -83,6 +85,30 @@ def error_figure(path: Path, title: str, runs: Mapping[str, tuple[FloatArray, Fl
     axes[0].legend(fontsize=8)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def identify_figure(path: Path, ident: Any) -> Path:
+    """Measured against model for each identified axis (offboard identify)."""
+    rows = [(f"{a} [deg]", f.trace, math.degrees(1.0), f"VAF {100 * f.vaf:.1f} %")
+            for a, f in ident.axes.items()]
+    rows.append(("vertical acceleration [m/s^2]", ident.thrust.trace, 1.0,
+                 f"VAF {100 * ident.thrust.vaf:.1f} %"))
+    rows.append(("east acceleration [m/s^2]", ident.drag_xy.trace, 1.0,
+                 f"VAF {100 * ident.drag_xy.vaf:.1f} %"))
+    fig, axes = plt.subplots(len(rows), 1, figsize=(12, 2.2 * len(rows)), constrained_layout=True)
+    for ax, (label, (t, y, y_model), k, note) in zip(axes, rows):
+        order = np.argsort(t, kind="stable")
+        ax.plot(t[order], k * y[order], color="tab:blue", linewidth=0.8, label="measured")
+        ax.plot(t[order], k * y_model[order], color="tab:red", linestyle=":", linewidth=1.2,
+                label="model")
+        ax.set(ylabel=label, title=note)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set(xlabel="autopilot time [s]")
+    fig.suptitle("offboard identify: measured against the identified model")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from quadmodel.frames import wrap_pi
-from trajectories import Shifted, SmoothStart, SmoothStop, Trajectory, Transfer
+from trajectories import Shifted, SmoothStart, SmoothStop, Sysid, Trajectory, Transfer
 from trajectories.base import RefSample
 
 CHECK_RATE_HZ = 100.0  #: samples per second of the reference in the check
@@ -147,8 +147,10 @@ def envelope(cfg: Any, params: dict[str, float]) -> Envelope:
 
 
 def check_plan(plan: FlightPlan, env: Envelope, *, mass_kg: float, gravity_m_s2: float,
-               hover_thrust: float, origin_enu_m: np.ndarray) -> list[CheckRow]:
-    """Sample the whole plan and compare it with the envelope; one row per limit."""
+               hover_thrust: float, origin_enu_m: np.ndarray,
+               excitation: Sysid | None = None) -> list[CheckRow]:
+    """Sample the whole plan and compare it with the envelope; one row per limit (and, for an
+    identification flight, its excitation's)."""
     t = np.arange(plan.t0_s, plan.end_s + 0.5 / CHECK_RATE_HZ, 1.0 / CHECK_RATE_HZ)
     ref = plan.sample(t)
     rel = ref.pos_enu_m - np.asarray(origin_enu_m, dtype=float)
@@ -198,9 +200,34 @@ def check_plan(plan: FlightPlan, env: Envelope, *, mass_kg: float, gravity_m_s2:
                          "geofence_max_enu_m"))
         rows.append(peak(f"geofence {name} min", rel[:, axis], float(lo[axis]), "m",
                          "geofence_min_enu_m", low=True))
+    if excitation is not None:
+        rows += excitation_rows(excitation, rel[after_takeoff], env, tilt_limit, hover_thrust, g)
     if not np.all(np.isfinite(ref.pos_enu_m)):
         rows.append(CheckRow("finite reference", 0.0, 1.0, "", 0.0, "the trajectory", True))
     return rows
+
+
+def excitation_rows(sysid: Sysid, rel_enu_m: np.ndarray, env: Envelope, tilt_limit_rad: float,
+                    hover_thrust: float, gravity_m_s2: float) -> list[CheckRow]:
+    """The identification excitation against the envelope: its tilt within half the tilt limit
+    (the other half stays the controller's), its thrust within MPC_THR_MAX, and its excursion
+    (Sysid.excursion_bound_m) inside the geofence and above the floor."""
+    hor, ver = sysid.excursion_bound_m(gravity_m_s2)
+    lo, hi = np.asarray(env.geofence_min_enu_m), np.asarray(env.geofence_max_enu_m)
+    room_xy = float(min(np.min(rel_enu_m[:, :2] - lo[:2]), np.min(hi[:2] - rel_enu_m[:, :2])))
+    tilt = max(sysid.peak("roll"), sysid.peak("pitch"))
+    return [
+        CheckRow("excitation tilt", math.degrees(tilt), math.degrees(tilt_limit_rad) / 2.0,
+                 "deg", 0.0, "half of max_tilt_deg, MPC_TILTMAX_AIR"),
+        CheckRow("excitation thrust command", hover_thrust * (1.0 + sysid.peak("thrust")),
+                 env.max_thrust_norm, "", 0.0, "MPC_THR_MAX"),
+        CheckRow("excitation horizontal excursion", hor, room_xy, "m", 0.0,
+                 "geofence room around the hover point"),
+        CheckRow("excitation height", float(np.min(rel_enu_m[:, 2])) - ver, env.min_height_m,
+                 "m", 0.0, "min_height_m (hover height - vertical excursion)", low=True),
+        CheckRow("excitation top", float(np.max(rel_enu_m[:, 2])) + ver,
+                 float(hi[2]), "m", 0.0, "geofence_max_enu_m (hover height + excursion)"),
+    ]
 
 
 def violations(rows: list[CheckRow]) -> list[CheckRow]:

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from quadmodel.frames import (enu_to_ned, flu_to_frd, quat_ned_frd_from_euler_enu, wrap_pi,
-                              yaw_enu_to_ned)
+from quadmodel.frames import (enu_to_ned, flu_to_frd, quat_ned_frd_from_euler_enu,
+                              tilt_at_heading, wrap_pi, yaw_enu_to_ned)
 
 FloatArray = NDArray[np.float64]
 MASK_IGNORE_RATES = 1 | 2 | 4
@@ -55,13 +55,23 @@ def thrust_norm(u1_m_s2: float, hover_thrust: float, gravity_m_s2: float) -> flo
 
 
 def make_setpoint(kind: str, u: FloatArray, hover_thrust: float,
-                  gravity_m_s2: float) -> AttitudeSetpoint:
-    """The setpoint for the design model ``kind`` ('attitude' or 'rates'); raises on NaN."""
+                  gravity_m_s2: float, heading_rad: float | None = None) -> AttitudeSetpoint:
+    """The setpoint for the design model ``kind`` ('attitude' or 'rates'); raises on NaN.
+
+    ``heading_rad``: the vehicle's heading psi, to which the design model's roll and pitch
+    refer (its position dynamics tilt the thrust about the heading the vehicle has). The
+    quaternion then carries that thrust direction with the heading setpoint u4: PX4 aligns the
+    thrust axis first and turns to the heading after (reduced attitude), so a heading setpoint
+    ahead of the vehicle (the trim's r / ka lead while turning) does not also turn the thrust.
+    None: (u2, u3, u4) as plain ZYX Euler angles."""
     if not all(math.isfinite(float(v)) for v in u):
         raise ValueError(f"non-finite control {np.asarray(u).tolist()}: no setpoint made")
     thrust = thrust_norm(float(u[0]), hover_thrust, gravity_m_s2)
     if kind == "attitude":
-        q = quat_ned_frd_from_euler_enu(float(u[1]), float(u[2]), float(u[3]))
+        phi, theta = float(u[1]), float(u[2])
+        if heading_rad is not None:
+            phi, theta = tilt_at_heading(phi, theta, float(heading_rad), float(u[3]))
+        q = quat_ned_frd_from_euler_enu(phi, theta, float(u[3]))
         return AttitudeSetpoint(MASK_IGNORE_RATES, q, np.zeros(3), thrust)
     if kind == "rates":
         rates = flu_to_frd(np.asarray(u[1:4], dtype=float))

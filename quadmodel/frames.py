@@ -71,6 +71,31 @@ def rot_enu_from_flu(phi_rad: float, theta_rad: float, psi_rad: float) -> FloatA
     ])
 
 
+def tilt_at_heading(phi_rad: float, theta_rad: float, from_psi_rad: float,
+                    to_psi_rad: float) -> tuple[float, float]:
+    """The roll and pitch that, at heading ``to_psi``, point the body z axis (the thrust) where
+    (phi, theta) point it at heading ``from_psi``: R(phi', theta', to) e_z = R(phi, theta, from)
+    e_z. Ry(theta) Rx(phi) e_z = (cos phi sin theta, -sin phi, cos phi cos theta), turned about z
+    by from - to."""
+    cf = math.cos(phi_rad)
+    bx, by, bz = cf * math.sin(theta_rad), -math.sin(phi_rad), cf * math.cos(theta_rad)
+    d = from_psi_rad - to_psi_rad
+    cd, sd = math.cos(d), math.sin(d)
+    ex, ey = cd * bx - sd * by, sd * bx + cd * by
+    return math.asin(max(-1.0, min(1.0, -ey))), math.atan2(ex, bz)
+
+
+def tilt_at_heading_batch(phi_rad: FloatArray, theta_rad: FloatArray, from_psi_rad: FloatArray,
+                          to_psi_rad: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """tilt_at_heading for arrays, the same arithmetic element by element."""
+    cf = np.cos(phi_rad)
+    bx, by, bz = cf * np.sin(theta_rad), -np.sin(phi_rad), cf * np.cos(theta_rad)
+    d = from_psi_rad - to_psi_rad
+    cd, sd = np.cos(d), np.sin(d)
+    ex, ey = cd * bx - sd * by, sd * bx + cd * by
+    return np.arcsin(np.clip(-ey, -1.0, 1.0)), np.arctan2(ex, bz)
+
+
 def euler_from_rot(rot: FloatArray) -> tuple[float, float, float]:
     """ZYX Euler angles (phi, theta, psi) of a rotation matrix; psi in (-pi, pi]."""
     theta = -math.asin(max(-1.0, min(1.0, float(rot[2, 0]))))

@@ -160,13 +160,34 @@ def dataclass_from_table(cls: type, table: Any, where: str,
 
 
 @dataclass(frozen=True, slots=True)
+class ThrustParams:
+    """The autopilot's thrust scale, as identified in flight (``offboard identify``).
+
+    Attributes:
+        hover_thrust_norm: the collective thrust in [0, 1] that hovers the vehicle, what PX4's
+            hover-thrust estimator learns but never writes to MPC_THR_HOVER.
+    """
+
+    hover_thrust_norm: float
+
+    def __post_init__(self) -> None:
+        v = self.hover_thrust_norm
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                and 0.05 <= v <= 0.95):
+            raise ParamsError(f"thrust.hover_thrust_norm must be a number in [0.05, 0.95], "
+                              f"got {v!r}")
+
+
+@dataclass(frozen=True, slots=True)
 class VehicleFile:
-    """A parsed vehicle file: the ``[vehicle]``, ``[inner_loop]`` and optional ``[aero]`` tables."""
+    """A parsed vehicle file: the ``[vehicle]``, ``[inner_loop]`` and optional ``[aero]`` and
+    ``[thrust]`` tables."""
 
     vehicle: VehicleParams
     inner_loop: InnerLoopParams
     source: str
     aero: AeroParams = NO_AERO
+    thrust: ThrustParams | None = None  #: None: the app reads MPC_THR_HOVER
 
     @property
     def design_vehicle(self) -> VehicleParams:
@@ -199,14 +220,16 @@ def load_vehicle(path: str | Path | None = None) -> VehicleFile:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ParamsError(f"{where}: not valid TOML ({exc})") from None
-    unknown = sorted(set(data) - {"vehicle", "inner_loop", "aero", "source"})
+    unknown = sorted(set(data) - {"vehicle", "inner_loop", "aero", "thrust", "source"})
     if unknown:
         raise ParamsError(f"{where}: unknown table(s) {', '.join(unknown)}")
     vehicle = dataclass_from_table(VehicleParams, data.get("vehicle", {}), f"{where} [vehicle]")
     inner = dataclass_from_table(InnerLoopParams, data.get("inner_loop", {}),
                                  f"{where} [inner_loop]")
     aero = load_aero(data.get("aero", {}), f"{where} [aero]")
-    return VehicleFile(vehicle, inner, str(data.get("source", where)), aero)
+    thrust = (dataclass_from_table(ThrustParams, data["thrust"], f"{where} [thrust]")
+              if "thrust" in data else None)
+    return VehicleFile(vehicle, inner, str(data.get("source", where)), aero, thrust)
 
 
 def load_aero(table: dict[str, Any], where: str) -> AeroParams:

@@ -15,10 +15,11 @@ from trajectories.hover import Hover
 from trajectories.line import Line
 from trajectories.lissajous import Lissajous
 from trajectories.shaping import Shifted, SmoothStart, SmoothStop, Transfer
+from trajectories.sysid import Sysid
 
-__all__ = ["Helix", "Hover", "Line", "Lissajous", "RefSample", "Shifted", "SmoothStart", "SmoothStop", "Trajectory", "Transfer", "make_trajectory"]
+__all__ = ["Helix", "Hover", "Line", "Lissajous", "RefSample", "Shifted", "SmoothStart", "SmoothStop", "Sysid", "Trajectory", "Transfer", "make_trajectory"]
 
-_BY_NAME: dict[str, type[Any]] = {cls.name: cls for cls in (Helix, Lissajous, Hover, Line)}
+_BY_NAME: dict[str, type[Any]] = {cls.name: cls for cls in (Helix, Lissajous, Hover, Line, Sysid)}
 
 
 def make_trajectory(name: str, **params: Any) -> Trajectory:
