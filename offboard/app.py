@@ -22,7 +22,7 @@ import math
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -689,7 +689,10 @@ class Flight:
     def plan(self, origin_enu_m: np.ndarray, yaw0_rad: float, t0_s: float) -> FlightPlan:
         """The whole reference of this flight from the take-off point and heading."""
         c = self.config
-        return flight_plan(c.trajectory, origin_enu_m=origin_enu_m, yaw0_rad=yaw0_rad,
+        trajectory = c.trajectory
+        if isinstance(trajectory, Sysid):  # excite about the take-off heading: no turn first
+            trajectory = replace(trajectory, yaw_rad=yaw0_rad)
+        return flight_plan(trajectory, origin_enu_m=origin_enu_m, yaw0_rad=yaw0_rad,
                            t0_s=t0_s, takeoff_alt_m=c.takeoff_alt_m,
                            takeoff_speed_m_s=c.takeoff_speed_m_s, duration_s=c.duration_s,
                            ramp_s=c.ramp_s, hold_s=c.hold_s)

@@ -17,7 +17,8 @@ results out; scipy does the optimizing and the least squares.
   drag), the same way.
 
 Fit quality: VAF (variance accounted for, 1 - var(e) / var(y)), NRMSE (rms(e) / std(y)) and 95 %
-confidence intervals from the Jacobian, widened for the residuals' autocorrelation (AR(1)).
+confidence intervals from the Jacobian, widened by the residuals' integrated autocorrelation
+time.
 """
 
 from __future__ import annotations
@@ -41,6 +42,13 @@ ANGLE_INDEX = {"roll": (S.PHI, S.P, 0), "pitch": (S.THETA, S.Q, 1), "yaw": (S.PS
 MIN_EXCITATION = {"roll": math.radians(0.5), "pitch": math.radians(0.5),
                   "yaw": math.radians(1.0), "thrust": 0.01}
 EXCITATION_WINDOW_S = 2.0
+EXCITED_SHARE = 0.3
+EXCITED_PAD_S = 2.0
+MIN_EXCITED_S = 5.0
+MAX_LAG = 2000  #: autocorrelation lags the confidence intervals look at
+MAX_GAP = 2.5  #: samples of the median interval: a longer gap is a fade, not data
+LINEAR_ERROR_RAD = math.radians(20.0)
+LINEAR_PAD_S = 2.0
 WINDOW_S = 0.5  #: the thrust and drag fits' averaging window
 MIN_SEGMENT_S = 10.0  #: airborne spans shorter than this are not used
 TRIM_S = 1.0  #: cut from each end of an airborne span (take-off and touch-down)
@@ -62,6 +70,10 @@ class Series:
     sp_t_s: FloatArray  #: the setpoint's own times (for the delayed interpolation)
     sp_euler_enu_rad: FloatArray
     sp_thrust_norm: FloatArray
+    #: (N, 3) phi', theta', psi' from the body rates (Eqs. 4-6); None: the body rates (level)
+    euler_rate_rad_s: FloatArray | None = None
+    #: (N,) samples with data on both sides (not across a radio fade); None: all
+    valid: NDArray[np.bool_] | None = None
 
 
 @dataclass(frozen=True)
@@ -142,9 +154,41 @@ def airborne_series(data: Any) -> list[Series]:
             continue
         grid = np.arange(t0, t1, dt_s)
         x = np.column_stack([np.interp(grid, t, data.x[:, k]) for k in range(S.N_STATES)])
-        out.append(Series(data.path, grid, x, data.sp_t_s, data.sp_euler_enu_rad,
-                          data.sp_thrust_norm))
+        valid = covered(grid, t, dt_s) & covered(grid, data.sp_t_s, dt_s)
+        out.append(Series(data.path, grid, x, data.sp_t_s, tilt_setpoint(data),
+                          data.sp_thrust_norm, euler_rates(x), valid))
     return out
+
+
+def covered(grid: FloatArray, t_s: FloatArray, dt_s: float) -> NDArray[np.bool_]:
+    """Grid points whose neighbouring samples in ``t_s`` are at most MAX_GAP samples apart: an
+    interpolation across a radio fade is not data (the fits skip it)."""
+    i = np.clip(np.searchsorted(t_s, grid), 1, len(t_s) - 1)
+    return np.asarray(t_s[i] - t_s[i - 1] <= MAX_GAP * dt_s)
+
+
+def euler_rates(x: FloatArray) -> FloatArray:
+    """phi', theta', psi' of states (N, 12) from their body rates: the kinematics of Eqs. 4-6,
+    evaluated by the model's one copy of the equations (quadmodel.dynamics)."""
+    from quadmodel.dynamics import model_rates
+    from quadmodel.params import default_vehicle
+    z = np.zeros(len(x))
+    rates = model_rates(default_vehicle().vehicle, batch=True)
+    out = rates(z, z, z, *(x[:, k] for k in (S.PHI, S.THETA, S.PSI, S.P, S.Q, S.R)),
+                (z, z, z, z, z))
+    return np.column_stack(out[3:6])
+
+
+def tilt_setpoint(data: Any) -> FloatArray:
+    """The setpoint's roll and pitch as the tilt it asks for at the heading the vehicle has
+    (tilt_at_heading): PX4 aligns the thrust axis first and the heading after, so while the
+    heading lags its setpoint the vehicle's roll and pitch follow this, not the setpoint's own
+    Euler angles. The design model's roll and pitch mean the same (offboard.setpoints)."""
+    from quadmodel.frames import tilt_at_heading_batch
+    sp = np.array(data.sp_euler_enu_rad, dtype=float)
+    psi = np.interp(data.sp_t_s, data.t_s, data.x[:, S.PSI])
+    sp[:, 0], sp[:, 1] = tilt_at_heading_batch(sp[:, 0], sp[:, 1], sp[:, 2], psi)
+    return sp
 
 
 def _setpoint(s: Series, column: int, t_s: FloatArray) -> FloatArray:
@@ -158,19 +202,54 @@ def _excitation(values: FloatArray, dt_s: float) -> float:
     return float(np.sqrt(np.mean((values - uniform_filter1d(values, n, mode="nearest")) ** 2)))
 
 
-def _ar1_inflation(residual: FloatArray) -> float:
-    """Variance inflation for residuals correlated from sample to sample (AR(1): (1+r)/(1-r))."""
+def excited(sp: FloatArray, dt_s: float) -> NDArray[np.bool_]:
+    """The samples an axis's fit judges: within EXCITED_PAD_S of where its setpoint moves at
+    least EXCITED_SHARE of its largest move (about its moving average over
+    EXCITATION_WINDOW_S), so an axis excited in turn is judged on its excitation, not on the
+    other axes' (PX4 couples the heading to the tilt); all samples if that leaves under
+    MIN_EXCITED_S."""
+    from scipy.ndimage import maximum_filter1d, uniform_filter1d
+    n = max(1, int(round(EXCITATION_WINDOW_S / dt_s)))
+    move = maximum_filter1d(np.abs(sp - uniform_filter1d(sp, n, mode="nearest")), n)
+    mask = move >= EXCITED_SHARE * float(np.max(move, initial=0.0))
+    pad = max(1, int(round(2.0 * EXCITED_PAD_S / dt_s)))
+    mask = maximum_filter1d(mask.astype(np.uint8), pad).astype(bool)
+    return mask if mask.sum() * dt_s >= MIN_EXCITED_S else np.ones(len(sp), dtype=bool)
+
+
+def linear(sp: FloatArray, angle: FloatArray, dt_s: float) -> NDArray[np.bool_]:
+    """The samples within the design model's linear range: not within LINEAR_PAD_S of a
+    tracking error over LINEAR_ERROR_RAD (a large turn, where PX4 limits the rate setpoint)."""
+    from scipy.ndimage import maximum_filter1d
+    big = np.abs(sp - angle) > LINEAR_ERROR_RAD
+    pad = max(1, int(round(2.0 * LINEAR_PAD_S / dt_s)))
+    return ~maximum_filter1d(big.astype(np.uint8), pad).astype(bool)
+
+
+def _correlation_inflation(residual: FloatArray) -> float:
+    """Variance inflation for residuals correlated in time (turbulence, model error): the
+    integrated autocorrelation time 1 + 2 sum rho_k, summed until rho_k first drops below
+    0.05 (at most MAX_LAG lags), so n samples count as n / inflation independent ones."""
     r = residual - residual.mean()
+    n = len(r)
     denom = float(r @ r)
-    rho = float(r[1:] @ r[:-1]) / denom if denom > 0 else 0.0
-    rho = min(max(rho, 0.0), 0.995)
-    return (1.0 + rho) / (1.0 - rho)
+    if n < 4 or denom <= 0.0:
+        return 1.0
+    spectrum = np.fft.rfft(r, 2 * n)
+    acf = np.fft.irfft(spectrum * np.conj(spectrum))[:min(n, MAX_LAG)] / denom
+    below = np.flatnonzero(acf[1:] < 0.05)
+    last = int(below[0]) if len(below) else len(acf) - 1
+    return max(1.0, 1.0 + 2.0 * float(np.sum(acf[1:last + 1])))
 
 
-def _confidence(jac: FloatArray, residual: FloatArray, n_params: int) -> FloatArray:
-    """95 % half-widths of least-squares parameters from the Jacobian at the optimum."""
+def _confidence(jac: FloatArray, residual: FloatArray, n_params: int,
+                streams: int = 1) -> FloatArray:
+    """95 % half-widths of least-squares parameters from the Jacobian at the optimum.
+    ``streams``: the residual interleaves that many signals (e, n, u), each judged on its own
+    autocorrelation."""
     n = len(residual)
-    s2 = float(residual @ residual) / max(n - n_params, 1) * _ar1_inflation(residual)
+    inflation = max(_correlation_inflation(residual[k::streams]) for k in range(streams))
+    s2 = float(residual @ residual) / max(n - n_params, 1) * inflation
     try:
         cov = np.linalg.inv(jac.T @ jac) * s2
     except np.linalg.LinAlgError:
@@ -221,24 +300,31 @@ def fit_axis(series: list[Series], axis: str, *, ka0: float = 5.0, kr0: float | 
         angle = s.x[:, i_angle].copy()
         if axis == "yaw":  # the setpoint's branch of the angle
             angle += 2.0 * math.pi * np.round((sp[0] - angle[0]) / (2.0 * math.pi))
-        spans.append((s, dt_s, sp, angle, s.x[:, i_rate]))
-    excitation = max((_excitation(sp, dt_s) for _, dt_s, sp, _, _ in spans), default=0.0)
+        rate = s.x[:, i_rate] if s.euler_rate_rad_s is None else s.euler_rate_rad_s[:, col]
+        mask = excited(sp, dt_s) & linear(sp, angle, dt_s)
+        if s.valid is not None:
+            mask &= s.valid
+        spans.append((s, dt_s, sp, angle, rate, mask))
+    excitation = max((_excitation(sp, dt_s) for _, dt_s, sp, _, _, _ in spans), default=0.0)
     if not spans or excitation < MIN_EXCITATION[axis]:
         raise IdentifyError(
             f"{', '.join(sorted({s.path for s in series})) or 'the logs'}: {axis} is not excited: "
             f"its setpoint varies by {math.degrees(excitation):.2f} deg rms over "
             f"{EXCITATION_WINDOW_S:g} s windows, below the {math.degrees(MIN_EXCITATION[axis]):g} "
             "deg that identifies it; fly offboard --traj sysid (docs/identify.md)")
-    scale_a = max(float(np.concatenate([a - a.mean() for *_, a, _ in spans]).std()), 1e-6)
-    scale_r = max(float(np.concatenate([r for *_, r in spans]).std()), 1e-6)
+    scale_a = max(float(np.concatenate([a - a.mean() for *_, a, _, _ in spans]).std()), 1e-6)
+    scale_r = float(np.concatenate([r for *_, r, _ in spans]).std())
+    # a log whose rates are missing (zero) or wrong is fitted on the angle alone
+    derivative = float(np.concatenate([np.gradient(a, dt) for _, dt, _, a, _, _ in spans]).std())
+    w_rate = 1.0 / scale_r if scale_r > 0.2 * derivative and scale_r > 0.0 else 0.0
 
     def residual(theta: FloatArray) -> FloatArray:
         ka, kr, tau = math.exp(theta[0]), math.exp(theta[1]), theta[2]
         parts = []
-        for s, _, _, angle, rate in spans:
+        for s, _, _, angle, rate, mask in spans:
             m_angle, m_rate = simulate_axis(s.t_s, s.sp_t_s, s.sp_euler_enu_rad[:, col], ka, kr,
                                             tau, angle[0])
-            parts += [(m_angle - angle) / scale_a, (m_rate - rate) / scale_r]
+            parts += [((m_angle - angle) / scale_a)[mask], ((m_rate - rate) * w_rate)[mask]]
         return np.concatenate(parts)
 
     best = None
@@ -253,14 +339,14 @@ def fit_axis(series: list[Series], axis: str, *, ka0: float = 5.0, kr0: float | 
     ci = _confidence(best.jac, best.fun, 3)
     ka, kr, tau = math.exp(best.x[0]), math.exp(best.x[1]), float(best.x[2])
     ts, meas, model, rate_m, rate_s = [], [], [], [], []
-    for s, _, _, angle, rate in spans:
+    for s, _, _, angle, rate, mask in spans:
         m_angle, m_rate = simulate_axis(s.t_s, s.sp_t_s, s.sp_euler_enu_rad[:, col], ka, kr, tau,
                                         angle[0])
-        ts.append(s.t_s)
-        meas.append(angle)
-        model.append(m_angle)
-        rate_m.append(rate)
-        rate_s.append(m_rate)
+        ts.append(s.t_s[mask])
+        meas.append(angle[mask])
+        model.append(m_angle[mask])
+        rate_m.append(rate[mask])
+        rate_s.append(m_rate[mask])
     y, ym = np.concatenate(meas), np.concatenate(model)
     vaf, nrmse = _vaf(y, ym)
     vaf_rate, _ = _vaf(np.concatenate(rate_m), np.concatenate(rate_s))
@@ -320,7 +406,7 @@ def fit_thrust_drag(series: list[Series], delay_s: float, gravity_m_s2: float
                             f"{windows} windows of {WINDOW_S:g} s (needs 10)")
     b, *_ = lstsq(xm, y)
     y_fit = xm @ b
-    ci = _confidence(xm, y - y_fit, xm.shape[1])
+    ci = _confidence(xm, y - y_fit, xm.shape[1], streams=3)
     if not b[0] > 0.0:
         raise IdentifyError("the thrust does not explain the vertical acceleration (fitted "
                             f"1 / hover thrust {b[0]:.3g}): is the thrust in the log normalized?")

@@ -60,9 +60,10 @@ class AxisExcitation:
         return self.chirp * 0.5 * (1.0 - math.cos(math.pi * fade)) * math.sin(phase)
 
 
-#: Defaults: about 6 deg of roll/pitch through the attitude loop's bandwidth (0.3-4 Hz), 15 deg
+#: Defaults: about 6 deg of roll/pitch through the attitude and rate loops' bandwidths (0.3-8 Hz:
+#: the rate loop's kr, some 50 rad/s, needs the top octave), 15 deg
 #: of yaw through the slower yaw loop's (0.1-1.5 Hz), 10 % of g of thrust.
-ROLL_PITCH = AxisExcitation(math.radians(6.0), 0.4, math.radians(4.0), 0.3, 4.0, 12.0)
+ROLL_PITCH = AxisExcitation(math.radians(6.0), 0.4, math.radians(4.0), 0.3, 8.0, 15.0)
 YAW = AxisExcitation(math.radians(15.0), 1.5, math.radians(12.0), 0.1, 1.5, 15.0)
 THRUST = AxisExcitation(0.12, 0.5, 0.08, 0.2, 3.0, 10.0)
 DEFAULT_EXCITATION = {"roll": ROLL_PITCH, "pitch": ROLL_PITCH, "yaw": YAW, "thrust": THRUST}
@@ -78,41 +79,57 @@ class Sysid:
     yaw_rad: float = 0.0
     hold_s: float = 2.5
     amplitude_scale: float = 1.0
-    drag_m: float = 8.0  #: length of the drag leg (east and back); 0: none
+    drag_m: float = 12.0  #: length of the drag leg (east and back); 0: none
     drag_s: float = 6.0  #: duration of each way (peak speed 2.19 drag_m / drag_s)
+    drag_laps: float = 2.0  #: out-and-back laps of the drag leg
 
     name = "sysid"
 
     def __post_init__(self) -> None:
         check_fields(self, positive=("hold_s", "amplitude_scale", "drag_s"),
-                     nonnegative=("drag_m",))
+                     nonnegative=("drag_m", "drag_laps"))
         if self.amplitude_scale > 2.0:
             raise ValueError(f"Sysid.amplitude_scale must be <= 2, got {self.amplitude_scale!r}")
+        if self.drag_laps != int(self.drag_laps) or self.drag_laps > 10:
+            raise ValueError(f"Sysid.drag_laps must be a whole number <= 10, got "
+                             f"{self.drag_laps!r}")
 
-    def _legs(self) -> tuple[float, Transfer, Transfer]:
-        """Start of the drag leg and its two rest-to-rest moves (out, back)."""
-        t0 = self.segments()[-1][2] + self.hold_s
-        far = (self.pos_enu_m[0] + self.drag_m, self.pos_enu_m[1], self.pos_enu_m[2])
-        return (t0, Transfer(self.pos_enu_m, far, self.yaw_rad, self.yaw_rad, self.drag_s),
-                Transfer(far, self.pos_enu_m, self.yaw_rad, self.yaw_rad, self.drag_s))
+    def _moves(self) -> list[tuple[float, Transfer]]:
+        """The drag leg's rest-to-rest moves (start time, move), each followed by hold_s."""
+        t = self.segments()[-1][2] + self.hold_s
+        home = self.pos_enu_m
+        far = (home[0] + self.drag_m, home[1], home[2])
+        out = []
+        for k in range(2 * int(self.drag_laps) if self.drag_m > 0.0 else 0):
+            a, b = (home, far) if k % 2 == 0 else (far, home)
+            out.append((t, Transfer(a, b, self.yaw_rad, self.yaw_rad, self.drag_s)))
+            t += self.drag_s + self.hold_s
+        return out
 
     def sample(self, t_s: ArrayLike) -> RefSample:
-        """The hover point, then the drag leg: out east, a hold, back (the attitude and
-        thrust excitation is on the command, not on the reference)."""
+        """The hover point, then the drag leg: out east and back, with a hold after each move
+        (the attitude and thrust excitation is on the command, not on the reference)."""
         t = as_time(t_s)
-        if self.drag_m == 0.0:
+        moves = self._moves()
+        if not moves:
             return make_sample(t, self.pos_enu_m, 0.0, 0.0, 0.0, self.yaw_rad, 0.0)
-        t0, out, back = self._legs()
-        t_back = t0 + self.drag_s + self.hold_s
-        if t.ndim == 0:  # the per-control-step case
-            return (out.sample(float(t) - t0) if float(t) < t_back
-                    else back.sample(float(t) - t_back))
-        a, b = out.sample(t - t0), back.sample(t - t_back)
-        sel = t < t_back
-        pick = lambda x, y: np.where(sel[:, None] if x.ndim == 2 else sel, x, y)  # noqa: E731
-        return RefSample(t, *(pick(getattr(a, f), getattr(b, f)) for f in (
-            "pos_enu_m", "vel_enu_m_s", "acc_enu_m_s2", "jerk_enu_m_s3", "yaw_rad",
-            "yaw_rate_rad_s")))
+        if t.ndim == 0:  # the per-control-step case: the move under way or last begun
+            start, move = moves[0]
+            for start_k, move_k in moves:
+                if float(t) >= start_k:
+                    start, move = start_k, move_k
+            return move.sample(float(t) - start)
+        out = moves[0][1].sample(t - moves[0][0])
+        fields_ = ("pos_enu_m", "vel_enu_m_s", "acc_enu_m_s2", "jerk_enu_m_s3", "yaw_rad",
+                   "yaw_rate_rad_s")
+        values = {f: getattr(out, f) for f in fields_}
+        for start, move in moves[1:]:
+            later = t >= start
+            ref = move.sample(t - start)
+            for f in fields_:
+                v = getattr(ref, f)
+                values[f] = np.where(later[:, None] if v.ndim == 2 else later, v, values[f])
+        return RefSample(t, **values)
 
     def segments(self) -> list[tuple[str, float, float]]:
         """(axis, start, end) of each axis's excitation, seconds from the trajectory's start."""
@@ -126,10 +143,9 @@ class Sysid:
     @property
     def duration_s(self) -> float:
         """The flight's length: the excitation, the drag leg, and a hold after each."""
-        end = self.segments()[-1][2] + self.hold_s
-        if self.drag_m > 0.0:
-            end += 2.0 * (self.drag_s + self.hold_s)
-        return end
+        moves = self._moves()
+        return (moves[-1][0] + self.drag_s + self.hold_s if moves
+                else self.segments()[-1][2] + self.hold_s)
 
     def peak(self, axis: str) -> float:
         """The largest excitation of ``axis`` (rad, or g for thrust)."""
