@@ -84,16 +84,19 @@ def test_compare_refuses_bad_input(tmp_path: Path, args: list[str], needle: str)
 def test_in_process_flight_agrees_with_the_mavlink_one(tmp_path: Path, controller: str,
                                                        flag: list[str]) -> None:
     """The campaign's reference path (the mock's core and the app's controller, no MAVLink)
-    against the same flight over MAVLink: the link's delay is the only difference."""
+    against the same flight over MAVLink: the link's delay is the only difference. The plant is
+    15 % heavier than the file and the app's hover thrust the file's (0.5), so the tracking error
+    is the model's, centimetres, not the millimetres of the link's timing."""
     from campaign.inprocess import CaseConfig, fly_case
     from quadmodel import default_vehicle
     summary = tmp_path / "s.json"
-    proc = run_cli(["--traj", "helix", "--duration", "15", "--speed", "5", *flag, "--summary",
-                    str(summary), "--log", str(tmp_path / "log"), "--no-plot"])
+    proc = run_cli(["--traj", "helix", "--duration", "15", "--speed", "5", "--mass-scale", "1.15",
+                    "--hover-thrust", "0.5", *flag, "--summary", str(summary), "--log",
+                    str(tmp_path / "log"), "--no-plot"])
     assert proc.returncode == 0, proc.stderr
     mavlink = json.loads(summary.read_text())
     inproc = fly_case(CaseConfig(Helix(), default_vehicle(), controller=controller,
-                                 duration_s=15.0))
+                                 duration_s=15.0, mass_scale=1.15, hover_thrust=0.5))
     print(f"{controller}: rmse over MAVLink {mavlink['rmse_m']:.4f} m, in-process "
           f"{inproc['rmse_m']:.4f} m")
     assert inproc["ok"]
