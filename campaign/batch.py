@@ -106,9 +106,11 @@ def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
                                       np.broadcast_to(sp.acc_ned_m_s2, (n, 3)),
                                       np.full(n, sp.yaw_rad), np.full(n, sp.yaw_rate_rad_s)]
             else:
+                x_ctl = x  # the state the control acts on, whose heading its tilt refers to
                 if predictor is not None:  # as the app: act on the state the setpoint will meet
                     xr, us = ctl.references(plan.track.sample(t + delays))
-                    u, _, _ = ctl.update(t, predictor.predict(x, t), (xr[group], us[group]))
+                    x_ctl = predictor.predict(x, t)
+                    u, _, _ = ctl.update(t, x_ctl, (xr[group], us[group]))
                     predictor.command_sent(t, u)
                 else:
                     u, _, _ = ctl.update(t, x, ref)
@@ -121,7 +123,8 @@ def _fly(prepared: list[Prepared], case: CaseConfig, max_error_m: np.ndarray
                         reasons[v] = (f"ValueError: non-finite control {u[v].tolist()}: "
                                       "no setpoint made")
                     u = np.where(bad[:, None], hover_u, u)
-                phi, theta = tilt_at_heading_batch(u[:, 1], u[:, 2], x[:, S.PSI], u[:, 3])
+                heading = np.where(bad, u[:, 3], x_ctl[:, S.PSI])  # a lost one: hover, level
+                phi, theta = tilt_at_heading_batch(u[:, 1], u[:, 2], heading, u[:, 3])
                 request = [quat_ned_frd_from_euler_enu_batch(np.column_stack((phi, theta,
                                                                               u[:, 3]))),
                            np.zeros(n),

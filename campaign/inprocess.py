@@ -136,9 +136,10 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
             x_ref = ctl.reference(ref)[0]
         elif predictor is not None:  # as the app: act on the state the setpoint will meet
             t_ctl = t + delay
-            out = ctl.update(t_ctl, predictor.predict(x, t, delay), plan.track.sample(t_ctl))
+            x_ctl = predictor.predict(x, t, delay)
+            out = ctl.update(t_ctl, x_ctl, plan.track.sample(t_ctl))
             predictor.command_sent(t, out.u)
-            asp = make_setpoint("attitude", out.u, hover, g, heading_rad=float(x[S.PSI]))
+            asp = make_setpoint("attitude", out.u, hover, g, heading_rad=float(x_ctl[S.PSI]))
             target = AttitudeTarget(asp.q_ned_frd, asp.rates_frd_rad_s, asp.thrust_norm)
             x_ref = ctl.reference(ref)[0]
         else:

@@ -378,12 +378,13 @@ class Flight:
             assert self.reference is not None
             delay = self.loop_delay_s
             compensate = self.predictor is not None and delay > 0.0
+            x_ctl = x  #: the state the control acts on (and whose heading its tilt refers to)
             if compensate:
                 # act on the state the setpoint will meet: t + the link's round trip
                 t_ctl = est.t_s + delay
                 assert self.predictor is not None
-                out = self.controller.update(t_ctl, self.predictor.predict(x, est.t_s, delay),
-                                             self.reference.sample(t_ctl))
+                x_ctl = self.predictor.predict(x, est.t_s, delay)
+                out = self.controller.update(t_ctl, x_ctl, self.reference.sample(t_ctl))
                 x_ref_now = self.controller.reference(self.reference.sample(est.t_s))[0]
             else:
                 out = self.controller.update(est.t_s, x, self.reference.sample(est.t_s))
@@ -398,7 +399,7 @@ class Flight:
             try:
                 sp = make_setpoint(self.config.setpoint, u, self.hover_thrust,
                                    self.config.vehicle.vehicle.gravity_m_s2,
-                                   heading_rad=float(x[S.PSI]))
+                                   heading_rad=float(x_ctl[S.PSI]))
             except ValueError as exc:
                 self.abort(str(exc))
                 return

@@ -38,13 +38,14 @@ FloatArray = NDArray[np.float64]
 ANGLE_AXES = ("roll", "pitch", "yaw")
 ANGLE_INDEX = {"roll": (S.PHI, S.P, 0), "pitch": (S.THETA, S.Q, 1), "yaw": (S.PSI, S.R, 2)}
 #: the smallest rms of the setpoint's variation (over EXCITATION_WINDOW_S) that identifies an
-#: axis: radians for roll/pitch/yaw, normalized thrust
+#: axis, radians
 MIN_EXCITATION = {"roll": math.radians(0.5), "pitch": math.radians(0.5),
-                  "yaw": math.radians(1.0), "thrust": 0.01}
+                  "yaw": math.radians(1.0)}
 EXCITATION_WINDOW_S = 2.0
 EXCITED_SHARE = 0.3
 EXCITED_PAD_S = 2.0
 MIN_EXCITED_S = 5.0
+MIN_USABLE_S = 5.0  #: of samples an axis's fit needs
 MAX_LAG = 2000  #: autocorrelation lags the confidence intervals look at
 MAX_GAP = 2.5  #: samples of the median interval: a longer gap is a fade, not data
 LINEAR_ERROR_RAD = math.radians(20.0)
@@ -142,10 +143,13 @@ class Identification:
 def airborne_series(data: Any) -> list[Series]:
     """The airborne spans of a FlightData (offboard.logdata), each on a uniform grid at the
     estimate's median rate, TRIM_S cut from both ends; spans under MIN_SEGMENT_S dropped."""
-    t, air = data.t_s, data.in_air
+    t, air = data.t_s, data.in_air.copy()
     if len(t) < 2:
         return []
     dt_s = float(np.median(np.diff(t)))
+    sp_dt_s = float(np.median(np.diff(data.sp_t_s))) if len(data.sp_t_s) > 1 else math.inf
+    # an estimator reset (a jump of the estimate) ends a span: the next one starts after it
+    air[np.clip(np.searchsorted(t, getattr(data, "reset_t_s", np.empty(0))), 0, len(t) - 1)] = False
     out = []
     edges = np.flatnonzero(np.diff(np.concatenate(([0], air.astype(int), [0]))))
     for start, stop in zip(edges[::2], edges[1::2]):
@@ -154,15 +158,16 @@ def airborne_series(data: Any) -> list[Series]:
             continue
         grid = np.arange(t0, t1, dt_s)
         x = np.column_stack([np.interp(grid, t, data.x[:, k]) for k in range(S.N_STATES)])
-        valid = covered(grid, t, dt_s) & covered(grid, data.sp_t_s, dt_s)
+        valid = covered(grid, t, dt_s) & covered(grid, data.sp_t_s, sp_dt_s)
         out.append(Series(data.path, grid, x, data.sp_t_s, tilt_setpoint(data),
                           data.sp_thrust_norm, euler_rates(x), valid))
     return out
 
 
 def covered(grid: FloatArray, t_s: FloatArray, dt_s: float) -> NDArray[np.bool_]:
-    """Grid points whose neighbouring samples in ``t_s`` are at most MAX_GAP samples apart: an
-    interpolation across a radio fade is not data (the fits skip it)."""
+    """Grid points whose neighbouring samples in ``t_s`` are at most MAX_GAP of their median
+    interval ``dt_s`` apart: an interpolation across a radio fade is not data (the fits skip
+    it)."""
     i = np.clip(np.searchsorted(t_s, grid), 1, len(t_s) - 1)
     return np.asarray(t_s[i] - t_s[i - 1] <= MAX_GAP * dt_s)
 
@@ -269,9 +274,12 @@ def _vaf(y: FloatArray, y_model: FloatArray) -> tuple[float, float]:
 
 
 def simulate_axis(t_s: FloatArray, sp_t_s: FloatArray, sp_rad: FloatArray, ka: float, kr: float,
-                  delay_s: float, angle0: float) -> tuple[FloatArray, FloatArray]:
-    """The design model's angle and rate on the uniform grid ``t_s`` from rest at ``angle0``,
-    driven by the setpoint delayed by ``delay_s`` (zero-order hold between grid points)."""
+                  delay_s: float, angle0: float, rate0: float = 0.0
+                  ) -> tuple[FloatArray, FloatArray]:
+    """The design model's angle and rate on the uniform grid ``t_s`` from (angle0, rate0),
+    driven by the setpoint delayed by ``delay_s`` (zero-order hold between grid points): the
+    forced response (scipy.signal.lfilter on the exact discretization) plus the free response
+    of the initial rate (Ad^k x0 through Ad's eigenvectors)."""
     from scipy.signal import cont2discrete, lfilter, ss2tf
     dt_s = float(t_s[1] - t_s[0])
     a = np.array([[0.0, 1.0], [-kr * ka, -kr]])
@@ -282,6 +290,19 @@ def simulate_axis(t_s: FloatArray, sp_t_s: FloatArray, sp_rad: FloatArray, ka: f
     for row in range(2):
         num, den = ss2tf(ad, bd, np.eye(2)[row:row + 1], np.zeros((1, 1)))
         out.append(lfilter(num[0], den, u))
+    if rate0 != 0.0:
+        w, v = np.linalg.eig(ad)
+        if np.linalg.cond(v) < 1e8:
+            c = np.linalg.solve(v, np.array([0.0, rate0]))
+            free = np.real((v * c) @ (w[:, None] ** np.arange(len(t_s))))
+        else:  # a repeated eigenvalue: step the free response
+            free = np.empty((2, len(t_s)))
+            x = np.array([0.0, rate0])
+            for k in range(len(t_s)):
+                free[:, k] = x
+                x = ad @ x
+        out[0] = out[0] + free[0]
+        out[1] = out[1] + free[1]
     return angle0 + out[0], out[1]
 
 
@@ -312,6 +333,13 @@ def fit_axis(series: list[Series], axis: str, *, ka0: float = 5.0, kr0: float | 
             f"its setpoint varies by {math.degrees(excitation):.2f} deg rms over "
             f"{EXCITATION_WINDOW_S:g} s windows, below the {math.degrees(MIN_EXCITATION[axis]):g} "
             "deg that identifies it; fly offboard --traj sysid (docs/identify.md)")
+    usable_s = sum(float(m.sum()) * dt for _, dt, _, _, _, m in spans)
+    if usable_s < MIN_USABLE_S:
+        raise IdentifyError(
+            f"{', '.join(sorted({s.path for s in series}))}: {axis} has {usable_s:.1f} s of "
+            f"usable samples (needs {MIN_USABLE_S:g} s): the rest is outside its excitation, "
+            f"beyond {math.degrees(LINEAR_ERROR_RAD):g} deg of tracking error or across radio "
+            "fades")
     scale_a = max(float(np.concatenate([a - a.mean() for *_, a, _, _ in spans]).std()), 1e-6)
     scale_r = float(np.concatenate([r for *_, r, _ in spans]).std())
     # a log whose rates are missing (zero) or wrong is fitted on the angle alone
@@ -323,7 +351,7 @@ def fit_axis(series: list[Series], axis: str, *, ka0: float = 5.0, kr0: float | 
         parts = []
         for s, _, _, angle, rate, mask in spans:
             m_angle, m_rate = simulate_axis(s.t_s, s.sp_t_s, s.sp_euler_enu_rad[:, col], ka, kr,
-                                            tau, angle[0])
+                                            tau, angle[0], float(rate[0]))
             parts += [((m_angle - angle) / scale_a)[mask], ((m_rate - rate) * w_rate)[mask]]
         return np.concatenate(parts)
 
@@ -341,7 +369,7 @@ def fit_axis(series: list[Series], axis: str, *, ka0: float = 5.0, kr0: float | 
     ts, meas, model, rate_m, rate_s = [], [], [], [], []
     for s, _, _, angle, rate, mask in spans:
         m_angle, m_rate = simulate_axis(s.t_s, s.sp_t_s, s.sp_euler_enu_rad[:, col], ka, kr, tau,
-                                        angle[0])
+                                        angle[0], float(rate[0]))
         ts.append(s.t_s[mask])
         meas.append(angle[mask])
         model.append(m_angle[mask])
@@ -387,6 +415,9 @@ def _windows(s: Series, delay_s: float, gravity_m_s2: float) -> tuple[FloatArray
     xm = np.add.reduceat(per_sample[:k * n], idx, axis=0) / n
     acc = (v[idx + n] - v[idx]) / (s.t_s[idx + n] - s.t_s[idx])[:, None]
     y = acc + np.array([0.0, 0.0, gravity_m_s2])
+    if s.valid is not None:  # a window that spans a radio fade is not data
+        ok = (np.add.reduceat((~s.valid[:k * n]).astype(int), idx) == 0) & s.valid[idx + n]
+        xm, y, idx = xm[ok], y[ok], idx[ok]
     return xm.reshape(-1, 7), y.reshape(-1), s.t_s[idx + n // 2]
 
 
@@ -401,15 +432,17 @@ def fit_thrust_drag(series: list[Series], delay_s: float, gravity_m_s2: float
     y = np.concatenate([p[1] for p in parts])
     t = np.concatenate([p[2] for p in parts])
     windows = len(t)
+    logs = ", ".join(sorted({s.path for s in series}))
     if windows < 10:
-        raise IdentifyError("too little airborne flight to identify the hover thrust: "
+        raise IdentifyError(f"{logs}: too little airborne flight to identify the hover thrust: "
                             f"{windows} windows of {WINDOW_S:g} s (needs 10)")
     b, *_ = lstsq(xm, y)
     y_fit = xm @ b
     ci = _confidence(xm, y - y_fit, xm.shape[1], streams=3)
-    if not b[0] > 0.0:
-        raise IdentifyError("the thrust does not explain the vertical acceleration (fitted "
-                            f"1 / hover thrust {b[0]:.3g}): is the thrust in the log normalized?")
+    if not (b[0] > 0.0 and 0.05 <= 1.0 / b[0] <= 0.95):
+        raise IdentifyError(f"{logs}: the thrust does not explain the vertical acceleration "
+                            f"(fitted 1 / hover thrust {b[0]:.3g}; a hover thrust must be in "
+                            "[0.05, 0.95]): is the thrust in the log normalized?")
     hover = 1.0 / b[0]
     up, hor = slice(2, None, 3), np.arange(len(y)) % 3 != 2
     vaf_z, nrmse_z = _vaf(y[up], y_fit[up])
@@ -422,7 +455,8 @@ def fit_thrust_drag(series: list[Series], delay_s: float, gravity_m_s2: float
         "thrust", {"hover_thrust_norm": Estimate1(hover, hover ** 2 * float(ci[0])),
                    "drag_z_1_s": Estimate1(d_z, float(ci[2]))},
         vaf_z, nrmse_z, windows,
-        _excitation(np.concatenate([s.sp_thrust_norm for s in series]), 0.01),
+        max(_excitation(np.interp(s.t_s, s.sp_t_s, s.sp_thrust_norm),
+                        float(s.t_s[1] - s.t_s[0])) for s in series),
         (t, y[up] - g, y_fit[up] - g))
     drag_fit = LinearFit(
         "drag_xy", {"drag_xy_1_s": Estimate1(d_xy, float(ci[1])),

@@ -4,14 +4,16 @@ Owns :class:`FlightData` and :func:`read_log`. The estimate comes from ODOMETRY,
 LOCAL_POSITION_NED with ATTITUDE_QUATERNION or ATTITUDE, converted to the paper's state (ENU,
 FLU, ZYX Euler; offboard.estimate). The input is the autopilot's ATTITUDE_TARGET (the setpoint
 its attitude loop flew, on its own clock), else the SET_ATTITUDE_TARGET an offboard client sent
-that the log holds (stamped with the estimate it answered, so its delay includes the link's).
+that the log holds (restamped from the log's wall time onto the autopilot's clock, so its delay includes the
+link's).
 Times are the autopilot's (time_usec, time_boot_ms), never the log's wall clock.
 """
 
 from __future__ import annotations
 
+import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +28,10 @@ FloatArray = NDArray[np.float64]
 MAV_AUTOPILOT_PX4 = 12
 MAV_TYPE_GCS = 6
 MAV_LANDED_STATE_IN_AIR = 2
-ATTITUDE_IGNORE = 0b10000000  #: SET_ATTITUDE_TARGET / ATTITUDE_TARGET type_mask bit
+ATTITUDE_IGNORE = 0b10000000  #: SET_ATTITUDE_TARGET / ATTITUDE_TARGET type_mask bits
+THROTTLE_IGNORE = 0b01000000
 MIN_SAMPLES = 50
+MIN_SETPOINT_HZ = 20.0  #: a slower setpoint cannot resolve an attitude loop
 
 
 class LogError(ValueError):
@@ -47,6 +51,7 @@ class FlightData:
     sp_source: str  #: ATTITUDE_TARGET or SET_ATTITUDE_TARGET
     estimate_source: str  #: ODOMETRY or LOCAL_POSITION_NED + ATTITUDE_QUATERNION|ATTITUDE
     in_air: NDArray[np.bool_]  #: (N,) the vehicle in the air at each estimate
+    reset_t_s: FloatArray = field(default_factory=lambda: np.empty(0))  #: estimator resets
 
 
 def _rows(rows: list[tuple[float, ...]]) -> FloatArray:
@@ -99,56 +104,101 @@ def read_log(path: str | Path) -> FlightData:
     attq: list[tuple[float, ...]] = []
     att: list[tuple[float, ...]] = []
     target: list[tuple[float, ...]] = []
-    sent: list[tuple[float, ...]] = []
+    sent: list[tuple[float, ...]] = []  #: stamped with the log's wall time, mapped below
     clock: list[tuple[float, ...]] = []  #: (log wall time, autopilot time) of the estimates
     landed: list[tuple[float, ...]] = []  #: (log wall time, MAV_LANDED_STATE)
+    resets: list[tuple[float, ...]] = []  #: (autopilot time, ODOMETRY reset_counter)
     for msg in messages:
         kind = msg.get_type()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if kind == "SET_ATTITUDE_TARGET" and msg.target_system == ap[0] and src != ap:
-            if not msg.type_mask & ATTITUDE_IGNORE and len(msg.q) == 4:
-                sent.append((msg.time_boot_ms * 1e-3, *msg.q, msg.thrust))
+            if _attitude_set(msg):
+                sent.append((msg._timestamp, *msg.q, msg.thrust))
             continue
         if src != ap:
             continue
-        if kind == "ODOMETRY" and msg.frame_id == MAV_FRAME_LOCAL_NED and len(msg.q) == 4:
+        if kind == "ODOMETRY" and msg.frame_id == MAV_FRAME_LOCAL_NED and _quat_ok(msg.q):
             vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
             q = np.array(msg.q, dtype=float)
-            if msg.child_frame_id == MAV_FRAME_BODY_FRD and np.all(np.isfinite(q)):
-                vel = rot_from_quat(q / max(np.linalg.norm(q), 1e-9)) @ vel
-            clock.append((msg._timestamp, msg.time_usec * 1e-6))
-            odom.append((msg.time_usec * 1e-6, msg.x, msg.y, msg.z, *vel, *q, msg.rollspeed,
-                         msg.pitchspeed, msg.yawspeed))
+            if msg.child_frame_id == MAV_FRAME_BODY_FRD:
+                vel = rot_from_quat(q / np.linalg.norm(q)) @ vel
+            t = msg.time_usec * 1e-6
+            clock.append((msg._timestamp, t))
+            resets.append((t, float(msg.reset_counter)))
+            odom.append((t, msg.x, msg.y, msg.z, *vel, *q, msg.rollspeed, msg.pitchspeed,
+                         msg.yawspeed))
         elif kind == "EXTENDED_SYS_STATE":
             landed.append((msg._timestamp, float(msg.landed_state)))
         elif kind == "LOCAL_POSITION_NED":
             clock.append((msg._timestamp, msg.time_boot_ms * 1e-3))
             lpn.append((msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
-        elif kind == "ATTITUDE_QUATERNION":
+        elif kind == "ATTITUDE_QUATERNION" and _quat_ok((msg.q1, msg.q2, msg.q3, msg.q4)):
             attq.append((msg.time_boot_ms * 1e-3, msg.q1, msg.q2, msg.q3, msg.q4,
                          msg.rollspeed, msg.pitchspeed, msg.yawspeed))
         elif kind == "ATTITUDE":
             att.append((msg.time_boot_ms * 1e-3, msg.roll, msg.pitch, msg.yaw, msg.rollspeed,
                         msg.pitchspeed, msg.yawspeed))
-        elif kind == "ATTITUDE_TARGET":
-            if not msg.type_mask & ATTITUDE_IGNORE and len(msg.q) == 4:
-                target.append((msg.time_boot_ms * 1e-3, *msg.q, msg.thrust))
-    est = _estimate(where, _rows(odom), _rows(lpn), _rows(attq), _rows(att))
-    t_s, x, est_source = est
+        elif kind == "ATTITUDE_TARGET" and _attitude_set(msg):
+            target.append((msg.time_boot_ms * 1e-3, *msg.q, msg.thrust))
+    _check_one_boot(where, clock)
+    t_s, x, est_source = _estimate(where, _rows(odom), _rows(lpn), _rows(attq), _rows(att))
+    clock_rows = _rows(clock)
+    mapped = _to_autopilot_time(clock_rows, _rows(sent))
     sp_rows, sp_source = _rows(target), "ATTITUDE_TARGET"
-    if len(sp_rows) < MIN_SAMPLES:
-        sp_rows, sp_source = _rows(sent), "SET_ATTITUDE_TARGET"
-    if len(sp_rows) < MIN_SAMPLES:
-        raise LogError(f"{where}: no attitude setpoint: the log has {len(target)} "
-                       f"ATTITUDE_TARGET and {len(sent)} SET_ATTITUDE_TARGET with an attitude "
-                       f"(needs {MIN_SAMPLES}); stream ATTITUDE_TARGET at the control rate")
+    if _rate_hz(sp_rows) < MIN_SETPOINT_HZ and _rate_hz(mapped) >= MIN_SETPOINT_HZ:
+        sp_rows, sp_source = mapped, "SET_ATTITUDE_TARGET"
+    if len(sp_rows) < MIN_SAMPLES or _rate_hz(sp_rows) < MIN_SETPOINT_HZ:
+        raise LogError(
+            f"{where}: no attitude setpoint fast enough: the log has {len(target)} "
+            f"ATTITUDE_TARGET ({_rate_hz(_rows(target)):.0f} Hz) and {len(sent)} "
+            f"SET_ATTITUDE_TARGET ({_rate_hz(mapped):.0f} Hz) with an attitude and a thrust "
+            f"(needs {MIN_SAMPLES} at {MIN_SETPOINT_HZ:g} Hz or more); stream ATTITUDE_TARGET "
+            "at 50 Hz or more (docs/identify.md)")
     q = sp_rows[:, 1:5]
-    q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-9)
-    euler = euler_enu_from_quat_ned_frd_batch(q)
+    euler = euler_enu_from_quat_ned_frd_batch(q / np.linalg.norm(q, axis=1, keepdims=True))
     euler[:, 2] = np.unwrap(euler[:, 2])
-    in_air = _in_air(t_s, x, _rows(clock), _rows(landed))
+    in_air = _in_air(t_s, x, clock_rows, _rows(landed))
+    r = _rows(resets)
+    reset_t = r[1:, 0][np.diff(r[:, 1]) != 0] if len(r) > 1 else np.empty(0)
     return FlightData(where, t_s, x, sp_rows[:, 0], euler, sp_rows[:, 5], sp_source,
-                      est_source, in_air)
+                      est_source, in_air, reset_t)
+
+
+def _quat_ok(q: Any) -> bool:
+    """Four finite components of a usable norm (the app's tracker rejects the same)."""
+    a = np.asarray(q, dtype=float)
+    return a.shape == (4,) and bool(np.all(np.isfinite(a))) and float(np.linalg.norm(a)) >= 0.5
+
+
+def _attitude_set(msg: Any) -> bool:
+    """An attitude setpoint with its attitude and its thrust (type_mask bits 7 and 6 clear)."""
+    return (not msg.type_mask & (ATTITUDE_IGNORE | THROTTLE_IGNORE) and _quat_ok(msg.q)
+            and math.isfinite(msg.thrust))
+
+
+def _rate_hz(rows: FloatArray) -> float:
+    return 0.0 if len(rows) < 2 else 1.0 / float(np.median(np.diff(rows[:, 0])))
+
+
+def _check_one_boot(where: str, clock: list[tuple[float, ...]]) -> None:
+    """The autopilot's clock must not run back (a reboot) within a log."""
+    t = np.array([c[1] for c in clock], dtype=float)
+    back = np.flatnonzero(np.diff(t) < -1.0)
+    if len(back):
+        raise LogError(f"{where}: the autopilot's clock runs back from {t[back[0]]:.1f} s to "
+                       f"{t[back[0] + 1]:.1f} s (a reboot): split the log at it and give the "
+                       "parts as separate logs")
+
+
+def _to_autopilot_time(clock: FloatArray, rows: FloatArray) -> FloatArray:
+    """Rows stamped with the log's wall time, restamped on the autopilot's clock by a line
+    through the estimates' (log, autopilot) times: sent setpoints carry their sender's clock."""
+    if len(rows) == 0 or len(clock) < 2 or np.ptp(clock[:, 0]) <= 0.0:
+        return np.empty((0, rows.shape[1] if rows.ndim == 2 else 1))
+    rate, offset = np.polyfit(clock[:, 0], clock[:, 1], 1)
+    out = rows.copy()
+    out[:, 0] = offset + rate * rows[:, 0]
+    return _rows([tuple(r) for r in out])
 
 
 def _estimate(where: str, odom: FloatArray, lpn: FloatArray, attq: FloatArray,

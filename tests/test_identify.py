@@ -26,7 +26,7 @@ from offboard.identify import (IdentifyError, Series, fit_axis, fit_thrust_drag,
 from offboard.logdata import read_log
 from quadmodel import default_vehicle, load_vehicle
 from quadmodel import state as S
-from quadmodel.frames import (quat_ned_frd_from_euler_enu, rot_enu_from_flu,
+from quadmodel.frames import (quat_ned_frd_from_euler_enu, rot_enu_from_flu, rot_from_quat,
                               tilt_at_heading)
 from trajectories import Sysid
 
@@ -167,10 +167,16 @@ def test_tilt_at_heading_keeps_the_thrust_direction() -> None:
 # -- the log reader -------------------------------------------------------------------------
 
 
-def write_tlog(path: Path, *, target: bool = True, odometry: bool = True,
-               excite: tuple[str, ...] = ("roll", "pitch", "yaw")) -> None:
+V_NED = np.array([1.0, -0.5, 0.0])  #: the synthetic flight's velocity, sent in body axes
+
+
+def write_tlog(path: Path, *, target_hz: float = 100.0, odometry: bool = True,
+               excite: tuple[str, ...] = ("roll", "pitch", "yaw"), thrust: float = 0.5,
+               reboot: bool = False) -> None:
     """A PX4-like .tlog of a flight whose attitude follows the design model (ka 5.5, kr 25, no
-    delay on roll and pitch; 3.2, 4.7 on yaw) at 100 Hz, with the land detector in the air."""
+    delay on roll and pitch; 3.2, 4.7 on yaw) at 100 Hz: ODOMETRY with its velocity in body
+    axes (PX4 <= 1.13), ATTITUDE_TARGET at ``target_hz``, the land detector on the ground for
+    the first 2 s, then in the air; a zero quaternion now and then (to be rejected)."""
     mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
     w = TlogWriter(path)
     sysid = Sysid(drag_m=0.0)
@@ -183,24 +189,34 @@ def write_tlog(path: Path, *, target: bool = True, odometry: bool = True,
     consts = ((5.5, 25.0), (5.5, 25.0), (3.2, 4.7))
     sims = [simulate_axis(t, t, sp[:, i], *consts[i], 0.0, float(sp[0, i])) for i in range(3)]
     meas = np.column_stack([a for a, _ in sims])
-    rates_frd = np.column_stack([sims[0][1], -sims[1][1], -sims[2][1]])  # FLU -> FRD
+    # body rates of those Euler rates (ZYX kinematics, the inverse of Eqs. 4-6), FLU -> FRD
+    phi, theta = meas[:, 0], meas[:, 1]
+    dphi, dtheta, dpsi = sims[0][1], sims[1][1], sims[2][1]
+    p = dphi - dpsi * np.sin(theta)
+    q = dtheta * np.cos(phi) + dpsi * np.sin(phi) * np.cos(theta)
+    r = -dtheta * np.sin(phi) + dpsi * np.cos(phi) * np.cos(theta)
+    rates_frd = np.column_stack([p, -q, -r])
     wall0 = 1.7e9
-    frames = [mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 129, 393216, 4)]
-    w.write(frames[0].pack(mav), wall0)
+    w.write(mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 129, 393216,
+                                 4).pack(mav), wall0)
+    every = max(1, round(1.0 / (target_hz * DT)))
     for k, tk in enumerate(t):
         wall = wall0 + tk
+        stamp = tk - (30.0 if reboot and tk > 40.0 else 0.0)  # a reboot: the clock runs back
         q = quat_ned_frd_from_euler_enu(*meas[k])
+        v_body = rot_from_quat(q).T @ V_NED
         if odometry:
-            w.write(mav.odometry_encode(int(tk * 1e6), M.MAV_FRAME_LOCAL_NED,
-                                        M.MAV_FRAME_BODY_FRD, 0.0, 0.0, -5.0, list(q), 0.0,
-                                        0.0, 0.0, *rates_frd[k], [math.nan] * 21,
+            q_sent = [0.0, 0.0, 0.0, 0.0] if k % 997 == 500 else list(q)
+            w.write(mav.odometry_encode(int(stamp * 1e6), M.MAV_FRAME_LOCAL_NED,
+                                        M.MAV_FRAME_BODY_FRD, 0.0, 0.0, -5.0, q_sent, *v_body,
+                                        *rates_frd[k], [math.nan] * 21,
                                         [math.nan] * 21, 0, 0, 100).pack(mav), wall)
-        if target:
+        if k % every == 0:
             qs = quat_ned_frd_from_euler_enu(*sp[k])
-            w.write(mav.attitude_target_encode(int(tk * 1e3), 7, list(qs), 0.0, 0.0, 0.0,
-                                               0.5).pack(mav), wall)
+            w.write(mav.attitude_target_encode(int(stamp * 1e3), 7, list(qs), 0.0, 0.0, 0.0,
+                                               thrust).pack(mav), wall)
         if k % 20 == 0:
-            w.write(mav.extended_sys_state_encode(0, 2).pack(mav), wall)
+            w.write(mav.extended_sys_state_encode(0, 1 if tk < 2.0 else 2).pack(mav), wall)
     w.close()
 
 
@@ -209,13 +225,19 @@ def test_a_synthetic_tlog_is_read_and_identified(tmp_path: Path) -> None:
     write_tlog(log)
     data = read_log(log)
     assert data.sp_source == "ATTITUDE_TARGET" and data.estimate_source == "ODOMETRY"
-    assert data.in_air[1:].all()  # from the first land-detector message on
-    from offboard.identify import airborne_series
-    series = airborne_series(data)
-    for axis, (ka, kr) in (("roll", (5.5, 25.0)), ("yaw", (3.2, 4.7))):
-        fit = fit_axis(series, axis)
+    assert not data.in_air[data.t_s < 1.9].any() and data.in_air[data.t_s > 2.1].all()
+    # the body-axis velocity is turned into the world's (ENU; float32 on the wire; heading
+    # 0.4 rad, so a transposed rotation would miss by 0.4 m/s)
+    np.testing.assert_allclose(data.x[:, S.VEL], np.tile([-0.5, 1.0, 0.0], (len(data.t_s), 1)),
+                               atol=1e-5)
+    assert np.isfinite(data.x).all()  # the zero quaternions were dropped
+    from offboard.identify import airborne_series, identify
+    for axis, (ka, kr) in (("roll", (5.5, 25.0)), ("pitch", (5.5, 25.0)), ("yaw", (3.2, 4.7))):
+        fit = fit_axis(airborne_series(data), axis)
         assert fit.ka_1_s.value == pytest.approx(ka, rel=0.03), axis
         assert fit.kr_rad_s.value == pytest.approx(kr, rel=0.1), axis
+    ident = identify([data], G)
+    assert ident.hover_thrust_norm.value == pytest.approx(0.5, rel=0.01)
 
 
 def identify_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
@@ -237,10 +259,19 @@ def test_identify_refuses_bad_logs_naming_them(tmp_path: Path,
     ulg.write_bytes(b"ULog\x01\x12\x35")
     code, text = identify_cli([str(ulg), "--out", str(out)], capsys)
     assert code == 2 and ".ulg" in text
-    no_target = tmp_path / "no_target.tlog"
-    write_tlog(no_target, target=False)
-    code, text = identify_cli([str(no_target), "--out", str(out)], capsys)
-    assert code == 2 and "no_target.tlog: no attitude setpoint" in text
+    slow = tmp_path / "slow_target.tlog"  # PX4's default ATTITUDE_TARGET rate on a link
+    write_tlog(slow, target_hz=10.0)
+    code, text = identify_cli([str(slow), "--out", str(out)], capsys)
+    assert code == 2 and "slow_target.tlog: no attitude setpoint fast enough" in text
+    assert "(10 Hz)" in text
+    reboot = tmp_path / "reboot.tlog"
+    write_tlog(reboot, reboot=True)
+    code, text = identify_cli([str(reboot), "--out", str(out)], capsys)
+    assert code == 2 and "reboot.tlog" in text and "a reboot" in text
+    full = tmp_path / "full_thrust.tlog"  # a thrust that cannot be normalized
+    write_tlog(full, thrust=0.99)
+    code, text = identify_cli([str(full), "--out", str(out)], capsys)
+    assert code == 2 and "full_thrust.tlog" in text and "[0.05, 0.95]" in text
     no_est = tmp_path / "no_est.tlog"
     write_tlog(no_est, odometry=False)
     code, text = identify_cli([str(no_est), "--out", str(out)], capsys)
