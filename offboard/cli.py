@@ -324,8 +324,16 @@ def _identify(args: argparse.Namespace) -> int:
     text = vehicle_toml(ident, base, str(args.vehicle or "the shipped default"))
     try:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text, "utf-8")
-        load_vehicle(args.out)  # what --vehicle will read
+        staged = args.out.with_name(args.out.name + ".part")
+        staged.write_text(text, "utf-8")
+        try:
+            load_vehicle(staged)  # what --vehicle will read: checked before it replaces --out
+        except ParamsError as exc:
+            staged.unlink()
+            print(f"offboard identify: the identified vehicle is not valid: {exc}",
+                  file=sys.stderr)
+            return 2
+        staged.replace(args.out)
         report_dir.mkdir(parents=True, exist_ok=True)
         figures = report(ident)
         figures["inputs"] = {d.path: {"setpoint": d.sp_source, "estimate": d.estimate_source}
