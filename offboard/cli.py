@@ -536,11 +536,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
         ep.enable_signing(key, link_id=args.signing_link_id,
                           timestamp_file=Path(str(args.signing_key) + ".timestamp"),
                           unsigned_allowed=CLIENT_UNSIGNED_ALLOWED)
-    flight = Flight(ep, config, FlightLog(log_dir), progress=sys.stderr.isatty(),
-                    verbose=args.verbose)
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, flight.interrupt)
     mock_cm: Any = contextlib.nullcontext()
     if embedded:
         assert ep.local_address is not None
@@ -553,6 +549,12 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
                   f"127.0.0.1:{ep.local_address[1]}", file=sys.stderr)
     try:
         async with mock_cm:
+            # designed while the embedded mock boots in its own process (its first messages
+            # wait in the socket's buffer)
+            flight = Flight(ep, config, FlightLog(log_dir), progress=sys.stderr.isatty(),
+                            verbose=args.verbose)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, flight.interrupt)
             if not embedded:
                 result = await flight.run()
             else:  # a mock that refuses its arguments (a bad --scenario) ends the run at once
