@@ -793,9 +793,12 @@ class Flight:
                 self._recovery = "hold"
                 await self._recover()
             self._abort = None
-            with contextlib.suppress(TimeoutError, FlightError, KeyboardInterrupt):
-                async with asyncio.timeout(RESTORE_TIMEOUT_S):
-                    await self._restore_streams()
+            # a silent autopilot (telemetry stale) cannot be given its streams back: the
+            # summary lists them (streams_not_restored) instead of waiting RESTORE_TIMEOUT_S
+            if time.monotonic() - self._last_est_wall <= max(self.config.stale_s, 1.0):
+                with contextlib.suppress(TimeoutError, FlightError, KeyboardInterrupt):
+                    async with asyncio.timeout(RESTORE_TIMEOUT_S):
+                        await self._restore_streams()
         finally:
             for task in tasks:
                 task.cancel()

@@ -251,6 +251,8 @@ async def test_telemetry_stall_holds_and_fails(tmp_path: Path) -> None:
     assert "stale" in result.reason
     assert not h.flight.streaming
     assert mode_requests(h.tlog)[-1] == Px4Mode.HOLD  # HOLD only: no supervised landing
+    # a silent autopilot cannot be given its streams back: they are listed, not waited for
+    assert result.summary["streams_not_restored"]
 
 
 @pytest.mark.asyncio
