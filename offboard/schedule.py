@@ -14,7 +14,6 @@ from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.interpolate import CubicSpline
 
 from offboard.design import Design
 from quadmodel import state as S
@@ -82,6 +81,7 @@ class TableSchedule:
     kind: ScheduleKind = "continuous"
 
     def __init__(self, design: Design, n_points: int = 72) -> None:
+        from scipy.interpolate import CubicSpline  # scipy loads only for a table schedule
         psi = np.linspace(0.0, 2.0 * math.pi, n_points + 1)
         gains = [design.gain(float(p)) for p in psi[:-1]]
         gains.append(gains[0])
