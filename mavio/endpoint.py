@@ -17,6 +17,10 @@ of a datagram is discarded with it. UDP sockets are read until empty on every wa
 event loop cannot let datagrams queue into a delay. Each message carries ``arrival_ns``
 (time.perf_counter_ns() at arrival) and ``source_addr`` (the UDP sender). Frames in and out can be
 logged to a .tlog.
+
+Messages wait in a queue for recv(), or, with a consumer set (set_consumer), are handed to it
+as each read's list, synchronously from the transport's reader: a control loop then acts on a
+state message without waiting for its task to be scheduled.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import re
 import socket
 import termios
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -105,6 +109,7 @@ class EndpointStats:
     send_without_peer: int = 0
     dropped_serial_full: int = 0
     dropped_send_full: int = 0
+    consumer_errors: int = 0  #: reads whose consumer raised (their messages were dropped)
     by_type: dict[str, int] = field(default_factory=dict)
 
 
@@ -139,6 +144,23 @@ class Endpoint:
         self._peer_locked = False
         self._pinned = False
         self.signing: Signing | None = None
+        self._consumer: Callable[[list[Any]], None] | None = None
+        self._batch: list[Any] | None = None  #: the messages of the read in progress
+
+    def set_consumer(self, consumer: Callable[[list[Any]], None] | None) -> None:
+        """Hand every read's messages (oldest first) to ``consumer`` instead of the queue; None
+        goes back to the queue. The consumer runs inside the transport's reader: it must not
+        raise (an exception is counted in stats.consumer_errors and the messages dropped)."""
+        self._consumer = consumer
+
+    def _deliver(self) -> None:
+        """The read is over: hand its messages to the consumer."""
+        batch, self._batch = self._batch, None
+        if batch and self._consumer is not None:
+            try:
+                self._consumer(batch)
+            except Exception:  # the reader must survive a consumer's bug
+                self.stats.consumer_errors += 1
 
     def enable_signing(self, key: bytes, *, link_id: int = 0, timestamp_file: Any = None,
                        unsigned_allowed: Any = PX4_UNSIGNED_ALLOWED) -> Signing:
@@ -225,6 +247,7 @@ class Endpoint:
             self.close()
             return
         self._feed(data, datagram=False)
+        self._deliver()
 
     async def _accept(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         if self._writer is not None:  # serve the first client only
@@ -238,6 +261,7 @@ class Endpoint:
         with contextlib.suppress(ConnectionError, asyncio.IncompleteReadError):
             while data := await reader.read(4096):
                 self._feed(data, datagram=False)
+                self._deliver()
         self._writer = None
 
     def close(self) -> None:
@@ -303,6 +327,12 @@ class Endpoint:
             self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
             if self.tlog is not None:
                 self.tlog.write(msg.get_msgbuf())
+            if self._consumer is not None:
+                if self._batch is None:
+                    self._batch = [msg]
+                else:
+                    self._batch.append(msg)
+                continue
             if self._queue.full():
                 self._queue.get_nowait()
                 self.stats.dropped_queue_full += 1
@@ -327,12 +357,13 @@ class Endpoint:
             try:
                 data, addr = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
-                return
+                break
             except OSError:  # e.g. ICMP port unreachable from an earlier send
                 continue
             self._datagram(data, addr)
             if self._udp is None:
-                return
+                break
+        self._deliver()
 
     def pin_peer(self, addr: tuple[str, int] | None) -> None:
         """Send only to addr from now on (a udpin link otherwise follows the last sender)."""

@@ -24,8 +24,7 @@ from numpy.typing import NDArray
 
 from quadmodel import state as S
 from quadmodel.frames import (euler_enu_from_quat_ned_frd, euler_enu_from_quat_ned_frd_batch,
-                              frd_to_flu, ned_to_enu, rot_from_quat,
-                              wrap_pi)
+                              frd_to_flu, ned_to_enu, rot_from_quat, wrap_pi_float)
 
 FloatArray = NDArray[np.float64]
 MAV_FRAME_LOCAL_NED = 1
@@ -40,15 +39,15 @@ class Estimate:
     t_s: float  #: autopilot time (time_boot_ms or time_usec) in seconds
     x: FloatArray  #: the paper's state: ENU position/velocity, ZYX Euler, FLU body rates;
     #: psi is unwrapped (continuous from one estimate to the next)
-    q_ned_frd: FloatArray  #: attitude as received (w, x, y, z)
+    q_ned_frd: tuple[float, float, float, float]  #: attitude as received (w, x, y, z), unit
     #: the estimator reset at this sample: (jump of the ENU position [m], jump of psi [rad])
     reset: tuple[FloatArray, float] | None = None
+    xs: tuple[float, ...] = ()  #: x as plain floats (the control step's read)
 
 
-def _fields(*values: Any) -> FloatArray | None:
-    """The values as one float array, or None if any is not finite."""
-    a = np.array(values, dtype=float).ravel()
-    return a if np.isfinite(a).all() else None
+def _finite(values: tuple[float, ...]) -> bool:
+    """Every value finite (math.fsum would raise on inf - inf; a plain sum propagates NaN)."""
+    return all(map(math.isfinite, values))
 
 
 def paper_state(pos_ned_m: FloatArray, vel_ned_m_s: FloatArray, q_ned_frd: FloatArray,
@@ -90,57 +89,70 @@ class EstimateTracker:
         if kind == "ODOMETRY":
             return self._odometry(msg)
         if kind == "ATTITUDE_QUATERNION":
-            a = _fields(msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed,
-                        msg.yawspeed)
-            if a is None or np.linalg.norm(a[0:4]) < 0.5:
+            a = (float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4),
+                 float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
+            if not _finite(a) or math.hypot(*a[0:4]) < 0.5:
                 self.rejected += 1
                 return None
             self._att = (msg.time_boot_ms * 1e-3, a[0:4], a[4:7])
             return None
         if kind == "LOCAL_POSITION_NED":
-            a = _fields(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-            if a is None:
+            b = (float(msg.x), float(msg.y), float(msg.z), float(msg.vx), float(msg.vy),
+                 float(msg.vz))
+            if not _finite(b):
                 self.rejected += 1
                 return None
             if self._att is None:
                 return None
             _, q, rates = self._att
-            return self._publish(msg.time_boot_ms * 1e-3, a[0:3], a[3:6], q, rates)
+            return self._publish(msg.time_boot_ms * 1e-3, b[0:3], b[3:6], q, rates)
         return None
 
     def _odometry(self, msg: Any) -> Estimate | None:
-        a = _fields(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, *msg.q, msg.rollspeed,
-                    msg.pitchspeed, msg.yawspeed) if len(msg.q) == 4 else None
-        if a is None or np.linalg.norm(a[6:10]) < 0.5 or msg.frame_id != MAV_FRAME_LOCAL_NED:
+        q = msg.q
+        a = (float(msg.x), float(msg.y), float(msg.z), float(msg.vx), float(msg.vy),
+             float(msg.vz), *map(float, q), float(msg.rollspeed), float(msg.pitchspeed),
+             float(msg.yawspeed)) if len(q) == 4 else ()
+        if (not a or not _finite(a) or math.hypot(*a[6:10]) < 0.5
+                or msg.frame_id != MAV_FRAME_LOCAL_NED):
             self.rejected += 1  # non-finite, or a frame this app does not fly in (e.g. LOCAL_FRD)
             if msg.frame_id == MAV_FRAME_LOCAL_FRD:
                 self.frd_samples += 1
             return None
-        pos, vel, q, rates = a[0:3], a[3:6], a[6:10], a[10:13]
+        vel = a[3:6]
         if msg.child_frame_id == MAV_FRAME_BODY_FRD:  # velocity in body axes (PX4 <= 1.13)
-            vel = rot_from_quat(q) @ vel
-        return self._publish(msg.time_usec * 1e-6, pos, vel, q, rates,
+            vel = tuple((rot_from_quat(a[6:10]) @ np.array(vel)).tolist())
+        return self._publish(msg.time_usec * 1e-6, a[0:3], vel, a[6:10], a[10:13],
                              reset_counter=int(msg.reset_counter))
 
-    def _publish(self, t_s: float, pos_ned: FloatArray, vel_ned: FloatArray, q: FloatArray,
-                 rates_frd: FloatArray, reset_counter: int | None = None) -> Estimate | None:
-        if self.last is not None and t_s <= self.last.t_s:
+    def _publish(self, t_s: float, pos_ned: tuple[float, ...], vel_ned: tuple[float, ...],
+                 q: tuple[float, ...], rates_frd: tuple[float, ...],
+                 reset_counter: int | None = None) -> Estimate | None:
+        """The estimate, on plain floats: the same conversions as paper_state (ENU = (y, x, -z)
+        of NED, FLU = (x, -y, -z) of FRD), then the heading made continuous."""
+        last = self.last
+        if last is not None and t_s <= last.t_s:
             return None  # duplicate or out-of-order sample
         reset = (reset_counter is not None and self._reset_counter is not None
                  and reset_counter != self._reset_counter)
         if reset_counter is not None:
             self._reset_counter = reset_counter
-        x = paper_state(pos_ned, vel_ned, q, rates_frd)
-        if self.last is not None:  # keep the heading continuous, as the references are
-            prev = float(self.last.x[S.PSI])
-            x[S.PSI] = prev + float(wrap_pi(x[S.PSI] - prev))
+        phi, theta, psi = euler_enu_from_quat_ned_frd(q)
+        if last is not None:  # keep the heading continuous, as the references are
+            prev = last.xs[S.PSI]
+            psi = prev + wrap_pi_float(psi - prev)
+        xs = (pos_ned[1], pos_ned[0], -pos_ned[2], vel_ned[1], vel_ned[0], -vel_ned[2],
+              phi, theta, psi, rates_frd[0], -rates_frd[1], -rates_frd[2])
+        x = np.array(xs)
         jump = None
-        if reset and self.last is not None:
-            prev, dt = self.last.x, t_s - self.last.t_s
-            psi_rate = (prev[S.Q] * math.sin(prev[S.PHI]) + prev[S.R] * math.cos(prev[S.PHI])) \
-                / math.cos(prev[S.THETA])  # Eq. 6
-            jump = (x[S.POS] - (prev[S.POS] + prev[S.VEL] * dt),
-                    float(x[S.PSI] - (prev[S.PSI] + psi_rate * dt)))
+        if reset and last is not None:
+            prev_x, dt = last.x, t_s - last.t_s
+            psi_rate = (prev_x[S.Q] * math.sin(prev_x[S.PHI])
+                        + prev_x[S.R] * math.cos(prev_x[S.PHI])) / math.cos(prev_x[S.THETA])  # Eq. 6
+            jump = (x[S.POS] - (prev_x[S.POS] + prev_x[S.VEL] * dt),
+                    float(x[S.PSI] - (prev_x[S.PSI] + psi_rate * dt)))
             self.resets += 1
-        self.last = Estimate(t_s, x, q / np.linalg.norm(q), jump)
+        w, qx, qy, qz = q
+        n = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+        self.last = Estimate(t_s, x, (w / n, qx / n, qy / n, qz / n), jump, xs)
         return self.last

@@ -16,10 +16,10 @@ import math
 from collections import deque
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import expm
 
-from offboard.design import Design, heading_rotation
+from offboard.design import Design
 from quadmodel import state as S
 from quadmodel.dynamics import hover_state
 
@@ -83,15 +83,15 @@ class DelayPredictor:
         e = expm(block)
         self._ad, self._bd, self._key = e[:n, :n], e[:n, n:], bucket
 
-    def predict(self, x: FloatArray, t_s: float, delay_s: float) -> FloatArray:
+    def predict(self, x: ArrayLike, t_s: float, delay_s: float) -> FloatArray:
         """The state at t_s + delay_s (delay clipped to MAX_DELAY_S) from the estimate x at t_s.
-
         Linear about hover at the estimate's heading: dx' = A dx + B (u - u_hover); the commands
         in effect at tau are those computed at tau - delay (the latest before it)."""
         delay = min(max(delay_s, 0.0), MAX_DELAY_S)
         steps = int(delay / STEP_S + 0.5)
+        x = np.array(x, dtype=float)
         if steps == 0 or not self._sent:
-            return np.array(x, dtype=float)
+            return x
         psi = float(x[S.PSI])
         h = STEP_S
         delay = steps * h
@@ -99,10 +99,11 @@ class DelayPredictor:
         model = self.design.model
         hover = hover_state(x[S.POS], psi)
         u_hover = model.trim_input(hover, model.vehicle.gravity_m_s2)
-        dx = np.array(x, dtype=float) - hover
-        rot = heading_rotation(psi, S.N_STATES) if self._rotation_exact else None
-        if rot is not None:  # into the heading frame, where the psi = 0 model holds
-            dx = rot @ dx
+        dx = x - hover
+        rotate = self._rotation_exact
+        if rotate:  # into the heading frame, where the psi = 0 model holds: T(psi) dx
+            c, s = math.cos(psi), math.sin(psi)
+            _rotate_pairs(dx, c, s)
         sent, times = self._sent, self._times
         n = len(sent)
         k = max(bisect.bisect_right(times, t_s - delay + 1e-9) - 1, 0)
@@ -116,10 +117,20 @@ class DelayPredictor:
                 du = sent[k][1] - u_hover
                 if model.kind == "attitude":  # u4 is a heading: the wrapped difference
                     du[3] = math.remainder(float(du[3]), math.tau)
-            dx = ad @ dx + bd @ du
-        if rot is not None:
-            dx = rot.T @ dx
+                bdu = bd @ du
+            dx = ad @ dx + bdu
+        if rotate:  # back: T(psi)^T dx
+            _rotate_pairs(dx, c, -s)
         return hover + dx
+
+
+def _rotate_pairs(v: FloatArray, c: float, s: float) -> None:
+    """v <- T v in place for T = heading_rotation(psi) (c, s = cos, sin psi): R(psi)^T on the
+    (x, y) and (vx, vy) pairs of a 12-state vector (heading_rotation's pairs, element by
+    element)."""
+    for i, j in ((S.X, S.Y), (S.VX, S.VY)):
+        vi, vj = float(v[i]), float(v[j])
+        v[i], v[j] = c * vi + s * vj, -s * vi + c * vj
 
 
 class BatchDelayPredictor:

@@ -13,13 +13,14 @@ z integrator absorbs a wrong hover-thrust value.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from quadmodel.frames import (enu_to_ned, flu_to_frd, quat_ned_frd_from_euler_enu,
-                              tilt_at_heading, wrap_pi, yaw_enu_to_ned)
+from quadmodel.frames import (enu_to_ned, quat_ned_frd_from_euler_enu_tuple, tilt_at_heading,
+                              wrap_pi, yaw_enu_to_ned)
 
 FloatArray = NDArray[np.float64]
 MASK_IGNORE_RATES = 1 | 2 | 4
@@ -28,33 +29,39 @@ MASK_IGNORE_ATTITUDE = 128
 
 @dataclass(frozen=True, slots=True)
 class AttitudeSetpoint:
-    """A SET_ATTITUDE_TARGET payload in PX4 frames."""
+    """A SET_ATTITUDE_TARGET payload in PX4 frames, as plain floats."""
 
     type_mask: int
-    q_ned_frd: FloatArray  #: (w, x, y, z); identity when ignored
-    rates_frd_rad_s: FloatArray  #: zeros when ignored
+    q_ned_frd: tuple[float, float, float, float]  #: (w, x, y, z); identity when ignored
+    rates_frd_rad_s: tuple[float, float, float]  #: zeros when ignored
     thrust_norm: float
 
 
-def setpoint_limits(u: FloatArray, kind: str, gravity_m_s2: float, hover_thrust: float,
-                    max_tilt_rad: float) -> tuple[FloatArray, bool]:
+_NO_RATES = (0.0, 0.0, 0.0)
+_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+def setpoint_limits(u: Sequence[float], kind: str, gravity_m_s2: float, hover_thrust: float,
+                    max_tilt_rad: float) -> tuple[list[float], bool]:
     """What a setpoint can carry: u1 within what thrust_norm in [0, 1] asks for; the tilt
     within max_tilt (attitude), the body rates within 3 rad/s (rates). Returns (u, clipped?)."""
-    lim = np.array(u, dtype=float)
-    lim[0] = min(max(lim[0], 0.0), gravity_m_s2 / hover_thrust)
+    u1, u2, u3, u4 = (float(v) for v in u)
+    lim = [min(max(u1, 0.0), gravity_m_s2 / hover_thrust), u2, u3, u4]
     if kind == "rates":
-        lim[1:4] = np.clip(lim[1:4], -3.0, 3.0)
+        lim[1:4] = (min(max(v, -3.0), 3.0) for v in (u2, u3, u4))
     else:
-        lim[1:3] = np.clip(lim[1:3], -max_tilt_rad, max_tilt_rad)
-    return lim, bool(np.any(lim != u))
+        lim[1], lim[2] = (min(max(u2, -max_tilt_rad), max_tilt_rad),
+                          min(max(u3, -max_tilt_rad), max_tilt_rad))
+    # elementwise != (a list comparison would call NaN equal to itself)
+    return lim, lim[0] != u1 or lim[1] != u2 or lim[2] != u3 or lim[3] != u4
 
 
 def thrust_norm(u1_m_s2: float, hover_thrust: float, gravity_m_s2: float) -> float:
     """Collective command in [0, 1] for a specific thrust u1 (Eq. 10)."""
-    return float(np.clip(hover_thrust * u1_m_s2 / gravity_m_s2, 0.0, 1.0))
+    return min(max(hover_thrust * u1_m_s2 / gravity_m_s2, 0.0), 1.0)
 
 
-def make_setpoint(kind: str, u: FloatArray, hover_thrust: float,
+def make_setpoint(kind: str, u: Sequence[float], hover_thrust: float,
                   gravity_m_s2: float, heading_rad: float | None = None) -> AttitudeSetpoint:
     """The setpoint for the design model ``kind`` ('attitude' or 'rates'); raises on NaN.
 
@@ -63,28 +70,29 @@ def make_setpoint(kind: str, u: FloatArray, hover_thrust: float,
     quaternion then carries that thrust direction with the heading setpoint u4: PX4 aligns the
     thrust axis first and turns to the heading after (reduced attitude), so a heading setpoint
     ahead of the vehicle (the trim's r / ka lead while turning) does not also turn the thrust.
-    None: (u2, u3, u4) as plain ZYX Euler angles."""
-    if not all(math.isfinite(float(v)) for v in u):
-        raise ValueError(f"non-finite control {np.asarray(u).tolist()}: no setpoint made")
-    thrust = thrust_norm(float(u[0]), hover_thrust, gravity_m_s2)
+    None: (u2, u3, u4) as plain ZYX Euler angles. Plain floats throughout (the per-step path)."""
+    u1, u2, u3, u4 = (float(v) for v in u)
+    if not (math.isfinite(u1) and math.isfinite(u2) and math.isfinite(u3)
+            and math.isfinite(u4)):
+        raise ValueError(f"non-finite control {[u1, u2, u3, u4]}: no setpoint made")
+    thrust = thrust_norm(u1, hover_thrust, gravity_m_s2)
     if kind == "attitude":
-        phi, theta = float(u[1]), float(u[2])
+        phi, theta = u2, u3
         if heading_rad is not None:
-            phi, theta = tilt_at_heading(phi, theta, float(heading_rad), float(u[3]))
-        q = quat_ned_frd_from_euler_enu(phi, theta, float(u[3]))
-        return AttitudeSetpoint(MASK_IGNORE_RATES, q, np.zeros(3), thrust)
-    if kind == "rates":
-        rates = flu_to_frd(np.asarray(u[1:4], dtype=float))
-        return AttitudeSetpoint(MASK_IGNORE_ATTITUDE, np.array([1.0, 0.0, 0.0, 0.0]), rates,
-                                thrust)
+            phi, theta = tilt_at_heading(phi, theta, float(heading_rad), u4)
+        return AttitudeSetpoint(MASK_IGNORE_RATES, quat_ned_frd_from_euler_enu_tuple(phi, theta, u4),
+                                _NO_RATES, thrust)
+    if kind == "rates":  # FLU -> FRD
+        return AttitudeSetpoint(MASK_IGNORE_ATTITUDE, _IDENTITY, (u2, -u3, -u4), thrust)
     raise ValueError(f"setpoint kind must be 'attitude' or 'rates', got {kind!r}")
 
 
-def hold_setpoint(q_ned_frd: FloatArray, hover_thrust: float, thrust_scale: float = 1.0
+def hold_setpoint(q_ned_frd: Sequence[float], hover_thrust: float, thrust_scale: float = 1.0
                   ) -> AttitudeSetpoint:
     """Hold an attitude (the current one before takeoff) at a fraction of hover thrust."""
-    return AttitudeSetpoint(MASK_IGNORE_RATES, np.asarray(q_ned_frd, dtype=float), np.zeros(3),
-                            float(np.clip(hover_thrust * thrust_scale, 0.0, 1.0)))
+    w, x, y, z = (float(v) for v in q_ned_frd)
+    return AttitudeSetpoint(MASK_IGNORE_RATES, (w, x, y, z), _NO_RATES,
+                            min(max(hover_thrust * thrust_scale, 0.0), 1.0))
 
 
 @dataclass(frozen=True, slots=True)

@@ -27,6 +27,12 @@ def wrap_pi(angle_rad: ArrayLike) -> FloatArray:
     return w + 2.0 * np.pi * (w <= -np.pi)  # mod may round up to 2 pi: keep -pi out
 
 
+def wrap_pi_float(angle_rad: float) -> float:
+    """wrap_pi on a plain float (the same arithmetic: Python's float % is numpy's mod)."""
+    w = math.pi - (math.pi - angle_rad) % math.tau
+    return w + math.tau if w <= -math.pi else w
+
+
 def wrap_2pi(angle_rad: ArrayLike) -> FloatArray:
     """Wrap an angle to [0, 2 pi)."""
     w = np.mod(np.asarray(angle_rad, dtype=float), 2.0 * np.pi)
@@ -140,9 +146,22 @@ def rot_from_quat(q_wxyz: ArrayLike) -> FloatArray:
 
 
 def quat_ned_frd_from_euler_enu(phi_rad: float, theta_rad: float, psi_rad: float) -> FloatArray:
-    """Quaternion (w, x, y, z) FRD -> NED of the paper's ZYX Euler attitude (ENU/FLU)."""
-    r_ned_frd = _ENU_NED @ rot_enu_from_flu(phi_rad, theta_rad, psi_rad) @ _FLU_FRD
-    return quat_from_rot(r_ned_frd)
+    """Quaternion (w, x, y, z) FRD -> NED of the paper's ZYX Euler attitude (ENU/FLU), w >= 0."""
+    return np.array(quat_ned_frd_from_euler_enu_tuple(phi_rad, theta_rad, psi_rad))
+
+
+def quat_ned_frd_from_euler_enu_tuple(phi_rad: float, theta_rad: float,
+                                      psi_rad: float) -> tuple[float, float, float, float]:
+    """quat_ned_frd_from_euler_enu on plain floats (the per-step path): through the identity of
+    euler_ned_frd_from_euler_enu, qz(pi/2 - psi) qy(-theta) qx(phi), the same arithmetic as
+    quat_from_euler_ned_batch, with w >= 0."""
+    hr, hp, hy = 0.5 * phi_rad, -0.5 * theta_rad, 0.5 * (math.pi / 2 - psi_rad)
+    cr, sr = math.cos(hr), math.sin(hr)
+    cp, sp = math.cos(hp), math.sin(hp)
+    cy, sy = math.cos(hy), math.sin(hy)
+    w, x = cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy
+    y, z = cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy
+    return (-w, -x, -y, -z) if w < 0.0 else (w, x, y, z)
 
 
 def euler_ned_frd_from_euler_enu(phi_rad: float, theta_rad: float,
@@ -157,9 +176,18 @@ def euler_ned_frd_from_euler_enu(phi_rad: float, theta_rad: float,
 
 
 def euler_enu_from_quat_ned_frd(q_wxyz: ArrayLike) -> tuple[float, float, float]:
-    """The paper's ZYX Euler attitude (ENU/FLU) of a quaternion FRD -> NED."""
-    r_enu_flu = _ENU_NED @ rot_from_quat(q_wxyz) @ _FLU_FRD
-    return euler_from_rot(r_enu_flu)
+    """The paper's ZYX Euler attitude (ENU/FLU) of a quaternion FRD -> NED (normalized first),
+    on plain floats: euler_from_rot of R_enu_flu = P R_ned_frd F, written out (the same
+    arithmetic as euler_enu_from_quat_ned_frd_batch)."""
+    w, x, y, z = q_wxyz.tolist() if isinstance(q_wxyz, np.ndarray) else map(float, q_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"quaternion must be finite and non-zero, got {[w, x, y, z]}")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    r20 = -(2 * (x * z - w * y))
+    return (math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+            -math.asin(max(-1.0, min(1.0, r20))),
+            math.atan2(1 - 2 * (y * y + z * z), 2 * (x * y + w * z)))
 
 
 # --- the same conversions on (N, ...) stacks (a batch of vehicles) ---------------------------
