@@ -9,30 +9,22 @@ bad input (the message names the input). See docs/cli.md.
 from __future__ import annotations
 
 import argparse
-import asyncio
-import contextlib
-import datetime as dt
 import math
-import signal
 import sys
 import tomllib
-from dataclasses import fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from mavio import TlogWriter, open_endpoint
 from mavio.cliargs import floats, link_url, number
-from mavio.endpoint import LinkError
-from mavio.signing import CLIENT_UNSIGNED_ALLOWED, SigningError, load_key
-from offboard.app import Flight, FlightConfig
-from offboard.embedded import EmbeddedMock
-from offboard.flightlog import FlightLog, write_summary
 from offboard.link import OUR_COMPID, OUR_SYSID
-from offboard.preflight import table as check_table
-from offboard.simulate import SimConfig
-from quadmodel.params import ParamsError, load_vehicle
-from trajectories import Sysid, make_trajectory
-from trajectories.file import FileTrajectory, TrajectoryFileError
+
+if TYPE_CHECKING:
+    from offboard.app import FlightConfig
+    from offboard.flightlog import FlightLog
+
+# The parser needs none of numpy's science stack: what a command needs (python-control, scipy,
+# matplotlib through the app, the study, identification or the plots) is imported when it runs,
+# so that --help and a bad argument answer at once.
 
 TRAJECTORIES = ("helix", "lissajous", "hover", "line", "sysid")
 #: Named trajectory options -> (trajectory field, applies to).
@@ -249,6 +241,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "campaign":  # the one command that flies the mock's core in-process
         from campaign.cli import run as run_campaign
         return run_campaign(args)
+    import asyncio
+    import datetime as dt
+
+    from mavio.endpoint import LinkError
+    from quadmodel.params import ParamsError
+    from trajectories.file import TrajectoryFileError
     try:
         config, name = flight_config(args)
     except (UsageError, ParamsError, TrajectoryFileError, ValueError) as exc:
@@ -263,8 +261,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from offboard.compare import run_compare
     from mock_autopilot.scenario import ScenarioError, load_scenario
+    from offboard.compare import run_compare
+    from trajectories.file import FileTrajectory, TrajectoryFileError
     try:  # the inputs are checked before anything flies
         load_scenario(args.scenario)
         if args.traj.endswith(".csv"):
@@ -291,6 +290,10 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 def _study(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from offboard.simulate import SimConfig
+    from quadmodel.params import ParamsError, load_vehicle
     try:
         vehicle_file = load_vehicle(args.vehicle) if args.vehicle else None
         sim = SimConfig(duration_s=args.duration, control_rate_hz=args.control_rate)
@@ -310,7 +313,9 @@ def _study(args: argparse.Namespace) -> int:
 def _identify(args: argparse.Namespace) -> int:
     from offboard.identify import (IdentifyError, identify, report, report_markdown,
                                    vehicle_toml)
+    from offboard.flightlog import write_summary
     from offboard.logdata import LogError, read_log
+    from quadmodel.params import ParamsError, load_vehicle
     report_dir = args.report or args.out.with_name(args.out.stem + "-report")
     try:
         base = load_vehicle(args.vehicle)
@@ -369,6 +374,12 @@ def _load_flight_file(path: Path) -> dict[str, Any]:
 
 def flight_config(args: argparse.Namespace) -> tuple[FlightConfig, str]:
     """The FlightConfig from the arguments (and a flight file); raises on bad input."""
+    from dataclasses import fields
+
+    from offboard.app import FlightConfig
+    from quadmodel.params import load_vehicle
+    from trajectories import Sysid, make_trajectory
+    from trajectories.file import FileTrajectory
     flight: dict[str, Any] = {}
     safety: dict[str, Any] = {}
     traj_table: dict[str, Any] = {}
@@ -509,6 +520,17 @@ def _validate(c: FlightConfig, source: str) -> None:
 
 
 async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) -> int:
+    import asyncio
+    import contextlib
+    import signal
+
+    from mavio import TlogWriter, open_endpoint
+    from mavio.endpoint import LinkError
+    from mavio.signing import CLIENT_UNSIGNED_ALLOWED, SigningError, load_key
+    from offboard.app import Flight
+    from offboard.embedded import EmbeddedMock
+    from offboard.flightlog import FlightLog, write_summary
+    from offboard.preflight import table as check_table
     log_dir.mkdir(parents=True, exist_ok=True)
     tlog = TlogWriter(log_dir / "flight.tlog")
     embedded = args.udp is None and args.connect is None

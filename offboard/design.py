@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
 from quadmodel import state as S
@@ -67,7 +66,8 @@ class Weights:
     @property
     def q_aug(self) -> FloatArray:
         """Q_delta of Eq. 32: blkdiag(Q_x, Q_sigma)."""
-        return scipy.linalg.block_diag(self.q, np.diag(np.asarray(self.q_sigma_diag, float)))
+        return np.diag(np.concatenate([np.asarray(self.q_diag, dtype=float),
+                                       np.asarray(self.q_sigma_diag, dtype=float)]))
 
     @property
     def xy_symmetric(self) -> bool:
