@@ -13,7 +13,9 @@ import signal
 import sys
 import tomllib
 from dataclasses import dataclass, replace
+from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import quadmodel
 from mavio.cliargs import floats, link_spec, link_url, number
@@ -22,11 +24,13 @@ from mavio.px4 import sitl_ports
 from mavio.signing import SigningError, load_key
 from mock_autopilot.estimator import PRESETS
 from mock_autopilot.params import ParamError, ParamStore
-from mock_autopilot.runner import LinkSpec, MockAutopilot, MockConfig
-from mock_autopilot.scenario import (TABLES, Scenario, ScenarioError, load_scenario,
-                                     scenario_from_tables, shipped_scenarios)
-from mock_autopilot.telemetry import GeoOrigin
-from quadmodel.params import dataclass_from_table
+
+if TYPE_CHECKING:
+    from mock_autopilot.runner import MockAutopilot, MockConfig
+    from mock_autopilot.scenario import Scenario
+
+# The world (scenarios, wind, the flight core) and the runner are imported when a mock is built,
+# not for --help or a bad argument.
 
 PROG = "mock-autopilot"
 
@@ -43,6 +47,8 @@ class ParamsFile:
 
 def load_params_file(path: str | Path) -> ParamsFile:
     """Read and validate a params TOML file (format in docs/mock_autopilot.md)."""
+    from mock_autopilot.scenario import TABLES, ScenarioError, scenario_from_tables
+    from quadmodel.params import dataclass_from_table
     where = str(path)
     try:
         data = tomllib.loads(Path(path).read_text("utf-8"))
@@ -100,6 +106,7 @@ _LINK_FLAGS = {"link_loss": ("loss", 1.0), "link_burst_ms": ("burst_s", 1e-3),
 
 def build_scenario(args: argparse.Namespace, params: ParamsFile | None) -> Scenario:
     """The scenario of --scenario (or the --params file's world tables), then the flags."""
+    from mock_autopilot.scenario import Scenario, ScenarioError, load_scenario
     if args.scenario is not None and params is not None and params.scenario is not None:
         raise ScenarioError("--scenario and a --params file with world tables "
                             f"({params.source}) cannot be combined")
@@ -125,6 +132,13 @@ def build_scenario(args: argparse.Namespace, params: ParamsFile | None) -> Scena
     return sc
 
 
+
+
+def _shipped_scenario_names() -> list[str]:
+    """The shipped scenarios' names (mock_autopilot.scenario.shipped_scenarios, without loading
+    the world models)."""
+    files = resources.files("mock_autopilot").joinpath("scenarios")
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -173,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "errors are set with --estimator)")
     world = p.add_argument_group("the world (docs/mock_autopilot.md; flags override --scenario)")
     world.add_argument("--scenario", metavar="NAME|FILE",
-                       help="a scenario: " + ", ".join(shipped_scenarios())
+                       help="a scenario: " + ", ".join(_shipped_scenario_names())
                        + " or a scenario TOML file (default calm)")
     world.add_argument("--turbulence", metavar="LEVEL|SIGMA", type=_turbulence,
                        help="Dryden turbulence: light, moderate, severe or a horizontal sigma "
@@ -202,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> MockConfig:
     """A MockConfig from parsed arguments; bad files or values exit 2 through parser.error."""
+    from mock_autopilot.runner import LinkSpec, MockConfig
+    from mock_autopilot.scenario import ScenarioError
+    from mock_autopilot.telemetry import GeoOrigin
     params = None
     if args.params is not None:
         try:
@@ -279,6 +296,7 @@ def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> M
 
 async def serve(config: MockConfig, duration_s: float | None = None) -> int:
     """Run a mock until SIGINT/SIGTERM or duration_s of sim time; returns the exit code."""
+    from mock_autopilot.runner import MockAutopilot
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -1,0 +1,57 @@
+"""Start-up: the command lines answer --help without loading what only a run needs.
+
+A behaviour test, not a timing test: which modules a fresh interpreter has loaded after
+``--help``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+HEAVY = ("control", "scipy", "matplotlib")
+
+_PROBE = """
+import json, sys
+from {module} import main
+try:
+    main({argv!r})
+except SystemExit:
+    pass
+print(json.dumps(sorted({{m.split(".")[0] for m in sys.modules}})))
+"""
+
+
+def _loaded_after(module: str, argv: list[str]) -> set[str]:
+    out = subprocess.run([sys.executable, "-c", _PROBE.format(module=module, argv=argv)],
+                         capture_output=True, text=True, timeout=60, check=True)
+    return set(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["study", "--help"], ["compare", "--help"],
+                                  ["identify", "--help"], ["campaign", "--help"]])
+def test_offboard_help_loads_no_science_stack(argv: list[str]) -> None:
+    loaded = _loaded_after("offboard.cli", argv)
+    assert not loaded & set(HEAVY), f"offboard {' '.join(argv)} loaded {loaded & set(HEAVY)}"
+
+
+def test_offboard_bad_argument_loads_no_science_stack() -> None:
+    loaded = _loaded_after("offboard.cli", ["--speed", "-1"])
+    assert not loaded & set(HEAVY)
+
+
+def test_mock_help_loads_no_science_stack() -> None:
+    loaded = _loaded_after("mock_autopilot.cli", ["--help"])
+    assert not loaded & set(HEAVY), f"mock-autopilot --help loaded {loaded & set(HEAVY)}"
+
+
+def test_mock_help_lists_the_shipped_scenarios() -> None:
+    from mock_autopilot import cli
+    from mock_autopilot.scenario import shipped_scenarios
+    assert cli._shipped_scenario_names() == shipped_scenarios()
+    text = cli.build_parser().format_help()
+    for name in shipped_scenarios():
+        assert name in text
