@@ -1,37 +1,170 @@
-"""Telemetry logs in pymavlink's .tlog format: each frame prefixed by a big-endian uint64 of
-microseconds since the Unix epoch. mavlogdump, MAVExplorer and QGroundControl read it."""
+"""Log files written off the caller's path: `BackgroundWriter` (items queued in O(1), written and
+flushed by a writer thread at least every WRITE_PERIOD_S) and `TlogWriter`, telemetry logs in
+pymavlink's .tlog format: each frame prefixed by a big-endian uint64 of microseconds since the
+Unix epoch. mavlogdump, MAVExplorer and QGroundControl read it."""
 
 from __future__ import annotations
 
+import atexit
 import struct
+import sys
+import threading
 import time
+from collections import deque
+from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, Any, Generic, TypeVar
+
+WRITE_PERIOD_S = 0.5  #: written and flushed at least this often: a kill loses about this much
+FLUSH_PERIOD_S = WRITE_PERIOD_S  #: the former name
+CHUNK = 64  #: items handled between two yields of the GIL to the caller's thread
+YIELD_S = 1e-4  #: a real sleep: sleep(0) does not reliably hand the GIL over
+
+T = TypeVar("T")
+_TLOG_STAMP = struct.Struct(">Q").pack
 
 
-FLUSH_PERIOD_S = 0.1  #: a crash loses at most this much of the log
+class LogWriteError(OSError):
+    """Writing a log file failed in the background; raised by close(), naming the file."""
+
+
+class BackgroundWriter(Generic[T]):
+    """A queue of items handed to a writer thread, which writes them to `file` in order.
+
+    put() is a deque append (thread-safe, no lock). Every `period_s` (and at close) the thread
+    takes the queued items in chunks, passes each chunk to `absorb` (an in-memory copy; under
+    `lock`, so readers can `sync()`), then to `write(file, chunk)`; then it flushes the file.
+    The first exception of absorb/write/flush/close is kept, stops further writing (items are
+    still absorbed) and is raised by close() as LogWriteError naming the file.
+    """
+
+    def __init__(self, path: Path, file: IO[Any] | None,
+                 write: Callable[[IO[Any], list[T]], None] | None = None,
+                 absorb: Callable[[list[T]], None] | None = None,
+                 period_s: float = WRITE_PERIOD_S) -> None:
+        self.path = path
+        self.error: BaseException | None = None
+        self.lock = threading.Lock()  #: held while absorbing
+        self._file = file
+        self._write = write if file is not None else None
+        self._absorb = absorb
+        self._period_s = period_s
+        self._items: deque[T] = deque()
+        self._held: list[T] = []  # absorbed by sync(), not yet written
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def put(self, item: T) -> None:
+        self._items.append(item)
+        if self._thread is None and not self._closed:
+            self._start()
+
+    def _start(self) -> None:
+        with self.lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, daemon=True,
+                                                name=f"log writer {self.path.name}")
+                _OPEN.add(self)
+                self._thread.start()
+
+    def sync(self) -> None:
+        """Absorb everything queued now (for a reader of the in-memory copy)."""
+        with self.lock:
+            self._held.extend(self._take(len(self._items)))
+
+    def _take(self, n: int) -> list[T]:
+        """(lock held) Pop and absorb up to n items; return them, if they are still to be written."""
+        q = self._items
+        items = [q.popleft() for _ in range(min(n, len(q)))]
+        if items and self._absorb is not None:
+            self._guard(self._absorb, items)
+        return items if self._write is not None and self.error is None else []
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            self._cycle(yielding=True)
+        self._cycle(yielding=False)
+
+    def _cycle(self, yielding: bool) -> None:
+        """Write what is queued at the start of the cycle (in chunks), then flush."""
+        left = len(self._items)
+        while True:
+            with self.lock:
+                items = self._held + self._take(CHUNK)
+                self._held = []
+            left -= CHUNK
+            if items and self._write is not None and self.error is None:
+                self._guard(self._write, self._file, items)
+            if left <= 0:
+                break
+            if yielding:
+                time.sleep(YIELD_S)
+        if self._file is not None and self.error is None:
+            self._guard(self._file.flush)
+
+    def _guard(self, fn: Callable[..., Any], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # disk full, file gone: kept for close()
+            if self.error is None:
+                self.error = exc
+
+    def close(self) -> None:
+        """Write everything queued, flush, close the file and join; raise the writer's error."""
+        if self._closed:
+            return
+        self._closed = True
+        with self.lock:
+            thread = self._thread
+        if thread is not None:
+            self._stop.set()
+            thread.join()
+        else:
+            self._cycle(yielding=False)
+        _OPEN.discard(self)
+        if self._file is not None:
+            self._guard(self._file.close)
+            self._file = None
+        if self.error is not None:
+            raise LogWriteError(f"writing {self.path} failed: {self.error}") from self.error
+
+
+_OPEN: set[BackgroundWriter[Any]] = set()
+
+
+@atexit.register
+def _close_open_writers() -> None:
+    """An interpreter that exits without close() still writes its logs to the end."""
+    for w in list(_OPEN):
+        try:
+            w.close()
+        except LogWriteError as exc:
+            print(f"log: {exc}", file=sys.stderr)
+
+
+def _write_frames(file: IO[bytes], items: list[tuple[float, bytes]]) -> None:
+    file.write(b"".join([_TLOG_STAMP(int(t * 1e6)) + f for t, f in items]))
 
 
 class TlogWriter:
-    """Append raw MAVLink frames to a .tlog, flushed at least every FLUSH_PERIOD_S."""
+    """Append raw MAVLink frames to a .tlog; write() queues, a writer thread writes and flushes
+    at least every WRITE_PERIOD_S, close() writes the rest (and raises LogWriteError if writing
+    failed)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO | None = open(self.path, "ab")  # noqa: SIM115 (closed in close())
-        self._last_flush = time.monotonic()
+        file = open(self.path, "ab")  # noqa: SIM115 (closed by the writer's close())
+        self._bg: BackgroundWriter[tuple[float, bytes]] | None = BackgroundWriter(
+            self.path, file, _write_frames)
 
     def write(self, frame: bytes, t_unix_s: float | None = None) -> None:
-        if self._file is None:
-            return
-        t = time.time() if t_unix_s is None else t_unix_s
-        self._file.write(struct.pack(">Q", int(t * 1e6)) + bytes(frame))
-        now = time.monotonic()
-        if now - self._last_flush >= FLUSH_PERIOD_S:
-            self._file.flush()
-            self._last_flush = now
+        """Queue one frame, stamped now (or at t_unix_s)."""
+        if self._bg is not None:
+            self._bg.put((time.time() if t_unix_s is None else t_unix_s, bytes(frame)))
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        bg, self._bg = self._bg, None
+        if bg is not None:
+            bg.close()

@@ -1,91 +1,195 @@
-"""Per-flight outputs: a CSV of every control step (flushed as written), the summary JSON and
-the plots. Owns the summary's figures (DESIGN.md section 9)."""
+"""Per-flight outputs: a CSV of every control step (formatted and written off the control step by
+a writer thread, flushed at least every 0.5 s), the compact in-memory record of the flight, the
+summary JSON and the plots. Owns the summary's figures (DESIGN.md section 9)."""
 
 from __future__ import annotations
 
 import csv
+import functools
+import io
 import json
-import math
-from dataclasses import dataclass, field
+from array import array
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, TextIO
+from typing import IO, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from mavio.tlog import BackgroundWriter
 from offboard import metrics
 from quadmodel import state as S
 
 FloatArray = NDArray[np.float64]
-_FLUSH_EVERY = 20  # rows: at 100 Hz a crash loses at most 0.2 s
+TRACK_PHASE = "track"  #: the phase the summary's tracking figures are on
+PLOT_ROWS = 50_000  #: rows of the full record kept; longer flights keep every k-th row
 
 COLUMNS = (["t_s", "phase"] + [f"x_{n}" for n in S.STATE_NAMES]
            + [f"ref_{n}" for n in S.STATE_NAMES] + [f"u{i}" for i in range(1, 5)]
            + ["sp_q_w", "sp_q_x", "sp_q_y", "sp_q_z", "sp_rate_x", "sp_rate_y", "sp_rate_z",
               "sp_thrust", "saturated", "latency_us"])
+_WIDTH = 1 + 12 + 12 + 4  # a full row: t, x, x_ref, u
+_TRACKED = list(S.TRACKED)
+_ROW = "{:.4f},{}," + ",".join(["{:.6g}"] * 35) + ",{:.5f},{},{:.1f}\r\n"  # csv.writer's bytes
+
+#: one control step: t, phase, x, x_ref, u, sp quaternion, sp rates, sp thrust, saturated, latency
+Row = tuple[float, str, Sequence[float], Sequence[float], Sequence[float], Sequence[float],
+            Sequence[float], float, bool, float]
 
 
-@dataclass
+def _floats(v: Any) -> Sequence[float]:
+    """An immutable copy of a sequence of floats (a tuple passes as it is)."""
+    if type(v) is tuple:
+        return v
+    if type(v) is np.ndarray:
+        return v.tolist()  # type: ignore[no-any-return]
+    return tuple(v)
+
+
+@functools.lru_cache(maxsize=64)
+def _phase_field(phase: str) -> str:
+    """The phase as csv.writer writes it inside a row (quoted if it needs to be)."""
+    buf = io.StringIO()
+    csv.writer(buf).writerow(["", phase])
+    return buf.getvalue()[1:-2]
+
+
+def _write_rows(file: IO[str], rows: list[Row]) -> None:
+    file.write("".join([_ROW.format(r[0], _phase_field(r[1]), *r[2], *r[3], *r[4], *r[5],
+                                    *r[6], r[7], int(r[8]), r[9]) for r in rows]))
+
+
 class FlightRecord:
-    """Rows kept in memory for the summary and plots (tracking phase only needs a few MB)."""
+    """The flight kept in memory for the summary and the plots, in flat float64 arrays.
 
-    t_s: list[float] = field(default_factory=list)
-    phase: list[str] = field(default_factory=list)
-    x: list[FloatArray] = field(default_factory=list)
-    x_ref: list[FloatArray] = field(default_factory=list)
-    u: list[FloatArray] = field(default_factory=list)
-    latency_us: list[float] = field(default_factory=list)
+    Every row: t_s, latency_us (8 bytes each) and a phase code (1 byte). Every track-phase row:
+    the tracked states (x, y, z, psi) of x and x_ref (64 bytes) -- all the summary needs, at
+    full rate. The full rows (t, x, x_ref, u: 232 bytes) of at most PLOT_ROWS rows: a flight
+    longer than that keeps every k-th row only (k doubles each time the limit is reached), which
+    is plenty for a plot. About 81 bytes a row in a long flight, plus at most 11.7 MB.
+    """
+
+    def __init__(self) -> None:
+        self.t_s = array("d")
+        self.latency_us = array("d")
+        self.phase_code = array("B")
+        self.phases: list[str] = []  #: code -> phase name
+        self.track = array("d")  #: per track row: x[TRACKED], x_ref[TRACKED]
+        self.full = array("d")  #: per kept row: t, x, x_ref, u
+        self.full_phase = array("B")
+        self.stride = 1  #: the full rows are those whose index is a multiple of this
+        self._codes: dict[str, int] = {}
+
+    @property
+    def phase(self) -> list[str]:
+        return [self.phases[c] for c in self.phase_code]
+
+    def _code(self, phase: str) -> int:
+        code = self._codes.get(phase)
+        if code is None:
+            code = self._codes[phase] = len(self.phases)
+            self.phases.append(phase)
+        return code
+
+    def extend(self, rows: list[Row]) -> None:
+        n0, m = len(self.t_s), len(rows)
+        t = np.array([r[0] for r in rows], dtype=np.float64)
+        codes = np.array([self._code(r[1]) for r in rows], dtype=np.uint8)
+        x = np.array([r[2] for r in rows], dtype=np.float64).reshape(m, 12)
+        x_ref = np.array([r[3] for r in rows], dtype=np.float64).reshape(m, 12)
+        self.t_s.frombytes(t.tobytes())
+        self.latency_us.frombytes(np.array([r[9] for r in rows], dtype=np.float64).tobytes())
+        self.phase_code.frombytes(codes.tobytes())
+        track = codes == self._code(TRACK_PHASE)
+        if track.any():
+            self.track.frombytes(np.hstack([x[track][:, _TRACKED],
+                                            x_ref[track][:, _TRACKED]]).tobytes())
+        keep = np.arange(n0, n0 + m) % self.stride == 0
+        if keep.any():
+            u = np.array([r[4] for r in rows], dtype=np.float64).reshape(m, 4)
+            self.full.frombytes(np.column_stack([t, x, x_ref, u])[keep].tobytes())
+            self.full_phase.frombytes(codes[keep].tobytes())
+        while len(self.full_phase) > PLOT_ROWS:
+            self._decimate()
+
+    def _decimate(self) -> None:
+        """Keep every other full row: those whose index is a multiple of twice the stride."""
+        rows = np.frombuffer(self.full, dtype=np.float64).reshape(-1, _WIDTH)[::2].copy()
+        codes = np.frombuffer(self.full_phase, dtype=np.uint8)[::2].copy()
+        self.full, self.full_phase = array("d", rows.tobytes()), array("B", codes.tobytes())
+        self.stride *= 2
+
+    def arrays(self, phase: str | None) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                 FloatArray]:
+        """(t, x, x_ref, u) of one phase, or of all rows if None (copies)."""
+        if self.stride > 1 and phase == TRACK_PHASE:  # every row, the summary's columns only
+            mask = np.frombuffer(self.phase_code, dtype=np.uint8) == self._code(phase)
+            t = np.frombuffer(self.t_s, dtype=np.float64)[mask]
+            tracked = np.frombuffer(self.track, dtype=np.float64).reshape(-1, 8)
+            x, x_ref = np.full((len(t), 12), np.nan), np.full((len(t), 12), np.nan)
+            x[:, _TRACKED], x_ref[:, _TRACKED] = tracked[:, :4], tracked[:, 4:]
+            return t, x, x_ref, np.full((len(t), 4), np.nan)
+        full = np.frombuffer(self.full, dtype=np.float64).reshape(-1, _WIDTH)
+        if phase is not None:
+            full = full[np.frombuffer(self.full_phase, dtype=np.uint8) == self._code(phase)]
+        if not len(full):
+            return np.zeros(0), np.zeros((0, 12)), np.zeros((0, 12)), np.zeros((0, 4))
+        return (full[:, 0].copy(), full[:, 1:13].copy(), full[:, 13:25].copy(),
+                full[:, 25:29].copy())
+
+    def nbytes(self) -> int:
+        """Bytes held by the record's arrays (without their over-allocation)."""
+        return sum(a.itemsize * len(a) for a in (self.t_s, self.latency_us, self.phase_code,
+                                                 self.track, self.full, self.full_phase))
 
 
 class FlightLog:
-    """CSV writer plus the in-memory record."""
+    """The CSV (written in the background) plus the in-memory record.
+
+    add() only queues the row (O(1 us)); a writer thread formats and writes the CSV at least
+    every 0.5 s and fills the record; close() writes the rest and raises LogWriteError if
+    writing the CSV failed. Reading `record` or `arrays()` first takes in the queued rows.
+    """
 
     def __init__(self, directory: Path | None) -> None:
         self.directory = directory
-        self.record = FlightRecord()
-        self._file: TextIO | None = None
-        self._writer: Any = None
-        self._rows = 0
+        self._record = FlightRecord()
+        file: IO[str] | None = None
+        path = Path("flight.csv")
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
-            self._file = open(directory / "flight.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
-            self._writer = csv.writer(self._file)
-            self._writer.writerow(COLUMNS)
+            path = directory / "flight.csv"
+            file = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (writer closes)
+            csv.writer(file).writerow(COLUMNS)
+        self._bg: BackgroundWriter[Row] = BackgroundWriter(path, file, _write_rows,
+                                                           self._record.extend)
 
-    def add(self, t_s: float, phase: str, x: FloatArray, x_ref: FloatArray, u: FloatArray,
-            sp: Any, saturated: bool, latency_us: float) -> None:
-        r = self.record
-        r.t_s.append(t_s)
-        r.phase.append(phase)
-        r.x.append(x)
-        r.x_ref.append(x_ref)
-        r.u.append(u)
-        r.latency_us.append(latency_us)
-        if self._writer is not None:
-            self._writer.writerow([f"{t_s:.4f}", phase, *(f"{v:.6g}" for v in x),
-                                   *(f"{v:.6g}" for v in x_ref), *(f"{v:.6g}" for v in u),
-                                   *(f"{v:.6g}" for v in sp.q_ned_frd),
-                                   *(f"{v:.6g}" for v in sp.rates_frd_rad_s),
-                                   f"{sp.thrust_norm:.5f}", int(saturated), f"{latency_us:.1f}"])
-            self._rows += 1
-            if self._rows % _FLUSH_EVERY == 0:
-                self._file.flush()  # type: ignore[union-attr]
+    def add(self, t_s: float, phase: str, x: Iterable[float], x_ref: Iterable[float],
+            u: Iterable[float], sp: Any, saturated: bool, latency_us: float) -> None:
+        """Queue one control step; x, x_ref, u (12, 12, 4) and sp's .q_ned_frd (4),
+        .rates_frd_rad_s (3) any sequences of floats, copied now."""
+        self._bg.put((t_s, phase, _floats(x), _floats(x_ref), _floats(u), _floats(sp.q_ned_frd),
+                      _floats(sp.rates_frd_rad_s), sp.thrust_norm, saturated, latency_us))
+
+    @property
+    def record(self) -> FlightRecord:
+        self._bg.sync()
+        return self._record
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.flush()
-            self._file.close()
-            self._file = None
+        self._bg.close()
 
     def arrays(self, phase: str | None = None) -> tuple[FloatArray, FloatArray, FloatArray,
                                                         FloatArray]:
-        """(t, x, x_ref, u) of one phase (all rows if None)."""
-        r = self.record
-        idx = [i for i, p in enumerate(r.phase) if phase is None or p == phase]
-        if not idx:
-            return np.zeros(0), np.zeros((0, 12)), np.zeros((0, 12)), np.zeros((0, 4))
-        return (np.asarray(r.t_s)[idx], np.asarray(r.x)[idx], np.asarray(r.x_ref)[idx],
-                np.asarray(r.u)[idx])
+        """(t, x, x_ref, u) of one phase (all rows if None), float64 copies.
+
+        Exactly the rows added, up to PLOT_ROWS rows. A longer flight gives every k-th row
+        (FlightRecord), except arrays(TRACK_PHASE): every track row, with the tracked columns
+        (x, y, z, psi) of x and x_ref, the others and u NaN -- what the summary needs.
+        """
+        self._bg.sync()
+        with self._bg.lock:
+            return self._record.arrays(phase)
 
 
 def tracking_summary(t: FloatArray, x: FloatArray, x_ref: FloatArray,
@@ -105,9 +209,10 @@ def tracking_summary(t: FloatArray, x: FloatArray, x_ref: FloatArray,
     }
 
 
-def latency_summary(latency_us: list[float], rate_hz: float, missed: int,
+def latency_summary(latency_us: Iterable[float], rate_hz: float, missed: int,
                     stale_skipped: int = 0) -> dict[str, Any]:
-    lat = np.asarray([v for v in latency_us if math.isfinite(v)])
+    lat = np.array(latency_us, dtype=np.float64)  # a copy: the record keeps growing
+    lat = lat[np.isfinite(lat)]
     return {"rate_hz": rate_hz,
             "latency_us_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_us_p99": float(np.percentile(lat, 99)) if lat.size else None,
