@@ -19,7 +19,7 @@ from mavio.cliargs import floats, link_url, number
 from offboard.link import OUR_COMPID, OUR_SYSID
 
 if TYPE_CHECKING:
-    from offboard.app import FlightConfig
+    from offboard.app import Flight, FlightConfig, FlightResult
     from offboard.flightlog import FlightLog
 
 # The parser needs none of numpy's science stack: what a command needs (python-control, scipy,
@@ -529,8 +529,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
     from mavio.signing import CLIENT_UNSIGNED_ALLOWED, SigningError, load_key
     from offboard.app import Flight
     from offboard.embedded import EmbeddedMock
-    from offboard.flightlog import FlightLog, write_summary
-    from offboard.preflight import table as check_table
+    from offboard.flightlog import FlightLog
     log_dir.mkdir(parents=True, exist_ok=True)
     tlog = TlogWriter(log_dir / "flight.tlog")
     embedded = args.udp is None and args.connect is None
@@ -571,30 +570,45 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
                   f"127.0.0.1:{ep.local_address[1]}", file=sys.stderr)
     try:
         async with mock_cm:
-            # designed while the embedded mock boots in its own process (its first messages
-            # wait in the socket's buffer)
-            flight = Flight(ep, config, FlightLog(log_dir), progress=sys.stderr.isatty(),
-                            verbose=args.verbose)
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.add_signal_handler(sig, flight.interrupt)
-            if not embedded:
-                result = await flight.run()
-            else:  # a mock that refuses its arguments (a bad --scenario) ends the run at once
-                flying = asyncio.create_task(flight.run())
-                exited = asyncio.create_task(mock_cm.exited())
-                await asyncio.wait({flying, exited}, return_when=asyncio.FIRST_COMPLETED)
-                if exited.done() and exited.result() == 2 and not flying.done():
-                    flying.cancel()
-                    with contextlib.suppress(asyncio.CancelledError):
-                        await flying
-                    tlog.close()
-                    print(f"offboard: the embedded mock autopilot refused its arguments: "
-                          f"{mock_cm.error_text()}", file=sys.stderr)
-                    return 2
-                exited.cancel()
-                result = await flying
-    finally:
-        ep.close()
+            try:
+                # designed while the embedded mock boots in its own process (its first messages
+                # wait in the socket's buffer)
+                flight = Flight(ep, config, FlightLog(log_dir), progress=sys.stderr.isatty(),
+                                verbose=args.verbose)
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    loop.add_signal_handler(sig, flight.interrupt)
+                if not embedded:
+                    result = await flight.run()
+                else:  # a mock that refuses its arguments (a bad --scenario) ends the run
+                    flying = asyncio.create_task(flight.run())
+                    exited = asyncio.create_task(mock_cm.exited())
+                    await asyncio.wait({flying, exited}, return_when=asyncio.FIRST_COMPLETED)
+                    if exited.done() and exited.result() == 2 and not flying.done():
+                        flying.cancel()
+                        with contextlib.suppress(asyncio.CancelledError):
+                            await flying
+                        tlog.close()
+                        print(f"offboard: the embedded mock autopilot refused its arguments: "
+                              f"{mock_cm.error_text()}", file=sys.stderr)
+                        return 2
+                    exited.cancel()
+                    result = await flying
+            finally:
+                ep.close()
+            if embedded:  # it shuts down while the outputs are written; leaving the block waits
+                mock_cm.terminate()
+            return _outputs(args, config, flight, result, log_dir)
+    except BaseException:
+        ep.close()  # the mock did not start (or the outputs failed): the link is closed
+        raise
+
+
+def _outputs(args: argparse.Namespace, config: FlightConfig, flight: Flight,
+             result: FlightResult, log_dir: Path) -> int:
+    """Summary, the check's table, plots and the printed summary of a flown (or refused)
+    flight; its exit code."""
+    from offboard.flightlog import write_summary
+    from offboard.preflight import table as check_table
     summary = result.summary
     write_summary(log_dir / "summary.json", summary)
     if args.summary is not None:
@@ -616,18 +630,20 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
 
 
 def _plots(log: FlightLog, log_dir: Path, setpoint: str) -> None:
-    from offboard.plots import inputs_figure, tracking_figure
+    from offboard.plots import inputs_figure, render_side_by_side, tracking_figure
     t, x, x_ref, u = log.arrays(None)
     if len(t) < 2:
         return
-    tracking_figure(log_dir / "tracking.png", "Flight: states against references", t, x, x_ref)
     labels = (("u1 [m/s^2]", "p_sp [rad/s]", "q_sp [rad/s]", "r_sp [rad/s]")
               if setpoint == "rates" else
               ("u1 [m/s^2]", "phi_sp [rad]", "theta_sp [rad]", "psi_sp [rad]"))
     title = ("Flight: the autopilot's attitude target (position setpoints, ENU/FLU)"
              if setpoint == "position" else
              f"Flight: controller output ({setpoint} setpoints, ENU/FLU)")
-    inputs_figure(log_dir / "inputs.png", title, {"": (t, u)}, labels=labels)
+    render_side_by_side([
+        lambda: inputs_figure(log_dir / "inputs.png", title, {"": (t, u)}, labels=labels),
+        lambda: tracking_figure(log_dir / "tracking.png", "Flight: states against references",
+                                t, x, x_ref)])
 
 
 def _print_summary(s: dict[str, Any], log_dir: Path) -> None:

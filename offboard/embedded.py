@@ -39,6 +39,7 @@ class EmbeddedMock:
         self.log_dir = log_dir
         self.process: asyncio.subprocess.Process | None = None
         self._log: Any = None
+        self._terminated = False
 
     async def __aenter__(self) -> EmbeddedMock:
         out: Any = asyncio.subprocess.DEVNULL
@@ -74,12 +75,21 @@ class EmbeddedMock:
             if self._log is not None:
                 self._log.close()
 
+    def terminate(self) -> None:
+        """Ask the mock to stop (SIGTERM, once) without waiting: it closes its log and exits
+        while the app writes its own outputs; leaving the context then waits for the exit."""
+        p = self.process
+        if p is None or p.returncode is not None or self._terminated:
+            return
+        self._terminated = True
+        with contextlib.suppress(ProcessLookupError):
+            p.terminate()
+
     async def _stop(self) -> None:
         p = self.process
         if p is None or p.returncode is not None:
             return
-        with contextlib.suppress(ProcessLookupError):
-            p.terminate()
+        self.terminate()
         try:
             async with asyncio.timeout(5.0):
                 await p.wait()

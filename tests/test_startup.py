@@ -55,3 +55,15 @@ def test_mock_help_lists_the_shipped_scenarios() -> None:
     text = cli.build_parser().format_help()
     for name in shipped_scenarios():
         assert name in text
+
+
+def test_figures_side_by_side_all_run_and_a_failure_is_raised(tmp_path) -> None:
+    from offboard.plots import render_side_by_side
+    paths = [tmp_path / f"{k}.txt" for k in range(3)]
+    render_side_by_side([lambda p=p: p.write_text("done") for p in paths])
+    assert all(p.read_text() == "done" for p in paths)
+
+    def fails() -> None:
+        raise ValueError("this figure cannot be drawn")
+    with pytest.raises(ValueError, match="cannot be drawn"):
+        render_side_by_side([fails, lambda: None])
