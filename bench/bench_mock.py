@@ -9,7 +9,11 @@
 2. Times, in-process, one 1 kHz step of the flight core for each element of the world added on
    its own (aerodynamics, turbulence, gusts, the gps estimator, battery sag, a motor fault), of
    field-gps's whole world, and of the whole per-step work of the mock (commander + flight core
-   + telemetry building and packing), hovering; and one message through the radio impairment.
+   + telemetry building and packing), hovering, in the calm and in field-gps's world; and one
+   message through the radio impairment.
+3. The floor, measured in the same run: the plant's RK4 step alone (Plant.advance, hovering);
+   no mock step can be cheaper, so 1000 / floor is the speed factor no mock could pass. The
+   achieved speed is printed beside it.
 
 Usage: python bench/bench_mock.py [--speed 20] [--seconds 10] [--scenario field-gps]
 """
@@ -192,12 +196,26 @@ def link_cost(n: int = 50000) -> float:
     return (time.perf_counter() - t) / n * 1e6
 
 
-def step_costs(n: int = 20000) -> dict[str, float]:
-    """Per-step cost (µs, median of 5 runs of n/5 steps), hovering in HOLD."""
+def plant_step_cost(n: int = 20000) -> float:
+    """The floor: one Plant.advance (µs, median of 5 runs of n/5), hovering, no world."""
+    vehicle = flight.mock_plant_params(quadmodel.default_vehicle().vehicle)
+    plant = quadmodel.Plant(vehicle, quadmodel.hover_state((0.0, 0.0, 3.0), 0.0),
+                            ground_z_enu_m=0.0)
+    runs = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(n // 5):
+            plant.advance(0.001)
+        runs.append((time.perf_counter() - t) / (n // 5) * 1e6)
+    return float(np.median(runs))
+
+
+def step_costs(n: int = 20000, **world: Any) -> dict[str, float]:
+    """Per-step cost (µs, median of 5 runs of n/5 steps), hovering in HOLD, in ``world``."""
     params = ParamStore()
     plant = flight.mock_plant_params(quadmodel.default_vehicle().vehicle)
     core = flight.FlightCore(plant, params.flight_gains(), quadmodel.Disturbance(),
-                             np.random.default_rng(0))
+                             np.random.default_rng(0), **world)
     vehicle = Vehicle(params, core)
     tel = Telemetry(vehicle, GeoOrigin(), mav_type=2, sysid=1)
     mav = M.MAVLink(None, 1, 1)
@@ -234,16 +252,26 @@ def main() -> None:
         base = us if base is None else base
         print(f"  {name:44s} {us:6.1f} us  ({us - base:+5.1f})")
     print(f"  radio impairment, one message (field-gps)    {link_cost():6.2f} us")
-    costs = step_costs()
-    print(f"per step (1 ms of sim time), hovering: flight core {costs['flight_core_us']:.1f} us;"
-          f" whole mock step (commander + core + telemetry) {costs['mock_step_us']:.1f} us "
-          f"-> at most {1e3 / costs['mock_step_us']:.0f}x real time on one core")
+    field = load_scenario(args.scenario)
+    worlds = {"calm": {}, args.scenario: {"aero": quadmodel.default_vehicle().aero,
+                                          "world": field.world, "estimator": field.estimator}}
+    for name, kw in worlds.items():
+        costs = step_costs(**kw)
+        print(f"per step (1 ms of sim time), hovering, {name}: flight core "
+              f"{costs['flight_core_us']:.1f} us; whole mock step (commander + core + telemetry) "
+              f"{costs['mock_step_us']:.1f} us -> at most {1e3 / costs['mock_step_us']:.0f}x "
+              f"real time on one core")
+    floor = plant_step_cost()
+    print(f"floor: the plant's RK4 step alone (Plant.advance) {floor:.1f} us "
+          f"-> no mock step passes {1e3 / floor:.0f}x")
     r = asyncio.run(fly(args.speed, args.seconds, args.scenario))
     print(f"--scenario {args.scenario} --speed {args.speed:g}: achieved {r['achieved_speed']:.2f}x over {r['wall_s']:.1f} s "
           f"wall ({r['achieved_speed'] / args.speed:.0%} of requested); telemetry "
           f"{r['telemetry_msgs_per_wall_s']:.0f} msg/s, setpoints "
           f"{r['setpoints_per_wall_s']:.0f}/s (wall), OFFBOARD {'yes' if r['offboard'] else 'NO'}, "
           f"altitude {r['alt_m']:.2f} m")
+    print(f"achieved {r['achieved_speed']:.1f}x beside the floor's {1e3 / floor:.0f}x "
+          f"(Plant.advance {floor:.1f} us, measured above)")
 
 
 if __name__ == "__main__":

@@ -96,6 +96,9 @@ DGYRO_CUTOFF_HZ = 30.0
 TAKEOFF_MIN_ALT_M = 0.2  #: PX4 FlightTask::_checkTakeoff: a position this far up wants takeoff
 TAKEOFF_MIN_VZ_M_S = 0.3  #: ... and so does an upward velocity setpoint faster than this
 _NOISE_BLOCK = 1024
+_HALF_PI = math.pi / 2
+#: the rate D term's low-pass time constant [s]
+_DGYRO_TAU_S = 1.0 / (2.0 * math.pi * DGYRO_CUTOFF_HZ)
 _NO_SATURATION = (False, False, False)
 
 
@@ -356,6 +359,8 @@ class FlightCore:
         self._pos_period = 1.0 / POSITION_LOOP_HZ
         self._t = 0.0
         self._k = 0
+        self._dt_checked = math.nan  #: the last step length validated, and its split
+        self._n_h = (1, PLANT_DT_S)
         # Sensor noise is drawn per plant step in blocks, so the noise of a step does not
         # depend on when or how often the state is read.
         self._noise_block = self._rng.standard_normal((_NOISE_BLOCK, 6)) if self._noise else None
@@ -440,30 +445,14 @@ class FlightCore:
 
     def step(self, dt_s: float, request: ControlRequest) -> None:
         """Advance dt_s of simulated time under ``request`` (plant steps of PLANT_DT_S)."""
-        if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) \
-                or not math.isfinite(dt_s) or not 0.0 < dt_s <= MAX_STEP_S:
-            raise ValueError(f"dt_s must be a number in (0, {MAX_STEP_S}] s, got {dt_s!r}")
-        if not isinstance(request, (Idle, AttitudeTarget, PositionTarget)):
-            raise TypeError(f"request must be Idle, AttitudeTarget or PositionTarget, got "
-                            f"{type(request).__name__}")
-        n = max(1, math.ceil(dt_s / PLANT_DT_S - 1e-9))
-        h = dt_s / n
+        if type(dt_s) is not float or dt_s != self._dt_checked:
+            self._check_dt(dt_s)
+        n, h = self._n_h
+        if request is self._req and not self._idle:
+            idle = False  # the request flying now: checked when it was accepted
+        else:
+            idle = self._take(request)
         plant = self._plant
-        idle = isinstance(request, Idle)
-        # a new request is checked whole before anything moves
-        att_sp = pos_sp = None
-        if not idle and (self._idle or request is not self._req):
-            if isinstance(request, PositionTarget):
-                pos_sp = _parse_position(request, self._gains)
-            else:
-                att_sp = _parse_attitude(request)  # type: ignore[arg-type]
-        if idle:
-            if not self._idle:
-                self._go_idle()
-        elif self._idle:
-            self._arm()
-        if att_sp is not None or pos_sp is not None:
-            self._accept(request, att_sp, pos_sp)
         due = self._inner_period - 1e-9
         est_due = self._est_period - 1e-9
         world = self.world
@@ -496,6 +485,37 @@ class FlightCore:
         return self._state
 
     # --- internals ----------------------------------------------------------------------------
+
+    def _check_dt(self, dt_s: float) -> None:
+        """Validate a step length; remember it and its split into plant steps."""
+        if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) \
+                or not math.isfinite(dt_s) or not 0.0 < dt_s <= MAX_STEP_S:
+            raise ValueError(f"dt_s must be a number in (0, {MAX_STEP_S}] s, got {dt_s!r}")
+        n = max(1, math.ceil(dt_s / PLANT_DT_S - 1e-9))
+        self._n_h = (n, dt_s / n)
+        self._dt_checked = dt_s if type(dt_s) is float else math.nan
+
+    def _take(self, request: ControlRequest) -> bool:
+        """A request other than the one flying: checked whole before anything moves, then
+        made current (arming or idling the controllers as needed). True: idle."""
+        if not isinstance(request, (Idle, AttitudeTarget, PositionTarget)):
+            raise TypeError(f"request must be Idle, AttitudeTarget or PositionTarget, got "
+                            f"{type(request).__name__}")
+        idle = isinstance(request, Idle)
+        att_sp = pos_sp = None
+        if not idle and (self._idle or request is not self._req):
+            if isinstance(request, PositionTarget):
+                pos_sp = _parse_position(request, self._gains)
+            else:
+                att_sp = _parse_attitude(request)  # type: ignore[arg-type]
+        if idle:
+            if not self._idle:
+                self._go_idle()
+        elif self._idle:
+            self._arm()
+        if att_sp is not None or pos_sp is not None:
+            self._accept(request, att_sp, pos_sp)
+        return idle
 
     def _place(self, x: list[float]) -> None:
         params, est_rng, events = self._est_args
@@ -549,9 +569,9 @@ class FlightCore:
     def _estimate(self) -> Estimate:
         """Run the estimator on the truth (at ESTIMATOR_HZ); the loops and telemetry use it."""
         x = self._plant.x_tuple
-        euler_ned = frames.euler_ned_frd_from_euler_enu(x[6], x[7], x[8])
+        # frames.euler_ned_frd_from_euler_enu, written out
         est = self._estimator.update(self._t, (x[1], x[0], -x[2]), (x[4], x[3], -x[5]),
-                                     euler_ned, (x[9], -x[10], -x[11]))
+                                     (x[6], -x[7], _HALF_PI - x[8]), (x[9], -x[10], -x[11]))
         self._est = est
         return est
 
@@ -564,7 +584,7 @@ class FlightCore:
         rx, ry, rz = est.rates_frd_rad_s
         rates = (rx, ry, rz)
         if self._rates_prev is not None:  # filtered derivative of the gyro (rate D term)
-            a = dt / (dt + 1.0 / (2.0 * math.pi * DGYRO_CUTOFF_HZ))
+            a = dt / (dt + _DGYRO_TAU_S)
             (px, py, pz), (ax, ay, az) = self._rates_prev, self._ang_acc
             self._ang_acc = (ax + a * ((rx - px) / dt - ax), ay + a * ((ry - py) / dt - ay),
                              az + a * ((rz - pz) / dt - az))
@@ -575,7 +595,8 @@ class FlightCore:
             self._since_pos = 0.0
         sp = self._att_sp
         assert sp is not None
-        landed = self._land.landed.state or self._land.maybe_landed.state
+        land = self._land
+        landed = land.landed.state or land.maybe_landed.state
         if sp.q is None:  # rates mode; a NaN axis holds its current rate
             sx, sy, sz = sp.rates
             rate_sp = (sx if math.isfinite(sx) else rx, sy if math.isfinite(sy) else ry,
@@ -589,16 +610,16 @@ class FlightCore:
     def _actuate(self, thrust: float, torque_frd: Vec3) -> None:
         """Normalized thrust and torques -> u (Eqs. 10-13) -> the mixer; saturation feedback."""
         self._thrust = thrust
-        tx, ty, tz = frames.frd_to_flu(torque_frd).tolist()
+        tx, ty, tz = torque_frd  # FRD -> FLU: (x, -y, -z), as frames.frd_to_flu
         s0, s1, s2 = self._u_per_torque
-        u = (thrust * self._u1_per_thrust, tx * s0, ty * s1, tz * s2)
+        u = (thrust * self._u1_per_thrust, tx * s0, -ty * s1, -tz * s2)
         plant = self._plant
         plant.command(u)
         if not plant.saturated:
             self._rate.set_saturation(_NO_SATURATION, _NO_SATURATION)
             return
-        ach = plant.u_allocated
-        lx, ly, lz = frames.flu_to_frd([ach[1] - u[1], ach[2] - u[2], ach[3] - u[3]]).tolist()
+        ach = plant.u_allocated.tolist()
+        lx, ly, lz = ach[1] - u[1], u[2] - ach[2], u[3] - ach[3]  # FLU -> FRD
         ex, ey, ez = 1e-6 * s0, 1e-6 * s1, 1e-6 * s2
         # achieved below the request: no more positive torque to give on that axis
         self._rate.set_saturation((lx < -ex, ly < -ey, lz < -ez), (lx > ex, ly > ey, lz > ez))
@@ -650,25 +671,32 @@ class FlightCore:
     def _build_state(self) -> FlightState:
         plant = self._plant
         x = plant.x_tuple
-        phi, theta, psi = x[6], x[7], x[8]
-        a = plant.accel_enu_m_s2
-        f_enu = np.array([a[0], a[1], a[2] + self._g])
-        force = frames.flu_to_frd(frames.rot_enu_from_flu(phi, theta, psi).T @ f_enu)
+        ax, ay, az = plant.accel_enu_m_s2
+        az += self._g
+        # the specific force in FRD: flu_to_frd(R_enu_flu(phi, theta, psi)^T a), written out
+        cf, sf = math.cos(x[6]), math.sin(x[6])
+        ct, st = math.cos(x[7]), math.sin(x[7])
+        cp, sp = math.cos(x[8]), math.sin(x[8])
+        fx = ct * cp * ax + ct * sp * ay - st * az
+        fy = -((sf * st * cp - cf * sp) * ax + (sf * st * sp + cf * cp) * ay + sf * ct * az)
+        fz = -((cf * st * cp + sf * sp) * ax + (cf * st * sp - sf * cp) * ay + cf * ct * az)
         est = self._est
         battery = self.world.battery
-        rates = np.array(est.rates_frd_rad_s)
+        rx, ry, rz = est.rates_frd_rad_s
         if self._noise:
             assert self._noise_block is not None
-            row = self._noise_block[self._k % _NOISE_BLOCK]
-            rates = rates + GYRO_NOISE_RAD_S * row[0:3]
-            force = force + ACCEL_NOISE_M_S2 * row[3:6]
+            n0, n1, n2, n3, n4, n5 = self._noise_block[self._k % _NOISE_BLOCK].tolist()
+            rx, ry, rz = (rx + GYRO_NOISE_RAD_S * n0, ry + GYRO_NOISE_RAD_S * n1,
+                          rz + GYRO_NOISE_RAD_S * n2)
+            fx, fy, fz = (fx + ACCEL_NOISE_M_S2 * n3, fy + ACCEL_NOISE_M_S2 * n4,
+                          fz + ACCEL_NOISE_M_S2 * n5)
         return FlightState(
             t_s=self._t,
             pos_ned_m=np.array(est.pos_ned_m),
             vel_ned_m_s=np.array(est.vel_ned_m_s),
             q_ned_frd=np.array(est.q_ned_frd),
-            rates_frd_rad_s=rates,
-            specific_force_frd_m_s2=force,
+            rates_frd_rad_s=np.array((rx, ry, rz)),
+            specific_force_frd_m_s2=np.array((fx, fy, fz)),
             thrust_norm=self._thrust,
             motor_cmd=plant.force_cmd_n / self._f_max,
             landed=self._land.landed.state,

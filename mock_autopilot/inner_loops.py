@@ -115,27 +115,59 @@ class AttitudeControl:
         """Rate setpoint for attitude q towards qd (both unit, FRD -> NED).
 
         yawspeed_ff is a yaw rate about the earth (NED) z axis, NaN for none.
+
+        The quaternion algebra of the helpers above, written out (the same operations in the
+        same order; only the zero terms of products with (c, 0, 0, s) and with a conjugate's
+        signs are folded, which is exact): this runs at INNER_LOOP_HZ.
         """
-        e_z = q_dcm_z(q)
-        e_z_d = q_dcm_z(qd)
-        qd_red = q_from_two_vectors(e_z, e_z_d)
-        if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
-            qd_red = qd  # thrust vectors opposite: full attitude control takes over
+        w, x, y, z = q
+        dw, dx, dy, dz = qd
+        # the shortest rotation from the current thrust axis to the desired one
+        ex, ey, ez = 2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)
+        fx, fy, fz = (2.0 * (dx * dz + dw * dy), 2.0 * (dy * dz - dw * dx),
+                      1.0 - 2.0 * (dx * dx + dy * dy))
+        cx, cy, cz = ey * fz - ez * fy, ez * fx - ex * fz, ex * fy - ey * fx
+        dot = ex * fx + ey * fy + ez * fz
+        if math.sqrt(cx * cx + cy * cy + cz * cz) < 1e-5 and dot < 0.0:
+            aw, ax, ay, az = q_from_two_vectors((ex, ey, ez), (fx, fy, fz))
         else:
-            qd_red = q_mul(qd_red, q)  # the current attitude with the desired thrust axis
-        q_mix = q_canonical(q_mul(q_conj(qd_red), qd))
-        mw = _clamp(q_mix[0], -1.0, 1.0)
-        mz = _clamp(q_mix[3], -1.0, 1.0)
+            aw = dot + math.sqrt((ex * ex + ey * ey + ez * ez) * (fx * fx + fy * fy + fz * fz))
+            n = math.sqrt(aw * aw + cx * cx + cy * cy + cz * cz)
+            if not math.isfinite(n) or n < 1e-6:
+                aw, ax, ay, az = q_normalized((aw, cx, cy, cz))  # raises
+            aw, ax, ay, az = aw / n, cx / n, cy / n, cz / n
+        if abs(ax) > 1.0 - 1e-5 or abs(ay) > 1.0 - 1e-5:
+            aw, ax, ay, az = qd  # thrust vectors opposite: full attitude control takes over
+        else:  # red * q: the current attitude with the desired thrust axis
+            aw, ax, ay, az = (aw * w - ax * x - ay * y - az * z, aw * x + ax * w + ay * z - az * y,
+                              aw * y - ax * z + ay * w + az * x, aw * z + ax * y - ay * x + az * w)
+        # the yaw part of red^-1 qd, weighted by MC_YAW_WEIGHT
+        mw = aw * dw + ax * dx + ay * dy + az * dz
+        mz = aw * dz - ax * dy + ay * dx - az * dw
+        if mw < 0.0:
+            mw, mz = -mw, -mz
+        mw = -1.0 if mw < -1.0 else 1.0 if mw > 1.0 else mw
+        mz = -1.0 if mz < -1.0 else 1.0 if mz > 1.0 else mz
         yw = self._yaw_w
-        qd = q_mul(qd_red, (math.cos(yw * math.acos(mw)), 0.0, 0.0, math.sin(yw * math.asin(mz))))
-        qe = q_canonical(q_mul(q_conj(q), qd))
+        bw, bz = math.cos(yw * math.acos(mw)), math.sin(yw * math.asin(mz))
+        dw, dx, dy, dz = aw * bw - az * bz, ax * bw + ay * bz, ay * bw - ax * bz, aw * bz + az * bw
+        # the error q^-1 qd (canonical)
+        ew = w * dw + x * dx + y * dy + z * dz
+        ex = w * dx - x * dw - y * dz + z * dy
+        ey = w * dy + x * dz - y * dw - z * dx
+        ez = w * dz - x * dy + y * dx - z * dw
+        if ew < 0.0:
+            ex, ey, ez = -ex, -ey, -ez
         kp, kq, kr = self._p
-        rx, ry, rz = 2.0 * qe[1] * kp, 2.0 * qe[2] * kq, 2.0 * qe[3] * kr
+        rx, ry, rz = 2.0 * ex * kp, 2.0 * ey * kq, 2.0 * ez * kr
         if math.isfinite(yawspeed_ff):
-            zx, zy, zz = q_rotate_inverse(q, (0.0, 0.0, 1.0))
-            rx, ry, rz = rx + zx * yawspeed_ff, ry + zy * yawspeed_ff, rz + zz * yawspeed_ff
+            rx += 2.0 * (x * z - w * y) * yawspeed_ff  # the earth z axis in the body frame
+            ry += 2.0 * (y * z + w * x) * yawspeed_ff
+            rz += (1.0 - 2.0 * (x * x + y * y)) * yawspeed_ff
         lx, ly, lz = self._limit
-        return (_clamp(rx, -lx, lx), _clamp(ry, -ly, ly), _clamp(rz, -lz, lz))
+        return (-lx if rx < -lx else lx if rx > lx else rx,
+                -ly if ry < -ly else ly if ry > ly else ry,
+                -lz if rz < -lz else lz if rz > lz else rz)
 
 
 # --- rate control -----------------------------------------------------------------------------
@@ -167,22 +199,27 @@ class RateControl:
     def update(self, rate: Vec3, rate_sp: Vec3, ang_accel: Vec3, dt_s: float,
                landed: bool) -> Vec3:
         """Torque for the rate error; the integral does not grow while ``landed``."""
-        torque = []
-        for k in range(3):
-            err = rate_sp[k] - rate[k]
-            torque.append(self._p[k] * err + self.integral[k] - self._d[k] * ang_accel[k])
-            if landed:
-                continue
-            if self._sat_pos[k]:
-                err = min(err, 0.0)
-            if self._sat_neg[k]:
-                err = max(err, 0.0)
+        integral = self.integral
+        e0, e1, e2 = rate_sp[0] - rate[0], rate_sp[1] - rate[1], rate_sp[2] - rate[2]
+        p, d = self._p, self._d
+        torque = (p[0] * e0 + integral[0] - d[0] * ang_accel[0],
+                  p[1] * e1 + integral[1] - d[1] * ang_accel[1],
+                  p[2] * e2 + integral[2] - d[2] * ang_accel[2])
+        if landed:
+            return torque
+        sat_pos, sat_neg, gain, lim = self._sat_pos, self._sat_neg, self._i, self._lim
+        for k, err in enumerate((e0, e1, e2)):
+            if sat_pos[k] and err > 0.0:
+                err = 0.0
+            if sat_neg[k] and err < 0.0:
+                err = 0.0
             fade = err / _I_FADE_RAD_S
-            fade = max(0.0, 1.0 - fade * fade)
-            value = self.integral[k] + fade * self._i[k] * err * dt_s
+            fade = 1.0 - fade * fade
+            value = integral[k] + (fade if fade > 0.0 else 0.0) * gain[k] * err * dt_s
             if math.isfinite(value):
-                self.integral[k] = _clamp(value, -self._lim[k], self._lim[k])
-        return (torque[0], torque[1], torque[2])
+                hi = lim[k]
+                integral[k] = -hi if value < -hi else hi if value > hi else value
+        return torque
 
 
 # --- the same controllers on N vehicles at once (numpy; a vectorized campaign) -------------------
