@@ -127,7 +127,7 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
         t = t1 + k * dt
         st = core.state
         x = paper_state(st.pos_ned_m, st.vel_ned_m_s, st.q_ned_frd, st.rates_frd_rad_s)
-        ref = plan.track.sample(t)
+        ref = plan.track.point(t)
         if case.controller == "position":
             sp = position_setpoint(ref.pos_enu_m, ref.vel_enu_m_s, ref.acc_enu_m_s2,
                                    float(ref.yaw_rad), float(ref.yaw_rate_rad_s))
@@ -137,7 +137,7 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
         elif predictor is not None:  # as the app: act on the state the setpoint will meet
             t_ctl = t + delay
             x_ctl = predictor.predict(x, t, delay)
-            out = ctl.update(t_ctl, x_ctl, plan.track.sample(t_ctl))
+            out = ctl.update(t_ctl, x_ctl, plan.track.point(t_ctl))
             predictor.command_sent(t, out.u)
             asp = make_setpoint("attitude", out.u, hover, g, heading_rad=float(x_ctl[S.PSI]))
             target = AttitudeTarget(asp.q_ned_frd, asp.rates_frd_rad_s, asp.thrust_norm)

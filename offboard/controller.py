@@ -7,14 +7,17 @@ mode x_ref holds only the (x, y, z, psi) reference and u_ss = (g, 0, 0, 0); with
 full reference state and thrust come from the trajectory by differential flatness. The
 integrator is frozen while the command saturates (conditional-integration anti-windup) and is
 reset by reset() (the app does so whenever the autopilot is not in OFFBOARD).
+
+LqiController runs on plain floats (numpy's per-call cost on 4-, 12- and 16-vectors was most of
+a step): the state may be any 12-sequence, the reference a RefPoint or a scalar-time RefSample,
+and every vector it returns is a tuple of floats. BatchLqi is the same law vectorized in numpy.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Literal
+from collections.abc import Callable, Sequence
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,40 +25,41 @@ from numpy.typing import NDArray
 from offboard.design import Design
 from offboard.schedule import GainSchedule
 from quadmodel import state as S
-from quadmodel.dynamics import hover_state
-from quadmodel.flatness import reference_state
-from quadmodel.frames import wrap_pi
+from quadmodel.flatness import reference_point, reference_state
+from quadmodel.frames import wrap_pi, wrap_pi_float
 from quadmodel.mixer import Mixer
-from trajectories import RefSample
+from trajectories import RefPoint, RefSample
 
 FloatArray = NDArray[np.float64]
-#: A limiter maps a requested u to (the u that will really act, saturated?).
-Limiter = Callable[[FloatArray], tuple[FloatArray, bool]]
+Floats = tuple[float, ...]
+#: A limiter maps a requested u (plain floats) to (the u that will really act, saturated?).
+Limiter = Callable[[list[float]], tuple[list[float] | tuple[float, ...], bool]]
 ScheduleOn = Literal["state", "reference"]
 
 
 def mixer_limiter(mixer: Mixer) -> Limiter:
     """The paper model's limits: rotor saturation through the mixer (Eqs. 10-13)."""
-    def limit(u: FloatArray) -> tuple[FloatArray, bool]:
-        out = mixer.allocate(u)
-        return out.u_achieved, out.saturated
+    allocate = mixer.allocate_floats
+
+    def limit(u: list[float]) -> tuple[list[float], bool]:
+        _, u_achieved, saturated = allocate(u)
+        return u_achieved, saturated
     return limit
 
 
-@dataclass(frozen=True, slots=True)
-class ControlOutput:
-    """One controller step: the command and what it was made of (for logs)."""
+class ControlOutput(NamedTuple):
+    """One controller step: the command and what it was made of (for logs), on plain floats."""
 
-    u: FloatArray  #: (u1..u4) to command, after the limiter
-    u_unlimited: FloatArray  #: the control law's value before the limiter
+    u: Floats  #: (u1..u4) to command, after the limiter
+    u_unlimited: Floats  #: the control law's value before the limiter
     saturated: bool
-    x_ref: FloatArray  #: the reference state used, (12,)
-    sigma: FloatArray  #: integrator state (sigma_x, sigma_y, sigma_z, sigma_psi)
+    x_ref: Floats  #: the reference state used, 12 values
+    sigma: Floats  #: integrator state (sigma_x, sigma_y, sigma_z, sigma_psi)
     psi_sched_rad: float  #: the heading the gain was scheduled on
 
 
 class LqiController:
-    """Gain-scheduled LQR (integral=False) or LQI (integral=True) controller."""
+    """Gain-scheduled LQR (integral=False) or LQI (integral=True) controller, on plain floats."""
 
     def __init__(self, design: Design, schedule: GainSchedule, limiter: Limiter, *,
                  feedforward: bool = False, schedule_on: ScheduleOn = "state") -> None:
@@ -66,46 +70,69 @@ class LqiController:
         self.limiter = limiter
         self.feedforward = feedforward
         self.schedule_on = schedule_on
-        self.sigma = np.zeros(4)
+        self.sigma: list[float] = [0.0] * 4
         self._t_last: float | None = None
+        self._on_state = schedule_on == "state"
+        self._integral = design.integral
+        self._model = design.model
+        self._vehicle = design.model.vehicle
 
     def reset(self) -> None:
         """Zero the integrator and forget the last step time."""
-        self.sigma = np.zeros(4)
+        self.sigma = [0.0] * 4
         self._t_last = None
 
-    def reference(self, ref: RefSample) -> tuple[FloatArray, FloatArray]:
-        """x_ref and u_ss for a (scalar-time) reference sample."""
-        vehicle = self.design.model.vehicle
+    def reference(self, ref: RefSample | RefPoint) -> tuple[Floats, Floats]:
+        """x_ref (12) and u_ss (4) for a reference at one time: a RefPoint or a scalar-time
+        RefSample. Paper mode: the hover state at the reference position and heading, u_ss =
+        (g, 0, 0, 0) (Eqs. 18-19); feedforward: the flat state and thrust."""
+        p = ref if isinstance(ref, RefPoint) else ref.point()
         if self.feedforward:
-            x_ref, u1 = reference_state(ref.pos_enu_m, ref.vel_enu_m_s, ref.acc_enu_m_s2,
-                                        ref.jerk_enu_m_s3, ref.yaw_rad, ref.yaw_rate_rad_s,
-                                        vehicle)
-            u1_ref = float(u1)
+            x_ref, u1 = reference_point(p.pos_enu_m, p.vel_enu_m_s, p.acc_enu_m_s2,
+                                        p.jerk_enu_m_s3, p.yaw_rad, p.yaw_rate_rad_s,
+                                        self._vehicle)
         else:
-            x_ref = hover_state(ref.pos_enu_m, float(ref.yaw_rad))
-            u1_ref = vehicle.gravity_m_s2
-        return x_ref, self.design.model.trim_input(x_ref, u1_ref)
+            px, py, pz = p.pos_enu_m
+            x_ref = (px, py, pz, 0.0, 0.0, 0.0, 0.0, 0.0, p.yaw_rad, 0.0, 0.0, 0.0)
+            u1 = self._vehicle.gravity_m_s2
+        return x_ref, self._model.trim_input_floats(x_ref, u1)
 
-    def update(self, t_s: float, x: FloatArray, ref: RefSample) -> ControlOutput:
-        """The control for state x at time t_s (s, any monotonic clock) and reference ref."""
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"state must be finite, got {np.asarray(x).tolist()}")
+    def update(self, t_s: float, x: Sequence[float] | FloatArray,
+               ref: RefSample | RefPoint) -> ControlOutput:
+        """The control for state x (12 values) at time t_s (s, any monotonic clock) and
+        reference ref: u = u_ss - K1(psi) (x - x_ref) - K2(psi) sigma (Eq. 29)."""
+        xs = (x if type(x) is tuple else x.tolist() if isinstance(x, np.ndarray)
+              else list(map(float, x)))
+        if len(xs) != S.N_STATES or not math.isfinite(sum(xs)):
+            _check_state(xs)
         x_ref, u_ss = self.reference(ref)
-        dx = x - x_ref
-        dx[S.PSI] = float(wrap_pi(dx[S.PSI]))
-        psi_sched = float(x[S.PSI] if self.schedule_on == "state" else x_ref[S.PSI])
-        k = self.schedule.gain(psi_sched)
-        u = u_ss - k[:, :S.N_STATES] @ dx
-        if self.design.integral:
-            u -= k[:, S.N_STATES:] @ self.sigma
-        u_lim, saturated = self.limiter(u)
-        if self.design.integral and self._t_last is not None and not saturated:
-            dt = t_s - self._t_last
-            if dt > 0.0 and math.isfinite(dt):
-                self.sigma = self.sigma + dt * dx[list(S.TRACKED)]  # Eq. 27, psi wrapped
-        self._t_last = t_s
-        return ControlOutput(u_lim, u, saturated, x_ref, self.sigma.copy(), psi_sched)
+        e = [a - b for a, b in zip(xs, x_ref)]
+        e[S.PSI] = wrap_pi_float(e[S.PSI])
+        psi_sched = xs[S.PSI] if self._on_state else x_ref[S.PSI]
+        sigma = self.sigma
+        fb = self.schedule.feedback(psi_sched, e + sigma)
+        u = [u_ss[0] - fb[0], u_ss[1] - fb[1], u_ss[2] - fb[2], u_ss[3] - fb[3]]
+        u_unlimited = tuple(u)
+        u_lim, sat = self.limiter(u)
+        saturated = bool(sat)
+        t = float(t_s)
+        if self._integral and self._t_last is not None and not saturated:
+            dt = t - self._t_last
+            if dt > 0.0 and math.isfinite(dt):  # Eq. 27, psi wrapped
+                self.sigma = sigma = [sigma[0] + dt * e[S.X], sigma[1] + dt * e[S.Y],
+                                      sigma[2] + dt * e[S.Z], sigma[3] + dt * e[S.PSI]]
+        self._t_last = t
+        u_out = tuple(u_lim.tolist() if isinstance(u_lim, np.ndarray) else u_lim)
+        return ControlOutput(u_out, u_unlimited, saturated, x_ref, tuple(sigma), psi_sched)
+
+
+def _check_state(xs: list[float]) -> None:
+    """Raise ValueError unless xs is 12 finite numbers, naming what is wrong."""
+    if len(xs) != S.N_STATES:
+        raise ValueError(f"state must have {S.N_STATES} values, got {len(xs)}: {xs}")
+    bad = [name for name, v in zip(S.STATE_NAMES, xs) if not math.isfinite(v)]
+    if bad:
+        raise ValueError(f"state must be finite, got {xs} (non-finite: {', '.join(bad)})")
 
 
 class BatchLqi:
@@ -132,8 +159,10 @@ class BatchLqi:
         self._single = LqiController(design, _NoSchedule(), lambda u: (u, False),
                                      feedforward=feedforward)  # for the shared reference
 
-    def reference(self, ref: RefSample) -> tuple[FloatArray, FloatArray]:
-        return self._single.reference(ref)
+    def reference(self, ref: RefSample | RefPoint) -> tuple[FloatArray, FloatArray]:
+        """x_ref (12,) and u_ss (4,) of the shared reference (LqiController.reference)."""
+        x_ref, u_ss = self._single.reference(ref)
+        return np.array(x_ref), np.array(u_ss)
 
     def references(self, ref: RefSample) -> tuple[FloatArray, FloatArray]:
         """reference() for a sample at M times at once: x_ref (M, 12), u_ss (M, 4)."""
@@ -172,11 +201,12 @@ class BatchLqi:
         return k
 
     def update(self, t_s: float, x: FloatArray,
-               ref: RefSample | tuple[FloatArray, FloatArray]
+               ref: RefSample | RefPoint | tuple[FloatArray, FloatArray]
                ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(u (N, 4) after the limits, saturated (N,), x_ref) for states x (N, 12) and the
         reference: one sample for all, or each vehicle's (x_ref (N, 12), u_ss (N, 4))."""
-        x_ref, u_ss = ref if isinstance(ref, tuple) else self.reference(ref)
+        x_ref, u_ss = (ref if isinstance(ref, tuple) and not isinstance(ref, RefPoint)
+                       else self.reference(ref))
         dx = x - x_ref
         dx[:, S.PSI] = wrap_pi(dx[:, S.PSI])
         k = self.gains(x[:, S.PSI])
@@ -200,4 +230,7 @@ class _NoSchedule:
     kind = "continuous"
 
     def gain(self, psi_rad: float) -> FloatArray:
+        raise AssertionError("the reference needs no gain")
+
+    def feedback(self, psi_rad: float, error: Sequence[float]) -> list[float]:
         raise AssertionError("the reference needs no gain")

@@ -11,6 +11,7 @@ its integral columns have the opposite sign; the two are never mixed.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -110,15 +111,21 @@ class DesignModel:
 
     def trim_input(self, x_ref: FloatArray, u1_ref: float) -> FloatArray:
         """u_ss that holds x_ref in this model (Eq. 19 for ``paper``: (g, 0, 0, 0))."""
-        u = np.zeros(4)
-        u[0] = u1_ref
+        return np.array(self.trim_input_floats(np.asarray(x_ref, dtype=float).tolist(),
+                                               float(u1_ref)))
+
+    def trim_input_floats(self, x_ref: Sequence[float], u1_ref: float
+                          ) -> tuple[float, float, float, float]:
+        """trim_input on plain floats (the per-control-step path): for ``attitude`` the Euler
+        angles plus rates / ka, for ``rates`` the rates, for ``paper`` zeros after u1."""
         if self.kind == "attitude":
             assert self.inner_loop is not None
-            ka = np.asarray(self.inner_loop.attitude_p_1_s)
-            u[1:] = x_ref[S.EULER] + x_ref[S.RATES] / ka
-        elif self.kind == "rates":
-            u[1:] = x_ref[S.RATES]
-        return u
+            ka = self.inner_loop.attitude_p_1_s
+            return (u1_ref, x_ref[S.PHI] + x_ref[S.P] / ka[0],
+                    x_ref[S.THETA] + x_ref[S.Q] / ka[1], x_ref[S.PSI] + x_ref[S.R] / ka[2])
+        if self.kind == "rates":
+            return (u1_ref, x_ref[S.P], x_ref[S.Q], x_ref[S.R])
+        return (u1_ref, 0.0, 0.0, 0.0)
 
     @property
     def rotation_symmetric(self) -> bool:

@@ -25,7 +25,7 @@ import numpy as np
 
 from quadmodel.frames import wrap_pi
 from trajectories import Shifted, SmoothStart, SmoothStop, Sysid, Trajectory, Transfer
-from trajectories.base import RefSample
+from trajectories.base import RefPoint, RefSample
 
 CHECK_RATE_HZ = 100.0  #: samples per second of the reference in the check
 TAKEOFF_SETTLE_S = 1.0  #: rest at the trajectory's start between take-off and tracking
@@ -71,6 +71,10 @@ class FlightPlan:
                          pick(a.acc_enu_m_s2, b.acc_enu_m_s2),
                          pick(a.jerk_enu_m_s3, b.jerk_enu_m_s3), pick(a.yaw_rad, b.yaw_rad),
                          pick(a.yaw_rate_rad_s, b.yaw_rate_rad_s))
+
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats."""
+        return (self.takeoff if t_s < self.track_start_s else self.track).point(t_s)
 
 
 def flight_plan(trajectory: Trajectory, *, origin_enu_m: np.ndarray, yaw0_rad: float,

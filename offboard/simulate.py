@@ -83,24 +83,28 @@ def simulate(controller: LqiController, trajectory: Trajectory, vehicle: Vehicle
     # Rotor forces come from the design vehicle's mixer, so a mass or inertia error is felt.
     plant = Plant(plant_params(vehicle, config), x0, config.disturbance, Mixer(vehicle))
     controller.reset()
-    xs = np.empty((n, 12))
-    x_refs = np.empty((n, 12))
-    u_cmd = np.empty((n, 4))
-    u_ach = np.empty((n, 4))
-    sat = np.zeros(n, dtype=bool)
-    sigma = np.empty((n, 4))
-    refs = trajectory.sample(t)
-    for i in range(n):
-        ref = refs.at(i)
-        xs[i] = plant.x
-        out = controller.update(float(t[i]), plant.x.copy(), ref)
+    # The loop runs on plain floats: the reference is sampled once and converted, the plant is
+    # read through its float views, and the log is filled as lists and made arrays at the end.
+    refs = trajectory.sample(t).points()
+    xs: list[tuple[float, ...]] = [()] * n
+    x_refs: list[tuple[float, ...]] = [()] * n
+    u_cmd: list[tuple[float, ...]] = [()] * n
+    u_ach: list[tuple[float, ...]] = [()] * n
+    sigma: list[tuple[float, ...]] = [()] * n
+    sat = [False] * n
+    update, command, advance = controller.update, plant.command, plant.advance
+    for i, (t_i, ref) in enumerate(zip(t.tolist(), refs)):
+        x = plant.x_tuple
+        xs[i] = x
+        out = update(t_i, x, ref)
         x_refs[i], u_cmd[i], sigma[i] = out.x_ref, out.u_unlimited, out.sigma
-        plant.command(out.u_unlimited)
+        command(out.u_unlimited)
         sat[i] = plant.saturated
-        u_sum = np.zeros(4)
+        s0 = s1 = s2 = s3 = 0.0
         for _ in range(substeps):
-            plant.step(dt_plant)
-            u_sum += plant.u_achieved
-        u_ach[i] = u_sum / substeps
-    return SimLog(t, xs, x_refs, u_cmd, u_ach, sat, sigma)
-
+            advance(dt_plant)
+            u = plant.u_list
+            s0, s1, s2, s3 = s0 + u[0], s1 + u[1], s2 + u[2], s3 + u[3]
+        u_ach[i] = (s0 / substeps, s1 / substeps, s2 / substeps, s3 / substeps)
+    return SimLog(t, np.array(xs), np.array(x_refs), np.array(u_cmd), np.array(u_ach),
+                  np.array(sat), np.array(sigma))

@@ -8,6 +8,8 @@ Rotor forces are limited to [0, F_max] after the mixer, so the limits of u1..u4 
 mixer and are never clamped separately; the achieved u is reported. When a request does not fit,
 the allocation gives up what matters least first, as PX4's allocator does: yaw torque, then
 collective thrust (shifted so the roll/pitch differential fits), then roll/pitch (scaled down).
+The allocation runs on plain floats (allocate_floats, the per-step path); allocate() wraps it
+in arrays.
 """
 
 from __future__ import annotations
@@ -75,8 +77,14 @@ class Mixer:
         """Rotor forces for u on plain floats when they are within [0, F_max], else None
         (the unsaturated case of allocate(), for per-step use)."""
         u1, u2, u3, u4 = u
-        forces = [a * u1 + b * u2 + c * u3 + d * u4 for a, b, c, d in self._inverse_rows]
-        return forces if min(forces) >= 0.0 and max(forces) <= self.force_max_n else None
+        (a0, b0, c0, d0), (a1, b1, c1, d1), (a2, b2, c2, d2), (a3, b3, c3, d3) = (
+            self._inverse_rows)
+        f1, f2 = a0 * u1 + b0 * u2 + c0 * u3 + d0 * u4, a1 * u1 + b1 * u2 + c1 * u3 + d1 * u4
+        f3, f4 = a2 * u1 + b2 * u2 + c2 * u3 + d2 * u4, a3 * u1 + b3 * u2 + c3 * u3 + d3 * u4
+        fmax = self.force_max_n
+        if 0.0 <= f1 <= fmax and 0.0 <= f2 <= fmax and 0.0 <= f3 <= fmax and 0.0 <= f4 <= fmax:
+            return [f1, f2, f3, f4]
+        return None
 
     def u_and_rotor_speed_net(self, forces_n: list[float]) -> list[float]:
         """[u1, u2, u3, u4, w_r] for rotor forces, on plain floats (Eqs. 10-13 and 7-8)."""
@@ -89,34 +97,56 @@ class Mixer:
 
     def allocate(self, u: ArrayLike) -> MixerOutput:
         """Rotor forces in [0, F_max] for u, with the u they really produce (see module doc)."""
-        u = np.asarray(u, dtype=float)
-        raw = self.inverse @ u
+        u_req = np.asarray(u, dtype=float)
+        forces, _, saturated = self.allocate_floats(u_req.ravel().tolist())
+        f = np.array(forces)
+        return MixerOutput(f, self.matrix @ f if saturated else u_req, saturated,
+                           self.rotor_speed_net(f))
+
+    def allocate_floats(self, u: list[float]) -> tuple[list[float], list[float], bool]:
+        """allocate() on plain floats: (rotor forces, achieved u, saturated?) for u1..u4."""
+        forces = self.exact_forces(u)
+        if forces is not None:
+            return forces, list(u), False
+        u1, u2, u3, u4 = u
         fmax = self.force_max_n
-        if np.all(raw >= 0.0) and np.all(raw <= fmax):
-            return MixerOutput(raw, u, False, self.rotor_speed_net(raw))
-        f_rp = self.inverse[:, 1:3] @ u[1:3]
-        f_yaw = self.inverse[:, 3] * u[3]
-        span_rp = float(f_rp.max() - f_rp.min())
-        if span_rp > fmax:
-            diff = f_rp * (fmax / span_rp)
-            collective = float(np.clip(self.inverse[0, 0] * u[0], -diff.min(), fmax - diff.max()))
-            forces = np.clip(collective + diff, 0.0, fmax)
-        else:
-            # Thrust is shifted only as far as roll/pitch need; yaw gets what room is left.
-            collective = float(np.clip(self.inverse[0, 0] * u[0], -f_rp.min(), fmax - f_rp.max()))
-            base = collective + f_rp
-            forces = np.clip(base + _max_scale(base, f_yaw, fmax) * f_yaw, 0.0, fmax)
-        return MixerOutput(forces, self.matrix @ forces, True, self.rotor_speed_net(forces))
+        (a0, b0, c0, d0), (_, b1, c1, d1), (_, b2, c2, d2), (_, b3, c3, d3) = self._inverse_rows
+        # the roll/pitch differential of each rotor
+        p0, p1, p2, p3 = b0 * u2 + c0 * u3, b1 * u2 + c1 * u3, b2 * u2 + c2 * u3, b3 * u2 + c3 * u3
+        lo, hi = min(p0, p1, p2, p3), max(p0, p1, p2, p3)
+        span_rp = hi - lo
+        fit = span_rp <= fmax
+        if not fit:  # roll/pitch alone do not fit: scaled down, no room for yaw
+            k = fmax / span_rp
+            p0, p1, p2, p3 = p0 * k, p1 * k, p2 * k, p3 * k
+            lo, hi = lo * k, hi * k  # a positive scale keeps the order (and the rounding)
+        # Thrust is shifted only as far as roll/pitch need; yaw gets what room is left.
+        collective = min(max(a0 * u1, -lo), fmax - hi)
+        f1, f2, f3, f4 = collective + p0, collective + p1, collective + p2, collective + p3
+        if fit:
+            y1, y2, y3, y4 = d0 * u4, d1 * u4, d2 * u4, d3 * u4
+            k = _max_scale((f1, f2, f3, f4), (y1, y2, y3, y4), fmax)
+            f1, f2, f3, f4 = f1 + k * y1, f2 + k * y2, f3 + k * y3, f4 + k * y4
+        forces = [0.0 if f < 0.0 else fmax if f > fmax else f for f in (f1, f2, f3, f4)]
+        f1, f2, f3, f4 = forces
+        (m00, m01, m02, m03), (m10, m11, m12, m13), (m20, m21, m22, m23), (m30, m31, m32, m33) = (
+            self._rows)
+        return forces, [m00 * f1 + m01 * f2 + m02 * f3 + m03 * f4,
+                        m10 * f1 + m11 * f2 + m12 * f3 + m13 * f4,
+                        m20 * f1 + m21 * f2 + m22 * f3 + m23 * f4,
+                        m30 * f1 + m31 * f2 + m32 * f3 + m33 * f4], True
 
     def input_range(self) -> FloatArray:
         """Span (max - min) of each u channel over the admissible rotor forces, (4,)."""
         return self.force_max_n * np.abs(self.matrix).sum(axis=1)
 
 
-def _max_scale(a: FloatArray, b: FloatArray, upper: float) -> float:
+def _max_scale(a: tuple[float, ...], b: tuple[float, ...], upper: float) -> float:
     """Largest k in [0, 1] with 0 <= a + k b <= upper (given 0 <= a <= upper)."""
-    room = np.where(b > 0.0, upper - a, a)
-    moves = np.abs(b) > 1e-12
-    if not np.any(moves):
-        return 1.0
-    return float(np.clip((room[moves] / np.abs(b[moves])).min(), 0.0, 1.0))
+    k = 1.0
+    for ai, bi in zip(a, b):
+        if bi > 1e-12:
+            k = min(k, (upper - ai) / bi)
+        elif bi < -1e-12:
+            k = min(k, ai / -bi)
+    return max(k, 0.0)

@@ -18,7 +18,8 @@ sliding, no rotation, roll and pitch settle level with GROUND_LEVEL_TIME_CONSTAN
 
 step() runs on plain floats (dynamics.model_rates, integrate.rk4_step_rigid), about 8 us where
 numpy on 12-element arrays took about 30; advance() is step() without building the returned
-array. The numpy views ``x``, ``forces_n``, ``u_achieved``, ``force_cmd_n`` and ``u_allocated``
+array. The float reads ``x_tuple``, ``forces_list`` and ``u_list`` are for per-step loops; the
+numpy views ``x``, ``forces_n``, ``u_achieved``, ``force_cmd_n`` and ``u_allocated``
 are built on access and are read-only; set the state with set_state().
 """
 
@@ -139,6 +140,12 @@ class Plant:
     def u_achieved(self) -> FloatArray:
         """(u1..u4) the rotors produced over the last step, read-only."""
         return _read_only(self._u[:4])
+
+    @property
+    def u_list(self) -> list[float]:
+        """(u1..u4) the rotors produced over the last step, then w_r (Eqs. 7-8), as the plant's
+        own list (do not modify): the cheap read of u_achieved."""
+        return self._u
 
     @property
     def accel_enu_m_s2(self) -> tuple[float, float, float]:

@@ -278,7 +278,7 @@ def test_feedforward_reference_is_the_flat_state(vehicle: VehicleParams) -> None
     assert x_ref[S.THETA] != 0 or x_ref[S.PHI] != 0  # tilted into the turn
     assert u_ss[0] > vehicle.gravity_m_s2  # centripetal load
     np.testing.assert_array_equal(u_ss[1:], 0.0)  # no snap feedforward in the paper model
-    out = c.update(0.0, x_ref.copy(), ref)
+    out = c.update(0.0, x_ref, ref)  # any 12-sequence
     np.testing.assert_allclose(out.u, u_ss, atol=1e-9)  # on the reference: pure feedforward
     x_pm, u_pm = controller(vehicle, limiter=no_limit).reference(ref)
     np.testing.assert_array_equal(x_pm[3:8], 0.0)  # paper mode: position and heading only

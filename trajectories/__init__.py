@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import fields
 from typing import Any
 
-from trajectories.base import RefSample, Trajectory
+from trajectories.base import RefPoint, RefSample, Trajectory
 from trajectories.helix import Helix
 from trajectories.hover import Hover
 from trajectories.line import Line
@@ -17,7 +17,7 @@ from trajectories.lissajous import Lissajous
 from trajectories.shaping import Shifted, SmoothStart, SmoothStop, Transfer
 from trajectories.sysid import Sysid
 
-__all__ = ["Helix", "Hover", "Line", "Lissajous", "RefSample", "Shifted", "SmoothStart", "SmoothStop", "Sysid", "Trajectory", "Transfer", "make_trajectory"]
+__all__ = ["Helix", "Hover", "Line", "Lissajous", "RefPoint", "RefSample", "Shifted", "SmoothStart", "SmoothStop", "Sysid", "Trajectory", "Transfer", "make_trajectory"]
 
 _BY_NAME: dict[str, type[Any]] = {cls.name: cls for cls in (Helix, Lissajous, Hover, Line, Sysid)}
 

@@ -1,4 +1,5 @@
-"""Reference trajectories: the sample type and the protocol every trajectory meets.
+"""Reference trajectories: the sample types (RefSample on arrays, RefPoint on plain floats) and
+the protocol every trajectory meets.
 
 A trajectory maps time to a flat output of the quadcopter (position and heading) with its
 analytic time derivatives. Positions are in the paper's world frame (ENU, z up, metres); the
@@ -8,13 +9,29 @@ continuous (never wrapped), so a heading that turns for a minute is a ramp, not 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
-from typing import Protocol, runtime_checkable
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
+
+
+class RefPoint(NamedTuple):
+    """A reference at one time ``t_s``, on plain floats (the per-control-step form of
+    :class:`RefSample`): ENU vectors as 3-tuples, the continuous heading and its rate."""
+
+    t_s: float
+    pos_enu_m: Vec3
+    vel_enu_m_s: Vec3
+    acc_enu_m_s2: Vec3
+    jerk_enu_m_s3: Vec3
+    yaw_rad: float
+    yaw_rate_rad_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,6 +56,21 @@ class RefSample:
                          self.acc_enu_m_s2[i], self.jerk_enu_m_s3[i], self.yaw_rad[i],
                          self.yaw_rate_rad_s[i])
 
+    def point(self) -> RefPoint:
+        """This scalar-time sample on plain floats."""
+        p, v, a, j = (w.tolist() for w in (self.pos_enu_m, self.vel_enu_m_s,
+                                           self.acc_enu_m_s2, self.jerk_enu_m_s3))
+        return RefPoint(float(self.t_s), (p[0], p[1], p[2]), (v[0], v[1], v[2]),
+                        (a[0], a[1], a[2]), (j[0], j[1], j[2]), float(self.yaw_rad),
+                        float(self.yaw_rate_rad_s))
+
+    def points(self) -> list[RefPoint]:
+        """An array-time sample as one RefPoint per time (converted once, for a loop)."""
+        vecs = [[tuple(r) for r in w.tolist()] for w in
+                (self.pos_enu_m, self.vel_enu_m_s, self.acc_enu_m_s2, self.jerk_enu_m_s3)]
+        return [RefPoint(*row) for row in zip(self.t_s.tolist(), *vecs, self.yaw_rad.tolist(),
+                                              self.yaw_rate_rad_s.tolist())]
+
 
 @runtime_checkable
 class Trajectory(Protocol):
@@ -52,6 +84,34 @@ class Trajectory(Protocol):
     def sample(self, t_s: ArrayLike) -> RefSample:
         """Evaluate the reference at ``t_s`` (scalar or 1-D array, seconds since its start)."""
         ...
+
+    def point(self, t_s: float) -> RefPoint:
+        """The reference at one time ``t_s`` on plain floats, equal to ``sample(t_s)``."""
+        ...
+
+
+class AxesTrajectory:
+    """sample() and point() of a trajectory written once as ``_axes(t, cos, sin)``: per-axis
+    position, velocity, acceleration and jerk, then heading and its rate, for a float or an
+    array ``t`` with ``cos``/``sin`` from math or numpy."""
+
+    __slots__ = ()
+
+    def _axes(self, t: Any, cos: Callable[[Any], Any], sin: Callable[[Any], Any]
+              ) -> tuple[Any, ...]:
+        raise NotImplementedError
+
+    def sample(self, t_s: ArrayLike) -> RefSample:
+        """Analytic position, velocity, acceleration, jerk and heading at ``t_s``."""
+        t = as_time(t_s)
+        p, v, a, j, yaw, rate = self._axes(t, np.cos, np.sin)
+        return make_sample(t, stack_xyz(*p), stack_xyz(*v), stack_xyz(*a), stack_xyz(*j),
+                           yaw, rate)
+
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats."""
+        t = check_time(t_s)
+        return RefPoint(t, *self._axes(t, math.cos, math.sin))
 
 
 def as_time(t_s: ArrayLike) -> FloatArray:
@@ -132,6 +192,14 @@ def make_sample(
         yaw_rad=np.broadcast_to(yaw, t.shape).astype(float),
         yaw_rate_rad_s=np.broadcast_to(yaw_rate, t.shape).astype(float),
     )
+
+
+def check_time(t_s: float) -> float:
+    """``t_s`` as a finite float (the scalar form of :func:`as_time`)."""
+    t = float(t_s)
+    if not math.isfinite(t):
+        raise ValueError("t_s must be finite")
+    return t
 
 
 def heading_ramp(t: FloatArray, yaw0_rad: float, yaw_rate_rad_s: float) -> tuple[FloatArray, float]:

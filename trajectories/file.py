@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.interpolate import CubicSpline
 
-from trajectories.base import RefSample, as_time, stack_xyz
+from trajectories.base import RefPoint, RefSample, as_time, check_time, stack_xyz
 
 HEADER = ("t", "x", "y", "z", "yaw")
 
@@ -83,3 +83,7 @@ class FileTrajectory:
         vel, acc, jerk = (stack_xyz(di[..., 0], di[..., 1], di[..., 2]) for di in d[1:])
         return RefSample(t, pos, vel, acc, jerk, np.asarray(d[0][..., 3], dtype=float),
                          np.asarray(d[1][..., 3], dtype=float))
+
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats (converted from it: the spline is scipy's)."""
+        return self.sample(check_time(t_s)).point()

@@ -6,16 +6,16 @@ so ``p(0) == start_pos_enu_m`` for any phase.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
-import numpy as np
-from numpy.typing import ArrayLike
-
-from trajectories.base import RefSample, as_time, check_fields, heading_ramp, make_sample, stack_xyz
+from trajectories.base import AxesTrajectory, check_fields, heading_ramp
 
 
 @dataclass(frozen=True, slots=True)
-class Helix:
+class Helix(AxesTrajectory):
     """``p(t) = c + (R cos(w t + phase), R sin(w t + phase), climb * t)`` in ENU metres.
 
     Path speed is ``R * |w| * sqrt(1 + (climb / (R w))**2)``, about 1.5 m/s by default. The
@@ -41,21 +41,19 @@ class Helix:
         """Centre of the circle at ``t = 0`` (the axis passes through it)."""
         x0, y0, z0 = self.start_pos_enu_m
         r, ph = self.radius_m, self.phase_rad
-        return (x0 - r * np.cos(ph), y0 - r * np.sin(ph), z0)
+        return (x0 - r * math.cos(ph), y0 - r * math.sin(ph), z0)
 
-    def sample(self, t_s: ArrayLike) -> RefSample:
-        """Analytic position, velocity, acceleration, jerk and heading at ``t_s``."""
-        t = as_time(t_s)
+    def _axes(self, t: Any, cos: Callable[[Any], Any], sin: Callable[[Any], Any]
+              ) -> tuple[Any, ...]:
+        """The helix per axis, for a float or an array t (AxesTrajectory)."""
         r, w = self.radius_m, self.omega_rad_s
         th = w * t + self.phase_rad
-        c, s = np.cos(th), np.sin(th)
-        zero = np.zeros_like(t)
+        c, s = cos(th), sin(th)
+        cx, cy, cz = self.center_enu_m
+        climb = self.climb_rate_m_s
         rate = w if self.yaw_rate_rad_s is None else self.yaw_rate_rad_s
-        return make_sample(
-            t,
-            np.asarray(self.center_enu_m) + stack_xyz(r * c, r * s, self.climb_rate_m_s * t),
-            stack_xyz(-r * w * s, r * w * c, zero + self.climb_rate_m_s),
-            stack_xyz(-r * w**2 * c, -r * w**2 * s, zero),
-            stack_xyz(r * w**3 * s, -r * w**3 * c, zero),
-            *heading_ramp(t, self.yaw0_rad, rate),
-        )
+        return ((cx + r * c, cy + r * s, cz + climb * t),
+                (-r * w * s, r * w * c, climb),
+                (-r * w**2 * c, -r * w**2 * s, 0.0),
+                (r * w**3 * s, -r * w**3 * c, 0.0),
+                *heading_ramp(t, self.yaw0_rad, rate))

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from numpy.typing import ArrayLike
 
-from trajectories.base import RefSample, as_time, check_fields, make_sample
+from trajectories.base import RefPoint, RefSample, as_time, check_fields, check_time, make_sample
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,3 +24,8 @@ class Hover:
     def sample(self, t_s: ArrayLike) -> RefSample:
         """The constant reference, shaped like ``t_s``."""
         return make_sample(as_time(t_s), self.pos_enu_m, 0.0, 0.0, 0.0, self.yaw_rad, 0.0)
+
+    def point(self, t_s: float) -> RefPoint:
+        """The constant reference on plain floats."""
+        zero = (0.0, 0.0, 0.0)
+        return RefPoint(check_time(t_s), self.pos_enu_m, zero, zero, zero, self.yaw_rad, 0.0)

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from trajectories.base import RefSample, as_time, check_fields, make_sample
+from trajectories.base import RefPoint, RefSample, as_time, check_fields, check_time, make_sample
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,7 +38,7 @@ class Line:
     @property
     def length_m(self) -> float:
         """Distance from start to end."""
-        return float(np.linalg.norm(np.subtract(self.end_pos_enu_m, self.start_pos_enu_m)))
+        return math.dist(self.end_pos_enu_m, self.start_pos_enu_m)
 
     @property
     def duration_s(self) -> float:
@@ -53,3 +54,16 @@ class Line:
         moving = ((t >= 0.0) & (t < self.duration_s))[..., None]
         vel = np.where(moving, delta * (self.speed_m_s / self.length_m), 0.0)
         return make_sample(t, start + frac * delta, vel, 0.0, 0.0, self.yaw_rad, 0.0)
+
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats."""
+        t = check_time(t_s)
+        start, end = self.start_pos_enu_m, self.end_pos_enu_m
+        length = self.length_m
+        duration = length / self.speed_m_s
+        frac = min(max(t / duration, 0.0), 1.0)
+        k = self.speed_m_s / length if 0.0 <= t < duration else 0.0
+        d = (end[0] - start[0], end[1] - start[1], end[2] - start[2])
+        zero = (0.0, 0.0, 0.0)
+        return RefPoint(t, (start[0] + frac * d[0], start[1] + frac * d[1], start[2] + frac * d[2]),
+                        (d[0] * k, d[1] * k, d[2] * k), zero, zero, self.yaw_rad, 0.0)

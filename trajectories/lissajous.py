@@ -5,16 +5,16 @@ Owns the :class:`Lissajous` trajectory.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
-import numpy as np
-from numpy.typing import ArrayLike
-
-from trajectories.base import RefSample, as_time, check_fields, heading_ramp, make_sample, stack_xyz
+from trajectories.base import AxesTrajectory, check_fields, heading_ramp
 
 
 @dataclass(frozen=True, slots=True)
-class Lissajous:
+class Lissajous(AxesTrajectory):
     """Paper Eqs. 34-35, ``x = A sin(a t + omega)``, ``y = B sin(b t)``, with ``t -> k t``.
 
     ``x = cx + A sin(a k t + phase)``, ``y = cy + B sin(b k t)``, ``z = cz`` (ENU metres),
@@ -41,19 +41,16 @@ class Lissajous:
             self, positive=("time_scale",), nonnegative=("amplitude_x_m", "amplitude_y_m")
         )
 
-    def sample(self, t_s: ArrayLike) -> RefSample:
-        """Analytic position, velocity, acceleration, jerk and heading at ``t_s``."""
-        t = as_time(t_s)
+    def _axes(self, t: Any, cos: Callable[[Any], Any], sin: Callable[[Any], Any]
+              ) -> tuple[Any, ...]:
+        """The Lissajous figure per axis, for a float or an array t (AxesTrajectory)."""
         ax, ay = self.amplitude_x_m, self.amplitude_y_m
         wx, wy = self.freq_x * self.time_scale, self.freq_y * self.time_scale
         thx, thy = wx * t + self.phase_rad, wy * t
-        sx, cx, sy, cy = np.sin(thx), np.cos(thx), np.sin(thy), np.cos(thy)
-        zero = np.zeros_like(t)
-        return make_sample(
-            t,
-            np.asarray(self.center_enu_m) + stack_xyz(ax * sx, ay * sy, zero),
-            stack_xyz(ax * wx * cx, ay * wy * cy, zero),
-            stack_xyz(-ax * wx**2 * sx, -ay * wy**2 * sy, zero),
-            stack_xyz(-ax * wx**3 * cx, -ay * wy**3 * cy, zero),
-            *heading_ramp(t, self.yaw0_rad, self.yaw_rate_rad_s),
-        )
+        sx, cx, sy, cy = sin(thx), cos(thx), sin(thy), cos(thy)
+        x0, y0, z0 = self.center_enu_m
+        return ((x0 + ax * sx, y0 + ay * sy, z0 + 0.0),
+                (ax * wx * cx, ay * wy * cy, 0.0),
+                (-ax * wx**2 * sx, -ay * wy**2 * sy, 0.0),
+                (-ax * wx**3 * cx, -ay * wy**3 * cy, 0.0),
+                *heading_ramp(t, self.yaw0_rad, self.yaw_rate_rad_s))

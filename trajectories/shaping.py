@@ -10,11 +10,21 @@ only the base's jerk).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from trajectories.base import RefSample, Trajectory, as_time
+from trajectories.base import RefPoint, RefSample, Trajectory, as_time, check_time
+
+
+def _smootherstep(tau: Any, T: float) -> tuple[Any, ...]:
+    """The ramp clock's polynomials at tau = t / T in [0, 1] (float or array): s (before the
+    ramp's end), its rate 10 tau^3 - 15 tau^4 + 6 tau^5 and the rate's first two derivatives."""
+    return (T * (2.5 * tau**4 - 3 * tau**5 + tau**6),
+            10 * tau**3 - 15 * tau**4 + 6 * tau**5,
+            (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T,
+            (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2)
 
 
 def _ramp_clock(t: np.ndarray, ramp_s: float) -> tuple[np.ndarray, ...]:
@@ -23,12 +33,21 @@ def _ramp_clock(t: np.ndarray, ramp_s: float) -> tuple[np.ndarray, ...]:
     change of that are all continuous, so a warped reference has continuous jerk (no step in the
     attitude setpoints it implies). s = 0 before 0 and t - ramp_s / 2 after ramp_s."""
     T = float(ramp_s)
-    tau = np.clip(t / T, 0.0, 1.0)
-    s = np.where(t >= T, t - T / 2.0, T * (2.5 * tau**4 - 3 * tau**5 + tau**6))
-    s1 = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-    s2 = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
-    s3 = (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2
-    return s, s1, s2, s3
+    s, s1, s2, s3 = _smootherstep(np.clip(t / T, 0.0, 1.0), T)
+    return np.where(t >= T, t - T / 2.0, s), s1, s2, s3
+
+
+def _ramp_clock_point(t: float, ramp_s: float) -> tuple[float, ...]:
+    """_ramp_clock at one time, on plain floats."""
+    T = float(ramp_s)
+    s, s1, s2, s3 = _smootherstep(min(max(t / T, 0.0), 1.0), T)
+    return (t - T / 2.0 if t >= T else s), s1, s2, s3
+
+
+def _chain(v: Any, a: Any, j: Any, s1: Any, s2: Any, s3: Any) -> tuple[Any, Any, Any]:
+    """Velocity, acceleration and jerk of a path (v, a, j along its own clock) played on a clock
+    s(t) with derivatives s1, s2, s3: the chain rule (floats or broadcasting arrays)."""
+    return v * s1, a * s1**2 + v * s2, j * s1**3 + 3 * a * s1 * s2 + v * s3
 
 
 def _warped(base: Trajectory, t: np.ndarray, s: np.ndarray, s1: np.ndarray, s2: np.ndarray,
@@ -36,16 +55,20 @@ def _warped(base: Trajectory, t: np.ndarray, s: np.ndarray, s1: np.ndarray, s2: 
     """base played on the clock s(t), derivatives by the chain rule."""
     b = base.sample(s)
     v1, v2, v3 = (np.asarray(k)[..., None] for k in (s1, s2, s3))
-    return RefSample(
-        t_s=t,
-        pos_enu_m=b.pos_enu_m,
-        vel_enu_m_s=b.vel_enu_m_s * v1,
-        acc_enu_m_s2=b.acc_enu_m_s2 * v1**2 + b.vel_enu_m_s * v2,
-        jerk_enu_m_s3=(b.jerk_enu_m_s3 * v1**3 + 3 * b.acc_enu_m_s2 * v1 * v2
-                       + b.vel_enu_m_s * v3),
-        yaw_rad=b.yaw_rad,
-        yaw_rate_rad_s=np.asarray(b.yaw_rate_rad_s * s1, dtype=float),
-    )
+    vel, acc, jerk = _chain(b.vel_enu_m_s, b.acc_enu_m_s2, b.jerk_enu_m_s3, v1, v2, v3)
+    return RefSample(t, b.pos_enu_m, vel, acc, jerk, b.yaw_rad,
+                     np.asarray(b.yaw_rate_rad_s * s1, dtype=float))
+
+
+def _warped_point(base: Trajectory, t: float, s: float, s1: float, s2: float,
+                  s3: float) -> RefPoint:
+    """_warped at one time, on plain floats."""
+    b = base.point(s)
+    (vx, ax, jx), (vy, ay, jy), (vz, az, jz) = (
+        _chain(v, a, j, s1, s2, s3)
+        for v, a, j in zip(b.vel_enu_m_s, b.acc_enu_m_s2, b.jerk_enu_m_s3))
+    return RefPoint(t, b.pos_enu_m, (vx, vy, vz), (ax, ay, az), (jx, jy, jz), b.yaw_rad,
+                    b.yaw_rate_rad_s * s1)
 
 
 def _retimed(b: RefSample, t: np.ndarray) -> RefSample:
@@ -79,6 +102,13 @@ class SmoothStart:
             return _retimed(self.base.sample(t - self.ramp_s / 2.0), t)
         return _warped(self.base, t, *_ramp_clock(t, self.ramp_s))
 
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats."""
+        t = check_time(t_s)
+        if t >= self.ramp_s:
+            return self.base.point(t - self.ramp_s / 2.0)._replace(t_s=t)
+        return _warped_point(self.base, t, *_ramp_clock_point(t, self.ramp_s))
+
 
 @dataclass(frozen=True, slots=True)
 class SmoothStop:
@@ -110,17 +140,31 @@ class SmoothStop:
         u, u1, u2, u3 = _ramp_clock(np.maximum(t - self.stop_s, 0.0), self.ramp_s)
         return _warped(self.base, t, t - u, 1.0 - u1, -u2, -u3)
 
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats."""
+        t = check_time(t_s)
+        if t <= self.stop_s:
+            return self.base.point(t)
+        u, u1, u2, u3 = _ramp_clock_point(max(t - self.stop_s, 0.0), self.ramp_s)
+        return _warped_point(self.base, t, t - u, 1.0 - u1, -u2, -u3)
+
+
+def _septic_poly(tau: Any, duration_s: float) -> tuple[Any, ...]:
+    """s = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 and its first three time derivatives'
+    polynomials (float or array tau)."""
+    t1, t2, t3 = duration_s, duration_s**2, duration_s**3
+    return (35 * tau**4 - 84 * tau**5 + 70 * tau**6 - 20 * tau**7,
+            (140 * tau**3 - 420 * tau**4 + 420 * tau**5 - 140 * tau**6) / t1,
+            (420 * tau**2 - 1680 * tau**3 + 2100 * tau**4 - 840 * tau**5) / t2,
+            (840 * tau - 5040 * tau**2 + 8400 * tau**3 - 4200 * tau**4) / t3)
+
 
 def _septic(tau: np.ndarray, duration_s: float) -> tuple[np.ndarray, ...]:
-    """s = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 on [0, 1] and its first three time
-    derivatives, all zero at both ends (rest to rest with continuous jerk)."""
+    """s on [0, 1] and its first three time derivatives, all zero at both ends (rest to rest
+    with continuous jerk)."""
     inside = (tau > 0.0) & (tau < 1.0)
-    t1, t2, t3 = duration_s, duration_s**2, duration_s**3
-    s = 35 * tau**4 - 84 * tau**5 + 70 * tau**6 - 20 * tau**7
-    s1 = np.where(inside, (140 * tau**3 - 420 * tau**4 + 420 * tau**5 - 140 * tau**6) / t1, 0.0)
-    s2 = np.where(inside, (420 * tau**2 - 1680 * tau**3 + 2100 * tau**4 - 840 * tau**5) / t2, 0.0)
-    s3 = np.where(inside, (840 * tau - 5040 * tau**2 + 8400 * tau**3 - 4200 * tau**4) / t3, 0.0)
-    return s, s1, s2, s3
+    s, s1, s2, s3 = _septic_poly(tau, duration_s)
+    return s, np.where(inside, s1, 0.0), np.where(inside, s2, 0.0), np.where(inside, s3, 0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,6 +203,22 @@ class Transfer:
                          np.asarray(self.start_yaw_rad + s * dyaw, dtype=float),
                          np.asarray(s1 * dyaw, dtype=float))
 
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats."""
+        t = check_time(t_s)
+        tau = min(max(t / self.duration_s, 0.0), 1.0)
+        s, s1, s2, s3 = _septic_poly(tau, self.duration_s)
+        if not 0.0 < tau < 1.0:
+            s1 = s2 = s3 = 0.0
+        p0, p1 = self.start_pos_enu_m, self.end_pos_enu_m
+        dp = (p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2])
+        y0 = self.start_yaw_rad
+        dyaw = self.end_yaw_rad - y0
+        return RefPoint(t, (p0[0] + s * dp[0], p0[1] + s * dp[1], p0[2] + s * dp[2]),
+                        (s1 * dp[0], s1 * dp[1], s1 * dp[2]),
+                        (s2 * dp[0], s2 * dp[1], s2 * dp[2]),
+                        (s3 * dp[0], s3 * dp[1], s3 * dp[2]), y0 + s * dyaw, s1 * dyaw)
+
 
 @dataclass(frozen=True, slots=True)
 class Shifted:
@@ -180,3 +240,11 @@ class Shifted:
         return RefSample(t, b.pos_enu_m + np.asarray(self.offset_enu_m, dtype=float),
                          b.vel_enu_m_s, b.acc_enu_m_s2, b.jerk_enu_m_s3,
                          b.yaw_rad + self.yaw_offset_rad, b.yaw_rate_rad_s)
+
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats."""
+        t = check_time(t_s)
+        b = self.base.point(t - self.t0_s)
+        (px, py, pz), (ox, oy, oz) = b.pos_enu_m, self.offset_enu_m
+        return RefPoint(t, (px + ox, py + oy, pz + oz), b.vel_enu_m_s, b.acc_enu_m_s2,
+                        b.jerk_enu_m_s3, b.yaw_rad + self.yaw_offset_rad, b.yaw_rate_rad_s)

@@ -13,12 +13,13 @@ drag, while the excursion stays within about a metre.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from trajectories.base import RefSample, as_time, check_fields, make_sample
+from trajectories.base import (RefPoint, RefSample, as_time, check_fields, check_time,
+                               make_sample)
 from trajectories.shaping import Transfer
 
 FloatArray = NDArray[np.float64]
@@ -114,11 +115,8 @@ class Sysid:
         if not moves:
             return make_sample(t, self.pos_enu_m, 0.0, 0.0, 0.0, self.yaw_rad, 0.0)
         if t.ndim == 0:  # the per-control-step case: the move under way or last begun
-            start, move = moves[0]
-            for start_k, move_k in moves:
-                if float(t) >= start_k:
-                    start, move = start_k, move_k
-            return move.sample(float(t) - start)
+            start, move = self._move_at(float(t), moves)
+            return replace(move.sample(float(t) - start), t_s=t)
         out = moves[0][1].sample(t - moves[0][0])
         fields_ = ("pos_enu_m", "vel_enu_m_s", "acc_enu_m_s2", "jerk_enu_m_s3", "yaw_rad",
                    "yaw_rate_rad_s")
@@ -130,6 +128,25 @@ class Sysid:
                 v = getattr(ref, f)
                 values[f] = np.where(later[:, None] if v.ndim == 2 else later, v, values[f])
         return RefSample(t, **values)
+
+    @staticmethod
+    def _move_at(t: float, moves: list[tuple[float, Transfer]]) -> tuple[float, Transfer]:
+        """The move under way at t or last begun (the first before any)."""
+        start, move = moves[0]
+        for start_k, move_k in moves:
+            if t >= start_k:
+                start, move = start_k, move_k
+        return start, move
+
+    def point(self, t_s: float) -> RefPoint:
+        """sample() at one time, on plain floats."""
+        t = check_time(t_s)
+        moves = self._moves()
+        if not moves:
+            zero = (0.0, 0.0, 0.0)
+            return RefPoint(t, self.pos_enu_m, zero, zero, zero, self.yaw_rad, 0.0)
+        start, move = self._move_at(t, moves)
+        return move.point(t - start)._replace(t_s=t)
 
     def segments(self) -> list[tuple[str, float, float]]:
         """(axis, start, end) of each axis's excitation, seconds from the trajectory's start."""
