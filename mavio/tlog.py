@@ -18,6 +18,7 @@ from typing import IO, Any, Generic, TypeVar
 WRITE_PERIOD_S = 0.5  #: written and flushed at least this often: a kill loses about this much
 FLUSH_PERIOD_S = WRITE_PERIOD_S  #: the former name
 CHUNK = 64  #: items handled between two yields of the GIL to the caller's thread
+WAKE_ITEMS = 4096  #: this many queued wakes the writer before its period (bounds the queue)
 YIELD_S = 1e-4  #: a real sleep: sleep(0) does not reliably hand the GIL over
 
 T = TypeVar("T")
@@ -31,8 +32,8 @@ class LogWriteError(OSError):
 class BackgroundWriter(Generic[T]):
     """A queue of items handed to a writer thread, which writes them to `file` in order.
 
-    put() is a deque append (thread-safe, no lock). Every `period_s` (and at close) the thread
-    takes the queued items in chunks, passes each chunk to `absorb` (an in-memory copy; under
+    put() is a deque append (thread-safe, no lock). Every `period_s`, when WAKE_ITEMS are
+    queued, and at close the thread takes the queued items in chunks, passes each chunk to `absorb` (an in-memory copy; under
     `lock`, so readers can `sync()`), then to `write(file, chunk)`; then it flushes the file.
     The first exception of absorb/write/flush/close is kept, stops further writing (items are
     still absorbed) and is raised by close() as LogWriteError naming the file.
@@ -51,12 +52,16 @@ class BackgroundWriter(Generic[T]):
         self._period_s = period_s
         self._items: deque[T] = deque()
         self._held: list[T] = []  # absorbed by sync(), not yet written
-        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._stopping = False
         self._thread: threading.Thread | None = None
         self._closed = False
 
     def put(self, item: T) -> None:
-        self._items.append(item)
+        q = self._items
+        q.append(item)
+        if len(q) == WAKE_ITEMS:
+            self._wake.set()
         if self._thread is None and not self._closed:
             self._start()
 
@@ -82,7 +87,11 @@ class BackgroundWriter(Generic[T]):
         return items if self._write is not None and self.error is None else []
 
     def _run(self) -> None:
-        while not self._stop.wait(self._period_s):
+        while True:
+            self._wake.wait(self._period_s)
+            self._wake.clear()
+            if self._stopping:
+                break
             self._cycle(yielding=True)
         self._cycle(yielding=False)
 
@@ -118,7 +127,8 @@ class BackgroundWriter(Generic[T]):
         with self.lock:
             thread = self._thread
         if thread is not None:
-            self._stop.set()
+            self._stopping = True
+            self._wake.set()
             thread.join()
         else:
             self._cycle(yielding=False)

@@ -1,6 +1,6 @@
 """Per-flight outputs: a CSV of every control step (formatted and written off the control step by
-a writer thread, flushed at least every 0.5 s), the compact in-memory record of the flight, the
-summary JSON and the plots. Owns the summary's figures (DESIGN.md section 9)."""
+a writer thread, flushed at least every 0.5 s), the compact in-memory record of the flight and
+the summary JSON. Owns the summary's figures (DESIGN.md section 9)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import csv
 import functools
 import io
 import json
-from array import array
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import IO, Any
@@ -23,6 +22,7 @@ from quadmodel import state as S
 FloatArray = NDArray[np.float64]
 TRACK_PHASE = "track"  #: the phase the summary's tracking figures are on
 PLOT_ROWS = 50_000  #: rows of the full record kept; longer flights keep every k-th row
+CHUNK_ROWS = 4096  #: rows a record column allocates at a time
 
 COLUMNS = (["t_s", "phase"] + [f"x_{n}" for n in S.STATE_NAMES]
            + [f"ref_{n}" for n in S.STATE_NAMES] + [f"u{i}" for i in range(1, 5)]
@@ -59,8 +59,56 @@ def _write_rows(file: IO[str], rows: list[Row]) -> None:
                                     *r[6], r[7], int(r[8]), r[9]) for r in rows]))
 
 
+class Column:
+    """A growing column of rows of `width` values, in fixed chunks of CHUNK_ROWS rows.
+
+    Each chunk is allocated once (its pages become resident as they are filled), so growing
+    never copies nor leaves freed blocks behind. len(), [i] and iteration as a sequence of
+    values (width 1); np.array(column) gives a copy, shape (n,) or (n, width).
+    """
+
+    def __init__(self, width: int = 1, dtype: Any = np.float64) -> None:
+        self.width, self.dtype = width, np.dtype(dtype)
+        self._chunks: list[np.ndarray] = []
+        self._n = 0
+
+    def extend(self, values: np.ndarray) -> None:
+        done, m = 0, len(values)
+        while done < m:
+            at = self._n % CHUNK_ROWS
+            if at == 0:
+                shape = (CHUNK_ROWS,) if self.width == 1 else (CHUNK_ROWS, self.width)
+                self._chunks.append(np.empty(shape, self.dtype))
+            k = min(m - done, CHUNK_ROWS - at)
+            self._chunks[-1][at:at + k] = values[done:done + k]
+            done += k
+            self._n += k
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> Any:
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError("column index out of range")
+        return self._chunks[i // CHUNK_ROWS][i % CHUNK_ROWS].item()
+
+    def __iter__(self) -> Any:
+        return iter(self.__array__().tolist())
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        shape = (0,) if self.width == 1 else (0, self.width)
+        out = (np.concatenate(self._chunks)[:self._n] if self._chunks
+               else np.empty(shape, self.dtype))
+        return out if dtype is None else out.astype(dtype, copy=False)
+
+    def nbytes(self) -> int:
+        return self._n * self.width * self.dtype.itemsize
+
+
 class FlightRecord:
-    """The flight kept in memory for the summary and the plots, in flat float64 arrays.
+    """The flight kept in memory for the summary and the plots, in float64 columns.
 
     Every row: t_s, latency_us (8 bytes each) and a phase code (1 byte). Every track-phase row:
     the tracked states (x, y, z, psi) of x and x_ref (64 bytes) -- all the summary needs, at
@@ -70,13 +118,13 @@ class FlightRecord:
     """
 
     def __init__(self) -> None:
-        self.t_s = array("d")
-        self.latency_us = array("d")
-        self.phase_code = array("B")
+        self.t_s = Column()
+        self.latency_us = Column()
+        self.phase_code = Column(dtype=np.uint8)
         self.phases: list[str] = []  #: code -> phase name
-        self.track = array("d")  #: per track row: x[TRACKED], x_ref[TRACKED]
-        self.full = array("d")  #: per kept row: t, x, x_ref, u
-        self.full_phase = array("B")
+        self.track = Column(8)  #: per track row: x[TRACKED], x_ref[TRACKED]
+        self.full = Column(_WIDTH)  #: per kept row: t, x, x_ref, u
+        self.full_phase = Column(dtype=np.uint8)
         self.stride = 1  #: the full rows are those whose index is a multiple of this
         self._codes: dict[str, int] = {}
 
@@ -97,50 +145,49 @@ class FlightRecord:
         codes = np.array([self._code(r[1]) for r in rows], dtype=np.uint8)
         x = np.array([r[2] for r in rows], dtype=np.float64).reshape(m, 12)
         x_ref = np.array([r[3] for r in rows], dtype=np.float64).reshape(m, 12)
-        self.t_s.frombytes(t.tobytes())
-        self.latency_us.frombytes(np.array([r[9] for r in rows], dtype=np.float64).tobytes())
-        self.phase_code.frombytes(codes.tobytes())
+        self.t_s.extend(t)
+        self.latency_us.extend(np.array([r[9] for r in rows], dtype=np.float64))
+        self.phase_code.extend(codes)
         track = codes == self._code(TRACK_PHASE)
         if track.any():
-            self.track.frombytes(np.hstack([x[track][:, _TRACKED],
-                                            x_ref[track][:, _TRACKED]]).tobytes())
+            self.track.extend(np.hstack([x[track][:, _TRACKED], x_ref[track][:, _TRACKED]]))
         keep = np.arange(n0, n0 + m) % self.stride == 0
         if keep.any():
             u = np.array([r[4] for r in rows], dtype=np.float64).reshape(m, 4)
-            self.full.frombytes(np.column_stack([t, x, x_ref, u])[keep].tobytes())
-            self.full_phase.frombytes(codes[keep].tobytes())
+            self.full.extend(np.column_stack([t, x, x_ref, u])[keep])
+            self.full_phase.extend(codes[keep])
         while len(self.full_phase) > PLOT_ROWS:
             self._decimate()
 
     def _decimate(self) -> None:
         """Keep every other full row: those whose index is a multiple of twice the stride."""
-        rows = np.frombuffer(self.full, dtype=np.float64).reshape(-1, _WIDTH)[::2].copy()
-        codes = np.frombuffer(self.full_phase, dtype=np.uint8)[::2].copy()
-        self.full, self.full_phase = array("d", rows.tobytes()), array("B", codes.tobytes())
+        rows, codes = np.array(self.full)[::2], np.array(self.full_phase)[::2]
+        self.full, self.full_phase = Column(_WIDTH), Column(dtype=np.uint8)
+        self.full.extend(rows)
+        self.full_phase.extend(codes)
         self.stride *= 2
 
     def arrays(self, phase: str | None) -> tuple[FloatArray, FloatArray, FloatArray,
                                                  FloatArray]:
         """(t, x, x_ref, u) of one phase, or of all rows if None (copies)."""
         if self.stride > 1 and phase == TRACK_PHASE:  # every row, the summary's columns only
-            mask = np.frombuffer(self.phase_code, dtype=np.uint8) == self._code(phase)
-            t = np.frombuffer(self.t_s, dtype=np.float64)[mask]
-            tracked = np.frombuffer(self.track, dtype=np.float64).reshape(-1, 8)
+            t = np.array(self.t_s)[np.array(self.phase_code) == self._code(phase)]
+            tracked = np.array(self.track)
             x, x_ref = np.full((len(t), 12), np.nan), np.full((len(t), 12), np.nan)
             x[:, _TRACKED], x_ref[:, _TRACKED] = tracked[:, :4], tracked[:, 4:]
             return t, x, x_ref, np.full((len(t), 4), np.nan)
-        full = np.frombuffer(self.full, dtype=np.float64).reshape(-1, _WIDTH)
+        full = np.array(self.full)
         if phase is not None:
-            full = full[np.frombuffer(self.full_phase, dtype=np.uint8) == self._code(phase)]
+            full = full[np.array(self.full_phase) == self._code(phase)]
         if not len(full):
             return np.zeros(0), np.zeros((0, 12)), np.zeros((0, 12)), np.zeros((0, 4))
         return (full[:, 0].copy(), full[:, 1:13].copy(), full[:, 13:25].copy(),
                 full[:, 25:29].copy())
 
     def nbytes(self) -> int:
-        """Bytes held by the record's arrays (without their over-allocation)."""
-        return sum(a.itemsize * len(a) for a in (self.t_s, self.latency_us, self.phase_code,
-                                                 self.track, self.full, self.full_phase))
+        """Bytes of the values held (the last chunk of each column is filled as it grows)."""
+        return sum(c.nbytes() for c in (self.t_s, self.latency_us, self.phase_code,
+                                         self.track, self.full, self.full_phase))
 
 
 class FlightLog:

@@ -286,17 +286,8 @@ def test_record_memory_per_row_is_bounded() -> None:
 
 
 def _children(pid: int) -> list[int]:
-    """The processes whose parent is pid."""
-    out = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                stat = Path(f"/proc/{entry}/stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(entry))
-    return out
+    """The processes that pid's main thread started (the kernel's list)."""
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
 
 
 def _complete_rows(path: Path) -> list[list[str]]:
