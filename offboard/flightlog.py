@@ -87,7 +87,9 @@ class Column:
     def __len__(self) -> int:
         return self._n
 
-    def __getitem__(self, i: int) -> Any:
+    def __getitem__(self, i: int | slice) -> Any:
+        if isinstance(i, slice):
+            return self.__array__()[i].tolist()
         if i < 0:
             i += self._n
         if not 0 <= i < self._n:
@@ -98,9 +100,9 @@ class Column:
         return iter(self.__array__().tolist())
 
     def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        n, chunks = self._n, list(self._chunks)  # n first: its rows are written (a writer)
         shape = (0,) if self.width == 1 else (0, self.width)
-        out = (np.concatenate(self._chunks)[:self._n] if self._chunks
-               else np.empty(shape, self.dtype))
+        out = np.concatenate(chunks)[:n] if chunks else np.empty(shape, self.dtype)
         return out if dtype is None else out.astype(dtype, copy=False)
 
     def nbytes(self) -> int:

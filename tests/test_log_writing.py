@@ -227,10 +227,12 @@ def assert_arrays_equal(got: tuple[np.ndarray, ...], want: tuple[np.ndarray, ...
 
 
 def test_record_arrays_equal_the_former_ones(tmp_path: Path) -> None:
-    rows = make_rows(2000, seed=5)
+    rows = make_rows(4500, seed=5)  # more than a column's chunk (CHUNK_ROWS)
     log = FlightLog(None)
     fill(log, rows)
-    assert len(log.record.t_s) == 2000 and log.record.t_s[7] == rows[7][0]  # read live
+    t_s = log.record.t_s  # read live
+    assert len(t_s) == 4500 and t_s[7] == rows[7][0] and t_s[-1] == rows[-1][0]
+    assert t_s[4090:4100] == [r[0] for r in rows[4090:4100]] == list(t_s)[4090:4100]
     for phase in (None, *PHASES, "land"):
         assert_arrays_equal(log.arrays(phase), reference_arrays(rows, phase))
     log.close()
@@ -241,6 +243,7 @@ def test_record_arrays_equal_the_former_ones(tmp_path: Path) -> None:
 def test_long_flights_keep_every_kth_row_and_the_exact_summary(
         n: int, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(fl, "PLOT_ROWS", 100)
+    monkeypatch.setattr(fl, "CHUNK_ROWS", 7)  # every column over many chunks
     phases = ["takeoff"] * (n // 10) + ["track"] * (n - n // 5) + ["hold"] * (n // 10)
     rows = make_rows(len(phases), seed=n, phases=phases, wild=False)  # summaries compare with ==
     log = FlightLog(None)
