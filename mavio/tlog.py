@@ -33,8 +33,9 @@ class BackgroundWriter(Generic[T]):
     """A queue of items handed to a writer thread, which writes them to `file` in order.
 
     put() is a deque append (thread-safe, no lock). Every `period_s`, when WAKE_ITEMS are
-    queued, and at close the thread takes the queued items in chunks, passes each chunk to `absorb` (an in-memory copy; under
-    `lock`, so readers can `sync()`), then to `write(file, chunk)`; then it flushes the file.
+    queued and at close, the thread takes the queued items in chunks, passes each chunk to
+    `absorb` (an in-memory copy; under `lock`, so readers can `sync()`), then to
+    `write(file, chunk)`, yielding the GIL between chunks; then it flushes the file.
     The first exception of absorb/write/flush/close is kept, stops further writing (items are
     still absorbed) and is raised by close() as LogWriteError naming the file.
     """
@@ -79,7 +80,7 @@ class BackgroundWriter(Generic[T]):
             self._held.extend(self._take(len(self._items)))
 
     def _take(self, n: int) -> list[T]:
-        """(lock held) Pop and absorb up to n items; return them, if they are still to be written."""
+        """(lock held) Pop and absorb up to n items; return those still to be written."""
         q = self._items
         items = [q.popleft() for _ in range(min(n, len(q)))]
         if items and self._absorb is not None:
@@ -87,13 +88,16 @@ class BackgroundWriter(Generic[T]):
         return items if self._write is not None and self.error is None else []
 
     def _run(self) -> None:
-        while True:
-            self._wake.wait(self._period_s)
-            self._wake.clear()
-            if self._stopping:
-                break
-            self._cycle(yielding=True)
-        self._cycle(yielding=False)
+        try:
+            while True:
+                self._wake.wait(self._period_s)
+                self._wake.clear()
+                if self._stopping:
+                    break
+                self._cycle(yielding=True)
+            self._cycle(yielding=False)
+        except BaseException as exc:  # kept for close(), as the writes' own errors
+            self.error = self.error or exc
 
     def _cycle(self, yielding: bool) -> None:
         """Write what is queued at the start of the cycle (in chunks), then flush."""

@@ -65,7 +65,8 @@ def reference_arrays(rows: list[tuple[Any, ...]], phase: str | None) -> tuple[np
     idx = [i for i, r in enumerate(rows) if phase is None or r[1] == phase]
     if not idx:
         return np.zeros(0), np.zeros((0, 12)), np.zeros((0, 12)), np.zeros((0, 4))
-    return (np.asarray([r[0] for r in rows])[idx], np.asarray([np.asarray(r[2]) for r in rows])[idx],
+    return (np.asarray([r[0] for r in rows])[idx],
+            np.asarray([np.asarray(r[2]) for r in rows])[idx],
             np.asarray([np.asarray(r[3]) for r in rows])[idx],
             np.asarray([np.asarray(r[4]) for r in rows])[idx])
 
