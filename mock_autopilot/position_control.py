@@ -88,9 +88,29 @@ def body_z_to_attitude(body_z: Vec3, yaw_sp: float) -> Quat:
     nx = math.sqrt(xx * xx + xy * xy + xz * xz)
     xx, xy, xz = xx / nx, xy / nx, xz / nx
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    rot = np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
-    w, x, y, z = frames.quat_from_rot(rot).tolist()
-    return (w, x, y, z)
+    return _quat_from_rot(((xx, yx, zx), (xy, yy, zy), (xz, yz, zz)))
+
+
+def _quat_from_rot(m: tuple[Vec3, Vec3, Vec3]) -> Quat:
+    """frames.quat_from_rot on a row-major 3x3 of floats: Shepperd's method, w >= 0."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s]
+    else:
+        diag = (m00, m11, m22)
+        i = diag.index(max(diag))  # the first largest, as numpy's argmax
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(1.0 + m[i][i] - m[j][j] - m[k][k])
+        q = [(m[k][j] - m[j][k]) / s, 0.0, 0.0, 0.0]
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j][i] + m[i][j]) / s
+        q[1 + k] = (m[k][i] + m[i][k]) / s
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (w, x, y, z) if w >= 0.0 else (-w, -x, -y, -z)
 
 
 class PositionControl:
@@ -117,15 +137,17 @@ class PositionControl:
 
     def velocity_setpoint(self, pos: Vec3, sp: PositionSetpoint) -> Vec3:
         """PositionControl::_positionControl: P on position plus the velocity feed-forward."""
-        vp = [(sp.pos[k] - pos[k]) * self._kp[k] for k in range(3)]  # NaN where unset
-        vsp = [_add_if_not_nan(sp.vel[k], vp[k]) for k in range(3)]
-        vp = [v if math.isfinite(v) else 0.0 for v in vp]
-        if math.isfinite(vsp[0]) and math.isfinite(vsp[1]):
-            vsp[0], vsp[1] = _constrain_xy((vp[0], vp[1]), (vsp[0] - vp[0], vsp[1] - vp[1]),
-                                           self.gains.mpc_xy_vel_max_m_s)
-        if math.isfinite(vsp[2]):
-            vsp[2] = min(max(vsp[2], -sp.lim_up), sp.lim_down)
-        return (vsp[0], vsp[1], vsp[2])
+        kx, ky, kz = self._kp
+        (px, py, pz), (sx, sy, sz), (fx, fy, fz) = pos, sp.pos, sp.vel
+        vx, vy, vz = (sx - px) * kx, (sy - py) * ky, (sz - pz) * kz  # NaN where unset
+        wx, wy, wz = _add_if_not_nan(fx, vx), _add_if_not_nan(fy, vy), _add_if_not_nan(fz, vz)
+        isfinite = math.isfinite
+        if isfinite(wx) and isfinite(wy):
+            vx, vy = vx if isfinite(vx) else 0.0, vy if isfinite(vy) else 0.0
+            wx, wy = _constrain_xy((vx, vy), (wx - vx, wy - vy), self.gains.mpc_xy_vel_max_m_s)
+        if isfinite(wz):
+            wz = min(max(wz, -sp.lim_up), sp.lim_down)
+        return (wx, wy, wz)
 
     def thrust(self, vel_sp: Vec3, vel: Vec3, acc: Vec3, acc_ff: Vec3, dt_s: float,
                hover: float, thr_min: float, integrate: bool) -> Vec3:
@@ -133,43 +155,49 @@ class PositionControl:
         g, gn = self.gains, self.g
         vi = self.vel_int
         vi[2] = min(max(vi[2], -gn), gn)
-        err = [vel_sp[k] - vel[k] for k in range(3)]
-        acc_sp = []
-        for k in range(3):
-            a = _add_if_not_nan(acc_ff[k], err[k] * self._kvp[k] + vi[k] - acc[k] * self._kvd[k])
-            acc_sp.append(a if math.isfinite(a) else 0.0)
+        isfinite = math.isfinite
+        ex, ey, ez = vel_sp[0] - vel[0], vel_sp[1] - vel[1], vel_sp[2] - vel[2]
+        (px, py, pz), (dx, dy, dz) = self._kvp, self._kvd
+        ax = _add_if_not_nan(acc_ff[0], ex * px + vi[0] - acc[0] * dx)
+        ay = _add_if_not_nan(acc_ff[1], ey * py + vi[1] - acc[1] * dy)
+        az = _add_if_not_nan(acc_ff[2], ez * pz + vi[2] - acc[2] * dz)
+        ax, ay, az = ax if isfinite(ax) else 0.0, ay if isfinite(ay) else 0.0, \
+            az if isfinite(az) else 0.0
         # acceleration -> tilt-limited body z and collective thrust (hover thrust makes g)
-        bz = (-acc_sp[0], -acc_sp[1], gn)
-        n = math.sqrt(bz[0] * bz[0] + bz[1] * bz[1] + bz[2] * bz[2])
-        bz = _limit_tilt((bz[0] / n, bz[1] / n, bz[2] / n), g.mpc_tiltmax_air_rad)
-        coll = acc_sp[2] * (hover / gn) - hover
-        coll = min(coll / bz[2], -thr_min)
-        thr = [bz[0] * coll, bz[1] * coll, bz[2] * coll]
+        bx, by, bz = -ax, -ay, gn
+        n = math.sqrt(bx * bx + by * by + bz * bz)
+        bx, by, bz = _limit_tilt((bx / n, by / n, bz / n), g.mpc_tiltmax_air_rad)
+        coll = az * (hover / gn) - hover
+        coll = min(coll / bz, -thr_min)
+        tx, ty, tz = bx * coll, by * coll, bz * coll
         # anti-windup in z
         thr_max = g.mpc_thr_max
-        if (thr[2] >= -thr_min and err[2] >= 0.0) or (thr[2] <= -thr_max and err[2] <= 0.0):
-            err[2] = 0.0
+        if (tz >= -thr_min and ez >= 0.0) or (tz <= -thr_max and ez <= 0.0):
+            ez = 0.0
         # vertical first, keeping a horizontal margin
-        thr_xy = math.hypot(thr[0], thr[1])
+        thr_xy = math.hypot(tx, ty)
         margin = min(thr_xy, g.mpc_thr_xy_marg)
-        thr[2] = max(thr[2], -math.sqrt(thr_max * thr_max - margin * margin))
-        xy_left = thr_max * thr_max - thr[2] * thr[2]
+        tz = max(tz, -math.sqrt(thr_max * thr_max - margin * margin))
+        xy_left = thr_max * thr_max - tz * tz
         thr_xy_max = math.sqrt(xy_left) if xy_left > 0.0 else 0.0
         if thr_xy > thr_xy_max:
-            thr[0], thr[1] = thr[0] / thr_xy * thr_xy_max, thr[1] / thr_xy * thr_xy_max
+            tx, ty = tx / thr_xy * thr_xy_max, ty / thr_xy * thr_xy_max
         # tracking anti-windup in xy (Rundqwist 1990, as PX4)
         per_thrust = gn / hover
-        px, py = thr[0] * per_thrust, thr[1] * per_thrust
-        ax, ay = acc_sp[0], acc_sp[1]
-        lx, ly = (px, py) if ax * ax + ay * ay > px * px + py * py else (ax, ay)
-        arw = 2.0 / self._kvp[0] if self._kvp[0] > 0.0 else 0.0
-        err[0] -= arw * (ax - lx)
-        err[1] -= arw * (ay - ly)
+        qx, qy = tx * per_thrust, ty * per_thrust
+        lx, ly = (qx, qy) if ax * ax + ay * ay > qx * qx + qy * qy else (ax, ay)
+        arw = 2.0 / px if px > 0.0 else 0.0
+        ex -= arw * (ax - lx)
+        ey -= arw * (ay - ly)
         if integrate:
-            for j in range(3):
-                if math.isfinite(err[j]):
-                    vi[j] += err[j] * self._kvi[j] * dt_s
-        return (thr[0], thr[1], thr[2])
+            ix, iy, iz = self._kvi
+            if isfinite(ex):
+                vi[0] += ex * ix * dt_s
+            if isfinite(ey):
+                vi[1] += ey * iy * dt_s
+            if isfinite(ez):
+                vi[2] += ez * iz * dt_s
+        return (tx, ty, tz)
 
 
 

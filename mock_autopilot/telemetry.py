@@ -22,11 +22,14 @@ from mavio.messages import MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_ver
 from mavio.px4 import PX4_ONBOARD_RATES_HZ
 from mock_autopilot.flight import AttitudeTarget, FlightState
 from mock_autopilot.vehicle import ACCEPTED, DENIED, FAILED, Vehicle
-from quadmodel import frames
 
 M = mavlink2
 EARTH_RADIUS_M = 6371000.0  #: PX4 CONSTANTS_RADIUS_OF_EARTH
-MAG_NED_GAUSS = np.array([0.21, 0.01, 0.43])  #: about Zurich (SIH's default location)
+MAG_NED_GAUSS_FLOATS = (0.21, 0.01, 0.43)  #: about Zurich (SIH's default location)
+MAG_NED_GAUSS = np.array(MAG_NED_GAUSS_FLOATS)
+#: ODOMETRY's covariances: 1e-4 on the diagonal of the upper triangle, NaN (unknown) elsewhere
+_ODOMETRY_COVARIANCE = tuple(1e-4 if i in (0, 6, 11, 15, 18, 20) else math.nan
+                             for i in range(21))
 UINT16_MAX = 65535
 
 DEFAULT_RATES_HZ = PX4_ONBOARD_RATES_HZ
@@ -147,19 +150,24 @@ class Streams:
         """The messages due at sim time t_s (at most one per stream per call)."""
         out: list[Any] = []
         tel = self.telemetry
+        builders = tel._builders
         state = tel.vehicle.state
         soonest = math.inf
         for stream in self.streams.values():
-            if stream.interval_s is None:
+            interval = stream.interval_s
+            if interval is None:
                 continue
-            if stream.next_due_s <= t_s:
-                msg = tel._builders[stream.msg_id](state, t_s)
+            due = stream.next_due_s
+            if due <= t_s:
+                msg = builders[stream.msg_id](state, t_s)
                 if msg is not None:
                     out.append(msg)
-                stream.next_due_s += stream.interval_s
-                if stream.next_due_s <= t_s:  # fell behind: do not burst to catch up
-                    stream.next_due_s = t_s + stream.interval_s
-            soonest = min(soonest, stream.next_due_s)
+                due += interval
+                if due <= t_s:  # fell behind: do not burst to catch up
+                    due = t_s + interval
+                stream.next_due_s = due
+            if due < soonest:
+                soonest = due
         self.next_due_s = soonest
         return out
 
@@ -196,7 +204,10 @@ class Telemetry:
             M.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
         }
         self._att_of: FlightState | None = None
-        self._att: tuple[np.ndarray, float, float, float] = (np.eye(3), 0.0, 0.0, 0.0)
+        self._att: tuple[Rot, float, float, float] = (((1.0, 0.0, 0.0),) * 3, 0.0, 0.0, 0.0)
+        self._floats_of: FlightState | None = None
+        self._floats: _StateFloats = ((0.0,) * 3, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0), (0.0,) * 3,
+                                      (0.0,) * 3)
         #: the primary link's streams; ``current`` is the link whose request is being handled
         self.primary = Streams(self, DEFAULT_RATES_HZ if rates_hz is None else rates_hz)
         self.current = self.primary
@@ -226,13 +237,32 @@ class Telemetry:
     def can_build(self, msg_id: int) -> bool:
         return msg_id in self._builders
 
-    def _attitude_of(self, s: FlightState) -> tuple[np.ndarray, float, float, float]:
-        """(R_ned_frd, roll, pitch, yaw) of a state, computed once per state."""
+    def _attitude_of(self, s: FlightState) -> tuple[Rot, float, float, float]:
+        """(R_ned_frd as rows, roll, pitch, yaw) of a state, computed once per state:
+        frames.rot_from_quat and frames.euler_from_rot on floats."""
         if s is not self._att_of:
-            rot = frames.rot_from_quat(s.q_ned_frd)
-            self._att = (rot, *frames.euler_from_rot(rot))
+            w, x, y, z = self._floats_of_state(s)[2]
+            n = math.sqrt(w * w + x * x + y * y + z * z)
+            if not math.isfinite(n) or n < 1e-9:
+                raise ValueError(f"quaternion must be finite and non-zero, got {[w, x, y, z]}")
+            w, x, y, z = w / n, x / n, y / n, z / n
+            r20 = 2 * (x * z - w * y)
+            rot = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+                   (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+                   (r20, 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+            pitch = -math.asin(max(-1.0, min(1.0, r20)))
+            self._att = (rot, math.atan2(rot[2][1], rot[2][2]), pitch,
+                         math.atan2(rot[1][0], rot[0][0]))
             self._att_of = s
         return self._att
+
+    def _floats_of_state(self, s: FlightState) -> _StateFloats:
+        """(pos, vel, q, rates, specific force) of a state as floats, once per state."""
+        if s is not self._floats_of:
+            self._floats = (_floats(s.pos_ned_m), _floats(s.vel_ned_m_s), _floats(s.q_ned_frd),
+                            _floats(s.rates_frd_rad_s), _floats(s.specific_force_frd_m_s2))
+            self._floats_of = s
+        return self._floats
 
     # -- output -----------------------------------------------------------------------------
 
@@ -320,28 +350,31 @@ class Telemetry:
     def _attitude(self, s: FlightState, t: float) -> Any:
         t = _sampled(s, t)
         _, roll, pitch, yaw = self._attitude_of(s)
-        r = s.rates_frd_rad_s
+        r = self._floats_of_state(s)[3]
         return M.MAVLink_attitude_message(_ms(t), roll, pitch, yaw, r[0], r[1], r[2])
 
     def _attitude_quaternion(self, s: FlightState, t: float) -> Any:
         t = _sampled(s, t)
-        q, r = s.q_ned_frd, s.rates_frd_rad_s
+        _, _, q, r, _ = self._floats_of_state(s)
         return M.MAVLink_attitude_quaternion_message(
             _ms(t), q[0], q[1], q[2], q[3], r[0], r[1], r[2], [0.0, 0.0, 0.0, 0.0])
 
     def _highres_imu(self, s: FlightState, t: float) -> Any:
-        mag_frd = self._attitude_of(s)[0].T @ MAG_NED_GAUSS
-        alt = self.origin.alt_amsl_m - float(s.pos_ned_m[2])
+        (r0, r1, r2) = self._attitude_of(s)[0]
+        m0, m1, m2 = MAG_NED_GAUSS_FLOATS  # R^T mag
+        mag_frd = (r0[0] * m0 + r1[0] * m1 + r2[0] * m2, r0[1] * m0 + r1[1] * m1 + r2[1] * m2,
+                   r0[2] * m0 + r1[2] * m1 + r2[2] * m2)
+        p, _, _, g, a = self._floats_of_state(s)
+        alt = self.origin.alt_amsl_m - p[2]
         pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
-        a, g = s.specific_force_frd_m_s2, s.rates_frd_rad_s
         return M.MAVLink_highres_imu_message(
             _us(t), a[0], a[1], a[2], g[0], g[1], g[2], mag_frd[0], mag_frd[1], mag_frd[2],
             pressure_hpa, 0.0, alt, 25.0, 0x1BFF, 0)
 
     def _global_position_int(self, s: FlightState, t: float) -> Any:
-        lat, lon, alt = self.origin.geodetic(s.pos_ned_m)
-        rel = float(self.vehicle.home_pos_ned_m[2] - s.pos_ned_m[2])
-        v = s.vel_ned_m_s
+        p, v, _, _, _ = self._floats_of_state(s)
+        lat, lon, alt = self.origin.geodetic(p)
+        rel = float(self.vehicle.home_pos_ned_m[2]) - p[2]
         hdg = _clamp_int((math.degrees(self._attitude_of(s)[3]) % 360.0) * 100.0, 0, 35999)
         return M.MAVLink_global_position_int_message(
             _ms(t), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
@@ -350,17 +383,13 @@ class Telemetry:
 
     def _local_position_ned(self, s: FlightState, t: float) -> Any:
         t = _sampled(s, t)
-        p, v = s.pos_ned_m, s.vel_ned_m_s
+        p, v, _, _, _ = self._floats_of_state(s)
         return M.MAVLink_local_position_ned_message(_ms(t), p[0], p[1], p[2], v[0], v[1], v[2])
 
     def _odometry(self, s: FlightState, t: float) -> Any:
         t = _sampled(s, t)
-        p, v, q, r = s.pos_ned_m, s.vel_ned_m_s, s.q_ned_frd, s.rates_frd_rad_s
-        pose_cov = [math.nan] * 21
-        vel_cov = [math.nan] * 21
-        for i in (0, 6, 11, 15, 18, 20):
-            pose_cov[i] = 1e-4
-            vel_cov[i] = 1e-4
+        p, v, q, r, _ = self._floats_of_state(s)
+        pose_cov, vel_cov = list(_ODOMETRY_COVARIANCE), list(_ODOMETRY_COVARIANCE)
         # PX4 v1.14+ (mavlink_odometry.hpp): frame LOCAL_NED with a heading reference, else
         # LOCAL_FRD; reset_counter is the sum of EKF2's position and heading reset counters
         frame = M.MAV_FRAME_LOCAL_NED if s.heading_valid else M.MAV_FRAME_LOCAL_FRD
@@ -370,10 +399,10 @@ class Telemetry:
             s.reset_counter & 0xFF, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
 
     def _gps_raw_int(self, s: FlightState, t: float) -> Any:
-        lat, lon, alt = self.origin.geodetic(s.pos_ned_m)
-        v = s.vel_ned_m_s
-        speed = math.hypot(float(v[0]), float(v[1]))
-        cog = _clamp_int(math.degrees(math.atan2(float(v[1]), float(v[0])) % (2 * math.pi))
+        p, v, _, _, _ = self._floats_of_state(s)
+        lat, lon, alt = self.origin.geodetic(p)
+        speed = math.hypot(v[0], v[1])
+        cog = _clamp_int(math.degrees(math.atan2(v[1], v[0]) % (2 * math.pi))
                          * 100.0, 0, 35999) if speed > 0.2 else 65535
         return M.MAVLink_gps_raw_int_message(
             _us(t), M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
@@ -387,7 +416,7 @@ class Telemetry:
         return M.MAVLink_timesync_message(_ns(self.vehicle.t_s), ts1)
 
     def _altitude(self, s: FlightState, t: float) -> Any:
-        z = float(s.pos_ned_m[2])
+        z = self._floats_of_state(s)[0][2]
         amsl = self.origin.alt_amsl_m - z
         rel = float(self.vehicle.home_pos_ned_m[2]) - z
         return M.MAVLink_altitude_message(_us(t), amsl, amsl, -z, rel, math.nan, max(-z, 0.0))
@@ -446,6 +475,15 @@ class Telemetry:
         return M.MAVLink_autopilot_version_message(
             CAPABILITIES, FLIGHT_SW_VERSION, FLIGHT_SW_VERSION, 0, 0, [0] * 8, [0] * 8,
             [0] * 8, 0, 0, 0x4D4F434B00000000 | self.sysid, [0] * 18)
+
+
+Rot = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+_StateFloats = tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...], tuple[float, ...],
+                     tuple[float, ...]]
+
+
+def _floats(v: Any) -> tuple[float, ...]:
+    return tuple(v.tolist()) if isinstance(v, np.ndarray) else tuple(float(x) for x in v)
 
 
 def _sampled(s: FlightState, t_s: float) -> float:

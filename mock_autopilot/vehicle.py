@@ -45,6 +45,8 @@ MODE_NAMES = {Px4Mode.MANUAL: "Manual", Px4Mode.ALTCTL: "Altitude", Px4Mode.POSC
               Px4Mode.ACRO: "Acro", Px4Mode.OFFBOARD: "Offboard",
               Px4Mode.STABILIZED: "Stabilized"}
 FORCE_MAGIC = 21196
+_IDLE = Idle()
+_OFFBOARD, _TAKEOFF = Px4Mode.OFFBOARD, Px4Mode.TAKEOFF
 TAKEOFF_ACCEPT_M = 0.15  #: altitude error at which TAKEOFF is complete and HOLD takes over
 TAKEOFF_CHECK_STEPS = 10  #: steps between two looks at the altitude during TAKEOFF
 STATUSTEXT_REPEAT_S = 0.5  #: the same text is not repeated within this much sim time
@@ -97,6 +99,9 @@ class Vehicle:
 
     def __init__(self, params: ParamStore, core: Core, t_s: float = 0.0) -> None:
         self.params = params
+        self._params_of: ParamStore | None = None
+        self._params_version = -1
+        self._param_cache: dict[str, float] = {}
         self.core = core
         self.t_s = t_s
         self.armed = False
@@ -143,8 +148,19 @@ class Vehicle:
     @property
     def offboard_signal_ok(self) -> bool:
         """A setpoint arrived within COM_OF_LOSS_T (PX4 offboardCheck: freshness only)."""
-        return (self._sp_kind is not None
-                and self.t_s - self._sp_time_s < self.params.getf("COM_OF_LOSS_T"))
+        return self._sp_kind is not None and self.t_s - self._sp_time_s < self._param(
+            "COM_OF_LOSS_T")
+
+    def _param(self, name: str) -> float:
+        """params.getf(name), read again only after a parameter changed (per-step reads)."""
+        params = self.params
+        if params is not self._params_of or params.version != self._params_version:
+            self._params_of, self._params_version = params, params.version
+            self._param_cache.clear()
+        value = self._param_cache.get(name)
+        if value is None:
+            value = self._param_cache[name] = params.getf(name)
+        return value
 
     @property
     def setpoint_kind(self) -> SetpointKind | None:
@@ -327,13 +343,15 @@ class Vehicle:
     def step(self, dt_s: float) -> None:
         """Advance the commander logic and the flight core by dt_s."""
         self.t_s += dt_s
-        self._steps += 1
+        self._steps = steps = self._steps + 1
         if self.armed:
             self._auto_disarm(self.core.landed)
-        self._update_nav()
-        if self.nav_state == Px4Mode.TAKEOFF and self._steps % TAKEOFF_CHECK_STEPS == 0:
+        nav = self.user_mode
+        if nav is not self.nav_state or self.failsafe or (nav is _OFFBOARD and self.armed):
+            self._update_nav()  # else it has nothing to change
+        if self.nav_state is _TAKEOFF and steps % TAKEOFF_CHECK_STEPS == 0:
             self._check_takeoff_done()
-        if self.armed and self._steps % GUIDE_EVERY_STEPS == 0:
+        if self.armed and steps % GUIDE_EVERY_STEPS == 0:
             if self.nav_state == Px4Mode.MISSION:
                 self._guide_mission()
             elif self.nav_state == Px4Mode.RTL:
@@ -341,10 +359,10 @@ class Vehicle:
             elif self.nav_state == Px4Mode.HOLD and self._goto_goal is not None:
                 speed = self._goto_speed if self._goto_speed > 0.0 else self.cruise
                 self._mode_target = self._goto(self._goto_goal, speed)
-        if self.armed and self._steps % FENCE_CHECK_STEPS == 0:
+        if self.armed and steps % FENCE_CHECK_STEPS == 0:
             self._check_fence()
-        self._target = self._request()
-        self.core.step(dt_s, self._target)
+        self._target = target = self._request()
+        self.core.step(dt_s, target)
 
     def _auto_disarm(self, landed: bool) -> None:
         if not landed:
@@ -375,9 +393,12 @@ class Vehicle:
         if self.core.landed:
             self._outside_fence = False
             return
-        why = self.geofence.breach(self.core.state.pos_ned_m, self.home_pos_ned_m,
-                                   self.params.getf("GF_MAX_HOR_DIST"),
-                                   self.params.getf("GF_MAX_VER_DIST"))
+        max_hor, max_ver = self._param("GF_MAX_HOR_DIST"), self._param("GF_MAX_VER_DIST")
+        if max_hor <= 0.0 and max_ver <= 0.0 and not self.geofence.zones:
+            self._outside_fence = False  # no limit and no zone: nothing can be breached
+            return
+        why = self.geofence.breach(self.core.state.pos_ned_m, self.home_pos_ned_m, max_hor,
+                                   max_ver)
         if why is None or self._outside_fence:
             self._outside_fence = why is not None
             return
@@ -596,7 +617,7 @@ class Vehicle:
 
     def _request(self) -> ControlRequest:
         if not self.armed:
-            return Idle()
+            return _IDLE
         if self.nav_state == Px4Mode.OFFBOARD and self._sp_request is not None:
             return self._sp_request
         assert self._mode_target is not None
