@@ -147,7 +147,7 @@ def main() -> int:
         cmd += ["--climb-rate", "0"]  # an hour's climb would leave the geofence
     print("flight:", " ".join(cmd[1:]))
     floor = floor_kb()
-    limit_s = args.duration / args.speed * 3 + 180.0
+    limit_s = max(args.duration / args.speed * 3, args.duration / 4) + 180.0  # a slow mock too
     samples: dict[str, list[tuple[float, int]]] = {"app": [], "mock": []}
     track_at: dict[str, int | None] = {"app": None, "mock": None}
     t0 = time.monotonic()
