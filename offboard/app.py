@@ -22,6 +22,7 @@ import math
 import sys
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -190,17 +191,21 @@ class Flight:
         self.predictor = (DelayPredictor(design) if config.compensate_delay
                           and config.setpoint != "position" else None)
         #: the autopilot's ATTITUDE_TARGET (what its controller commands): u and the setpoint
-        self._att_target: tuple[np.ndarray, AttitudeSetpoint] | None = None
+        self._att_target: tuple[tuple[float, ...], AttitudeSetpoint] | None = None
         self._clock: deque[tuple[float, float]] = deque()  #: (wall s, autopilot s) samples
         #: an identification flight: its excitation is added to the command while tracking
         self._sysid = config.trajectory if isinstance(config.trajectory, Sysid) else None
+        self.gravity_m_s2 = config.vehicle.vehicle.gravity_m_s2
+        #: the geofence's (min, max) ENU corners from take-off, as floats
+        self._fence = (tuple(float(v) for v in config.geofence_min_enu_m),
+                       tuple(float(v) for v in config.geofence_max_enu_m))
         self._track_start_s = math.inf
 
     # -- limits and safety --------------------------------------------------------------------
 
-    def _limit(self, u: np.ndarray) -> tuple[np.ndarray, bool]:
-        return setpoint_limits(u, self.config.setpoint, self.config.vehicle.vehicle.gravity_m_s2,
-                               self.hover_thrust, self.config.max_tilt_rad)
+    def _limit(self, u: Sequence[float]) -> tuple[list[float], bool]:
+        return setpoint_limits(u, self.config.setpoint, self.gravity_m_s2, self.hover_thrust,
+                               self.config.max_tilt_rad)
 
     def _enter_phase(self, phase: str) -> None:
         self.phase = phase
@@ -222,16 +227,19 @@ class Flight:
         self._interrupt.set()
         self._wake.set()
 
-    def _check_safety(self, x: np.ndarray, x_ref: np.ndarray) -> None:
-        error_m = float(np.linalg.norm(x[S.POS] - x_ref[S.POS]))
+    def _check_safety(self, x: Sequence[float], x_ref: Sequence[float]) -> None:
+        """The tracking error, the geofence and the tilt, on plain floats (every estimate)."""
+        ex, ey, ez = x[0] - x_ref[0], x[1] - x_ref[1], x[2] - x_ref[2]
+        error_m = math.sqrt(ex * ex + ey * ey + ez * ez)
         if error_m > self.config.max_error_m:
             self.abort(f"tracking lost: position error {error_m:.1f} m exceeds "
                        f"{self.config.max_error_m:g} m")
-        rel = x[S.POS] - self.origin_enu_m
-        lo, hi = np.asarray(self.config.geofence_min_enu_m), np.asarray(self.config.geofence_max_enu_m)
-        if np.any(rel < lo) or np.any(rel > hi):
-            self.abort(f"geofence: position {np.round(rel, 2).tolist()} m from take-off is "
-                       f"outside {lo.tolist()}..{hi.tolist()}")
+        o = self.origin_enu_m
+        rel = (x[0] - float(o[0]), x[1] - float(o[1]), x[2] - float(o[2]))
+        lo, hi = self._fence
+        if any(r < a or r > b for r, a, b in zip(rel, lo, hi)):
+            self.abort(f"geofence: position {[round(v, 2) for v in rel]} m from take-off is "
+                       f"outside {list(lo)}..{list(hi)}")
         tilt = math.acos(max(-1.0, min(1.0, math.cos(x[S.PHI]) * math.cos(x[S.THETA]))))
         if tilt > self.config.max_tilt_rad + math.radians(15.0):
             self.abort(f"tilt {math.degrees(tilt):.0f} deg exceeds the limit "
@@ -240,25 +248,34 @@ class Flight:
     # -- receive and control ------------------------------------------------------------------
 
     async def _receive(self) -> None:
-        """Handle what arrived, a burst at a time: when the loop falls behind the telemetry (a
-        slow companion computer, a sped-up mock), only the newest estimate of the burst is
-        acted on. A setpoint computed from a stale state would only add delay; the older
-        estimates still keep the clock, the missed-cycle count, the estimator resets and the
-        safety limits."""
-        while (msg := await self.ep.recv()) is not None:
-            for m in (msg, *self.ep.drain_nowait()):
-                try:
-                    self._handle(m)
-                except Exception as exc:  # a bug must not leave the vehicle without a supervisor
-                    self.streaming = False
-                    self.abort(f"internal error while handling {m.get_type()}: {exc!r}")
-            pending, self._pending_est = self._pending_est, None
-            if pending is not None:
-                try:
-                    self._act(*pending)
-                except Exception as exc:
-                    self.streaming = False
-                    self.abort(f"internal error while acting on an estimate: {exc!r}")
+        """Handle what arrives until the link closes. The endpoint hands each read's messages
+        to _on_messages from its reader, so a state message is acted on as it is read, not
+        when this task is next scheduled; the queue is the fallback (what came before)."""
+        self.ep.set_consumer(self._on_messages)
+        try:
+            while (msg := await self.ep.recv()) is not None:
+                self._on_messages([msg, *self.ep.drain_nowait()])
+        finally:
+            self.ep.set_consumer(None)
+
+    def _on_messages(self, msgs: list[Any]) -> None:
+        """One burst, oldest first. When the loop falls behind the telemetry (a slow companion
+        computer, a sped-up mock), only the newest estimate of the burst is acted on. A setpoint
+        computed from a stale state would only add delay; the older estimates still keep the
+        clock, the missed-cycle count, the estimator resets and the safety limits."""
+        for m in msgs:
+            try:
+                self._handle(m)
+            except Exception as exc:  # a bug must not leave the vehicle without a supervisor
+                self.streaming = False
+                self.abort(f"internal error while handling {m.get_type()}: {exc!r}")
+        pending, self._pending_est = self._pending_est, None
+        if pending is not None:
+            try:
+                self._act(*pending)
+            except Exception as exc:
+                self.streaming = False
+                self.abort(f"internal error while acting on an estimate: {exc!r}")
 
     def _handle(self, msg: Any) -> None:
         self.link.feed(msg)
@@ -346,19 +363,22 @@ class Flight:
         self.stats.stale_skipped += 1
         if (self.phase in CONTROL_PHASES and self.link.state.armed
                 and self.link.state.mode == Px4Mode.OFFBOARD and self.reference is not None):
-            self._check_safety(est.x, self.controller.reference(
-                self.reference.sample(est.t_s))[0])
+            self._check_safety(est.xs, self.controller.reference(
+                self.reference.point(est.t_s))[0])
 
     def _act(self, est: Estimate, arrival_ns: int) -> None:
-        """The newest estimate of a burst: the control step and its setpoint."""
+        """The newest estimate of a burst: the control step and its setpoint. On plain floats up
+        to the setpoint's send (the latency is measured there); the log, the hover-thrust
+        estimate and the safety limits come after it."""
         if not self.streaming:
             return
-        x = est.x
-        in_flight = (self.phase in CONTROL_PHASES and self.link.state.armed
-                     and self.link.state.mode == Px4Mode.OFFBOARD and self.reference is not None)
+        state = self.link.state
+        reference = self.reference
+        in_flight = (self.phase in CONTROL_PHASES and state.armed
+                     and state.mode == Px4Mode.OFFBOARD and reference is not None)
         if in_flight and self.config.setpoint == "position":
-            assert self.reference is not None
-            ref = self.reference.sample(est.t_s)
+            assert reference is not None
+            ref = reference.sample(est.t_s)
             try:
                 psp = position_setpoint(ref.pos_enu_m, ref.vel_enu_m_s, ref.acc_enu_m_s2,
                                         float(ref.yaw_rad), float(ref.yaw_rate_rad_s))
@@ -366,53 +386,55 @@ class Flight:
                 self.abort(str(exc))
                 return
             self._send_position(psp, est.t_s)
-            x_ref_now = self.controller.reference(ref)[0]
-            u, att = self._att_target or (np.full(4, np.nan), hold_setpoint(est.q_ned_frd, 0.0))
-            if self.phase in ("track", "hold") and self._att_target is not None:
-                self.hover.add(est.t_s, float(x[S.VZ]), att.thrust_norm, float(x[S.PHI]),
-                               float(x[S.THETA]))
             latency = (time.perf_counter_ns() - arrival_ns) / 1e3
-            self.log.add(est.t_s, self.phase, x, x_ref_now, u, att, False, latency)
-            self._check_safety(x, x_ref_now)
+            xs = est.xs
+            x_ref_now = self.controller.reference(ref)[0]
+            u, att = self._att_target or ((math.nan,) * 4, hold_setpoint(est.q_ned_frd, 0.0))
+            if self.phase in ("track", "hold") and self._att_target is not None:
+                self.hover.add(est.t_s, xs[S.VZ], att.thrust_norm, xs[S.PHI], xs[S.THETA])
+            self.log.add(est.t_s, self.phase, xs, x_ref_now, u, att, False, latency)
+            self._check_safety(xs, x_ref_now)
         elif in_flight:
-            assert self.reference is not None
+            assert reference is not None
+            xs = est.xs
             delay = self.loop_delay_s
-            compensate = self.predictor is not None and delay > 0.0
-            x_ctl = x  #: the state the control acts on (and whose heading its tilt refers to)
+            predictor = self.predictor
+            compensate = predictor is not None and delay > 0.0
             if compensate:
                 # act on the state the setpoint will meet: t + the link's round trip
+                assert predictor is not None
                 t_ctl = est.t_s + delay
-                assert self.predictor is not None
-                x_ctl = self.predictor.predict(x, est.t_s, delay)
-                out = self.controller.update(t_ctl, x_ctl, self.reference.sample(t_ctl))
-                x_ref_now = self.controller.reference(self.reference.sample(est.t_s))[0]
+                x_ctl = predictor.predict(xs, est.t_s, delay).tolist()
+                out = self.controller.update(t_ctl, x_ctl, reference.point(t_ctl))
             else:
-                out = self.controller.update(est.t_s, x, self.reference.sample(est.t_s))
-                x_ref_now = out.x_ref
+                x_ctl = xs  #: the state the control acts on (and whose heading its tilt uses)
+                out = self.controller.update(est.t_s, xs, reference.point(est.t_s))
             u = out.u
             if self._sysid is not None and self.phase == "track":  # the identification input
-                u, _ = self._limit(u + np.array(self._sysid.excitation(
-                    est.t_s - self._track_start_s, self.config.vehicle.vehicle.gravity_m_s2)))
-            if compensate:
-                assert self.predictor is not None
-                self.predictor.command_sent(est.t_s, u)
+                exc_u = self._sysid.excitation(est.t_s - self._track_start_s, self.gravity_m_s2)
+                u, _ = self._limit([a + float(b) for a, b in zip(u, exc_u)])
             try:
                 sp = make_setpoint(self.config.setpoint, u, self.hover_thrust,
-                                   self.config.vehicle.vehicle.gravity_m_s2,
-                                   heading_rad=float(x_ctl[S.PSI]))
+                                   self.gravity_m_s2, heading_rad=x_ctl[S.PSI])
             except ValueError as exc:
                 self.abort(str(exc))
                 return
             self._send(sp, est.t_s)
-            if self.phase in ("track", "hold"):  # airborne and away from the ground effect
-                self.hover.add(est.t_s, float(x[S.VZ]), sp.thrust_norm, float(x[S.PHI]),
-                               float(x[S.THETA]))
             latency = (time.perf_counter_ns() - arrival_ns) / 1e3
-            self.log.add(est.t_s, self.phase, x, x_ref_now, u, sp, out.saturated, latency)
-            self._check_safety(x, x_ref_now)
+            # the setpoint is out: the bookkeeping
+            if compensate:
+                assert predictor is not None
+                predictor.command_sent(est.t_s, u)
+            x_ref_now = (self.controller.reference(reference.point(est.t_s))[0] if compensate
+                         else out.x_ref)
+            if self.phase in ("track", "hold"):  # airborne and away from the ground effect
+                self.hover.add(est.t_s, xs[S.VZ], sp.thrust_norm, xs[S.PHI], xs[S.THETA])
+            self.log.add(est.t_s, self.phase, xs, x_ref_now, u, sp, out.saturated, latency)
+            self._check_safety(xs, x_ref_now)
         elif self.phase not in CONTROL_PHASES:  # on the ground, before take-off
             self.controller.reset()  # no integration outside OFFBOARD flight
             if self.config.setpoint == "position":  # stay where it is
+                x = est.x
                 self._send_position(position_setpoint(x[S.POS], np.zeros(3), np.zeros(3),
                                                       float(x[S.PSI]), 0.0), est.t_s)
             else:
@@ -437,15 +459,16 @@ class Flight:
                   "reference re-anchored", file=sys.stderr)
 
     def _send(self, sp: AttitudeSetpoint, t_s: float) -> None:
-        values = [*sp.q_ned_frd, *sp.rates_frd_rad_s, sp.thrust_norm]
-        if not all(math.isfinite(v) for v in values):
+        q, rates, thrust = sp.q_ned_frd, sp.rates_frd_rad_s, sp.thrust_norm
+        if not (all(map(math.isfinite, q)) and all(map(math.isfinite, rates))
+                and math.isfinite(thrust)):
             self.abort("refused to send a non-finite setpoint")
             return
         s = self.link.state
         self.ep.send(mavlink2.MAVLink_set_attitude_target_message(
             int(t_s * 1e3) & 0xFFFFFFFF, s.sysid, s.compid, sp.type_mask,
-            [float(v) for v in sp.q_ned_frd], *(float(v) for v in sp.rates_frd_rad_s),
-            float(sp.thrust_norm)))
+            [float(v) for v in q], float(rates[0]), float(rates[1]), float(rates[2]),
+            float(thrust)))
         self.stats.setpoints_sent += 1
 
     def _send_position(self, sp: PositionSetpoint, t_s: float) -> None:
@@ -457,16 +480,17 @@ class Flight:
 
     def _on_attitude_target(self, msg: Any) -> None:
         """What the autopilot's own controller commands (logged for the position baseline)."""
-        q = np.array(msg.q, dtype=float)
-        rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate])
+        w, x, y, z = (float(v) for v in msg.q)
+        rates = (float(msg.body_roll_rate), float(msg.body_pitch_rate),
+                 float(msg.body_yaw_rate))
         thrust = float(msg.thrust)
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(rates)) and math.isfinite(thrust)
-                and np.linalg.norm(q) > 0.5):
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if not (math.isfinite(n) and n > 0.5 and all(map(math.isfinite, rates))
+                and math.isfinite(thrust)):
             return
-        q = q / np.linalg.norm(q)
+        q = (w / n, x / n, y / n, z / n)
         phi, theta, psi = euler_enu_from_quat_ned_frd(q)
-        g = self.config.vehicle.vehicle.gravity_m_s2
-        u = np.array([g * thrust / self.hover_thrust, phi, theta, psi])
+        u = (self.gravity_m_s2 * thrust / self.hover_thrust, phi, theta, psi)
         self._att_target = (u, AttitudeSetpoint(0, q, rates, thrust))
 
     def _show_progress(self, est: Estimate) -> None:

@@ -73,6 +73,7 @@ class AutopilotLink:
         self.heartbeat_event = asyncio.Event()
         self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_WINDOW)
         self._round_trips_ns: deque[int] = deque(maxlen=TIMESYNC_WINDOW)
+        self._round_trip_s: float | None = None  #: their median, kept as they come
 
     # -- incoming -----------------------------------------------------------------------------
 
@@ -116,6 +117,7 @@ class AutopilotLink:
             if msg.tc1 != 0 and msg.ts1 in self._timesync_sent:  # the reply to one of ours
                 self._timesync_sent.remove(msg.ts1)
                 self._round_trips_ns.append(time.monotonic_ns() - msg.ts1)
+                self._round_trip_s = float(statistics.median(self._round_trips_ns)) * 1e-9
         elif kind == "PARAM_VALUE":
             name = str(msg.param_id).rstrip("\x00")
             fut2 = self._params.get(name)
@@ -162,10 +164,9 @@ class AutopilotLink:
 
     @property
     def round_trip_s(self) -> float | None:
-        """Median round trip of the recent TIMESYNC requests (our clock), None before any."""
-        if not self._round_trips_ns:
-            return None
-        return float(statistics.median(self._round_trips_ns)) * 1e-9
+        """Median round trip of the recent TIMESYNC requests (our clock), None before any (kept
+        up to date as the answers come: the control step reads it every time)."""
+        return self._round_trip_s
 
     def send_heartbeat(self) -> None:
         self.ep.send(mavlink2.MAVLink_heartbeat_message(

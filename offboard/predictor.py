@@ -46,6 +46,9 @@ class DelayPredictor:
         self._rotation_exact = design.rotation_exact
         self._ad = np.eye(S.N_STATES)
         self._bd = np.zeros((S.N_STATES, 4))
+        #: m -> [Ad^m | sum_{i<m} Ad^i Bd] (12 x 16): m steps under one held command at once
+        self._held: list[FloatArray] = [np.hstack([self._ad, np.zeros((S.N_STATES, 4))])]
+        self._z = np.zeros(S.N_STATES + 4)  #: (dx, du), the held steps' operand
 
     def reset(self) -> None:
         """Forget the commands (the controller is not flying)."""
@@ -82,6 +85,17 @@ class DelayPredictor:
         block[:n, :n], block[:n, n:] = a * STEP_S, b * STEP_S
         e = expm(block)
         self._ad, self._bd, self._key = e[:n, :n], e[:n, n:], bucket
+        self._held = self._held[:1]
+
+    def _held_steps(self, m: int) -> FloatArray:
+        """[Ad^m | G_m] with G_m = Ad G_{m-1} + Bd (G_0 = 0): m steps of x' = Ad x + Bd du with
+        du held, as one product (built once per m and discretization)."""
+        held = self._held
+        while len(held) <= m:
+            prev = held[-1]
+            held.append(np.hstack([self._ad @ prev[:, :S.N_STATES],
+                                   self._ad @ prev[:, S.N_STATES:] + self._bd]))
+        return held[m]
 
     def predict(self, x: ArrayLike, t_s: float, delay_s: float) -> FloatArray:
         """The state at t_s + delay_s (delay clipped to MAX_DELAY_S) from the estimate x at t_s.
@@ -89,48 +103,49 @@ class DelayPredictor:
         in effect at tau are those computed at tau - delay (the latest before it)."""
         delay = min(max(delay_s, 0.0), MAX_DELAY_S)
         steps = int(delay / STEP_S + 0.5)
-        x = np.array(x, dtype=float)
         if steps == 0 or not self._sent:
-            return x
-        psi = float(x[S.PSI])
+            return np.array(x, dtype=float)
+        xs = x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
+        px, py, pz, vx, vy, vz, phi, theta, psi, p, q, r = xs
         h = STEP_S
         delay = steps * h
         self._discretize(psi)
         model = self.design.model
-        hover = hover_state(x[S.POS], psi)
-        u_hover = model.trim_input(hover, model.vehicle.gravity_m_s2)
-        dx = x - hover
+        # about hover at (position, psi): dx is zero in position and heading
+        hover = (px, py, pz, 0.0, 0.0, 0.0, 0.0, 0.0, psi, 0.0, 0.0, 0.0)
+        u_hover = np.array(model.trim_input_floats(hover, model.vehicle.gravity_m_s2))
         rotate = self._rotation_exact
         if rotate:  # into the heading frame, where the psi = 0 model holds: T(psi) dx
             c, s = math.cos(psi), math.sin(psi)
-            _rotate_pairs(dx, c, s)
+            vx, vy = c * vx + s * vy, -s * vx + c * vy
+        dx = np.array((0.0, 0.0, 0.0, vx, vy, vz, phi, theta, 0.0, p, q, r))
         sent, times = self._sent, self._times
         n = len(sent)
         k = max(bisect.bisect_right(times, t_s - delay + 1e-9) - 1, 0)
-        ad, bd = self._ad, self._bd
-        du = None
-        for i in range(steps):
+        attitude = model.kind == "attitude"
+        z = self._z
+        i = 0
+        while i < steps:  # runs of steps under one command, each as one product
             tau = t_s + i * h - delay + 1e-9  # the command computed at or before tau acts now
-            if du is None or (k + 1 < n and times[k + 1] <= tau):
-                while k + 1 < n and times[k + 1] <= tau:
-                    k += 1
-                du = sent[k][1] - u_hover
-                if model.kind == "attitude":  # u4 is a heading: the wrapped difference
-                    du[3] = math.remainder(float(du[3]), math.tau)
-                bdu = bd @ du
-            dx = ad @ dx + bdu
-        if rotate:  # back: T(psi)^T dx
-            _rotate_pairs(dx, c, -s)
-        return hover + dx
-
-
-def _rotate_pairs(v: FloatArray, c: float, s: float) -> None:
-    """v <- T v in place for T = heading_rotation(psi) (c, s = cos, sin psi): R(psi)^T on the
-    (x, y) and (vx, vy) pairs of a 12-state vector (heading_rotation's pairs, element by
-    element)."""
-    for i, j in ((S.X, S.Y), (S.VX, S.VY)):
-        vi, vj = float(v[i]), float(v[j])
-        v[i], v[j] = c * vi + s * vj, -s * vi + c * vj
+            while k + 1 < n and times[k + 1] <= tau:
+                k += 1
+            m = 1
+            while i + m < steps and not (k + 1 < n
+                                         and times[k + 1] <= t_s + (i + m) * h - delay + 1e-9):
+                m += 1
+            du = sent[k][1] - u_hover
+            if attitude:  # u4 is a heading: the wrapped difference
+                du[3] = math.remainder(float(du[3]), math.tau)
+            z[:S.N_STATES] = dx
+            z[S.N_STATES:] = du
+            dx = self._held_steps(m) @ z
+            i += m
+        out = dx.tolist()
+        if rotate:  # back: T(psi)^T dx on the position and velocity pairs
+            for i, j in ((S.X, S.Y), (S.VX, S.VY)):
+                vi, vj = out[i], out[j]
+                out[i], out[j] = c * vi - s * vj, s * vi + c * vj
+        return np.array(hover) + np.array(out)
 
 
 class BatchDelayPredictor:
