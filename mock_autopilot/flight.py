@@ -357,6 +357,10 @@ class FlightCore:
         self._land = LandDetector()
         self._inner_period = 1.0 / INNER_LOOP_HZ
         self._pos_period = 1.0 / POSITION_LOOP_HZ
+        # a loop runs when its time since the last run reaches its period (less a rounding)
+        self._inner_due = self._inner_period - 1e-9
+        self._est_due = self._est_period - 1e-9
+        self._pos_due = self._pos_period - 1e-9
         self._t = 0.0
         self._k = 0
         self._dt_checked = math.nan  #: the last step length validated, and its split
@@ -453,8 +457,7 @@ class FlightCore:
         else:
             idle = self._take(request)
         plant = self._plant
-        due = self._inner_period - 1e-9
-        est_due = self._est_period - 1e-9
+        due, est_due = self._inner_due, self._est_due
         world = self.world
         for _ in range(n):
             self._since_est += h
@@ -590,7 +593,7 @@ class FlightCore:
                              az + a * ((rz - pz) / dt - az))
         self._rates_prev = rates
         position_mode = self._pos_sp is not None
-        if position_mode and self._since_pos >= self._pos_period - 1e-9:
+        if position_mode and self._since_pos >= self._pos_due:
             self._att_sp = self._position_loop(est, self._since_pos)
             self._since_pos = 0.0
         sp = self._att_sp
@@ -659,14 +662,15 @@ class FlightCore:
         return _AttSp(q_sp, (0.0, 0.0, 0.0), yawspeed, min(coll, 1.0))
 
     def _detect_landing(self, est: Estimate, position_mode: bool) -> None:
-        ax, ay, az = self._plant.accel_enu_m_s2
+        plant = self._plant
+        ax, ay, az = plant.accel_enu_m_s2
         f = math.sqrt(ax * ax + ay * ay + (az + self._g) ** 2)
         vn, ve, vd = est.vel_ned_m_s
-        rates = est.rates_frd_rad_s
+        rx, ry, _ = est.rates_frd_rad_s
         self._land.update(self._t, True, self._thrust, self._gains, position_mode,
                           self._traj_vz if position_mode else math.nan, abs(vd),
-                          math.hypot(vn, ve), math.hypot(rates[0], rates[1]),
-                          self._plant.x_tuple[2] - self._ground_z, f)
+                          math.hypot(vn, ve), math.hypot(rx, ry),
+                          plant.x_tuple[2] - self._ground_z, f)
 
     def _build_state(self) -> FlightState:
         plant = self._plant

@@ -207,17 +207,17 @@ class RateControl:
                   p[2] * e2 + integral[2] - d[2] * ang_accel[2])
         if landed:
             return torque
-        sat_pos, sat_neg, gain, lim = self._sat_pos, self._sat_neg, self._i, self._lim
-        for k, err in enumerate((e0, e1, e2)):
-            if sat_pos[k] and err > 0.0:
+        isfinite = math.isfinite
+        for k, err, sat_pos, sat_neg, gain, hi in zip(range(3), (e0, e1, e2), self._sat_pos,
+                                                      self._sat_neg, self._i, self._lim):
+            if sat_pos and err > 0.0:
                 err = 0.0
-            if sat_neg[k] and err < 0.0:
+            if sat_neg and err < 0.0:
                 err = 0.0
             fade = err / _I_FADE_RAD_S
             fade = 1.0 - fade * fade
-            value = integral[k] + (fade if fade > 0.0 else 0.0) * gain[k] * err * dt_s
-            if math.isfinite(value):
-                hi = lim[k]
+            value = integral[k] + (fade if fade > 0.0 else 0.0) * gain * err * dt_s
+            if isfinite(value):
                 integral[k] = -hi if value < -hi else hi if value > hi else value
         return torque
 
