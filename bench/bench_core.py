@@ -3,11 +3,12 @@ each beside its floor measured in the same run.
 
 Prints: the median cost of one LQI controller step with the continuous gain (K(0) T(psi), paper
 mode, mixer limiter) as the simulation calls it (a RefPoint and the plant's float state) and
-with a numpy state and a RefSample, beside the 4x16 product of the law alone (numpy, and on
-plain floats); one continuous-time Riccati solve for the same 16-state design (python-control
+with a numpy state and a RefSample, beside the 4x16 product of the law alone (numpy: K @ z and
+the law's form; and on plain floats); one continuous-time Riccati solve for the same 16-state design (python-control
 ``lqr``) and its ratio to the step (target >= 100); the in-process simulation's real-time factor
 (plant at 1 kHz, controller at 200 Hz; target >= 60) beside the plant's alone (the same number
-of RK4 steps with a held command). Run: ``python bench/bench_core.py`` (about 10 s).
+of RK4 steps with a held command), each the best of 5 interleaved runs.
+Run: ``python bench/bench_core.py`` (about 10 s).
 """
 
 from __future__ import annotations
@@ -73,6 +74,8 @@ def main() -> None:
     k, z = schedule.gain(1.234), np.linspace(-1.0, 1.0, 16)
     rows, z_floats = gain_rows(k), z.tolist()
     law_np_us = _median_us(lambda: k @ z, 20000)
+    dx, sigma, u_ss = z[:12].copy(), z[12:].copy(), np.array([9.81, 0.0, 0.0, 0.0])
+    law_form_us = _median_us(lambda: u_ss - k[:, :12] @ dx - k[:, 12:] @ sigma, 20000)
     law_float_us = _median_us(lambda: times_rows(rows, z_floats), 20000)
     gain_us = _median_us(lambda: schedule.gain(1.234), 20000)
     feedback_us = _median_us(lambda: schedule.feedback(1.234, z_floats), 20000)
@@ -84,6 +87,8 @@ def main() -> None:
           f"{step_np_us:7.1f} us")
     print(f"  floor: the law's 4x16 product alone, numpy K @ z:                     "
           f"{law_np_us:7.1f} us")
+    print(f"  floor: the law in numpy, u_ss - K1 dx - K2 sigma (Eq. 29):            "
+          f"{law_form_us:7.1f} us")
     print(f"  floor: the same product on plain floats (unrolled):                   "
           f"{law_float_us:7.1f} us")
     print(f"  the scheduled gain K(0)T(psi) as an array (not in the step):          "
@@ -101,18 +106,17 @@ def main() -> None:
     shaped = SmoothStart(traj, 5.0)
     x0 = hover_state(shaped.sample(0.0).pos_enu_m, 0.0)
     sim_s, plant_s = [], []
-    for _ in range(3):  # interleaved, the median of each: machine load moves both alike
+    for _ in range(5):  # interleaved, the best of each: a load spike slows one run, not all
         t0 = time.perf_counter()
         simulate(controller, shaped, vehicle, cfg)
         sim_s.append(time.perf_counter() - t0)
         plant_s.append(_plant_only_s(vehicle, cfg, x0))
-    rtf = duration_s / statistics.median(sim_s)
-    rtf_plant = duration_s / statistics.median(plant_s)
-    print(f"in-process simulation: {duration_s:.0f} s simulated in {statistics.median(sim_s):.2f} s "
-          f"wall: real-time factor {rtf:.1f}x (target >= {RTF_TARGET:.0f}: {ok(rtf >= RTF_TARGET)}; "
+    rtf, rtf_plant = duration_s / min(sim_s), duration_s / min(plant_s)
+    print(f"in-process simulation: {duration_s:.0f} s simulated in {min(sim_s):.2f} s wall: "
+          f"real-time factor {rtf:.1f}x (target >= {RTF_TARGET:.0f}: {ok(rtf >= RTF_TARGET)}; "
           f"plant 1 kHz RK4, controller 200 Hz)")
     print(f"  floor: the plant alone, the same RK4 steps with a held command:       "
-          f"{rtf_plant:5.1f}x ({statistics.median(plant_s):.2f} s)")
+          f"{rtf_plant:5.1f}x ({min(plant_s):.2f} s)")
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ Floats = tuple[float, ...]
 #: A limiter maps a requested u (plain floats) to (the u that will really act, saturated?).
 Limiter = Callable[[list[float]], tuple[list[float] | tuple[float, ...], bool]]
 ScheduleOn = Literal["state", "reference"]
+_X, _Y, _Z, _PSI = S.X, S.Y, S.Z, S.PSI  # the tracked outputs (Eq. 26), for the per-step path
 
 
 def mixer_limiter(mixer: Mixer) -> Limiter:
@@ -107,11 +108,12 @@ class LqiController:
             _check_state(xs)
         x_ref, u_ss = self.reference(ref)
         e = [a - b for a, b in zip(xs, x_ref)]
-        e[S.PSI] = wrap_pi_float(e[S.PSI])
-        psi_sched = xs[S.PSI] if self._on_state else x_ref[S.PSI]
+        e[_PSI] = wrap_pi_float(e[_PSI])
+        psi_sched = xs[_PSI] if self._on_state else x_ref[_PSI]
         sigma = self.sigma
-        fb = self.schedule.feedback(psi_sched, e + sigma)
-        u = [u_ss[0] - fb[0], u_ss[1] - fb[1], u_ss[2] - fb[2], u_ss[3] - fb[3]]
+        f1, f2, f3, f4 = self.schedule.feedback(psi_sched, e + sigma)
+        s1, s2, s3, s4 = u_ss
+        u = [s1 - f1, s2 - f2, s3 - f3, s4 - f4]
         u_unlimited = tuple(u)
         u_lim, sat = self.limiter(u)
         saturated = bool(sat)
@@ -119,8 +121,8 @@ class LqiController:
         if self._integral and self._t_last is not None and not saturated:
             dt = t - self._t_last
             if dt > 0.0 and math.isfinite(dt):  # Eq. 27, psi wrapped
-                self.sigma = sigma = [sigma[0] + dt * e[S.X], sigma[1] + dt * e[S.Y],
-                                      sigma[2] + dt * e[S.Z], sigma[3] + dt * e[S.PSI]]
+                self.sigma = sigma = [sigma[0] + dt * e[_X], sigma[1] + dt * e[_Y],
+                                      sigma[2] + dt * e[_Z], sigma[3] + dt * e[_PSI]]
         self._t_last = t
         u_out = tuple(u_lim.tolist() if isinstance(u_lim, np.ndarray) else u_lim)
         return ControlOutput(u_out, u_unlimited, saturated, x_ref, tuple(sigma), psi_sched)

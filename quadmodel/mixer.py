@@ -127,8 +127,12 @@ class Mixer:
             y1, y2, y3, y4 = d0 * u4, d1 * u4, d2 * u4, d3 * u4
             k = _max_scale((f1, f2, f3, f4), (y1, y2, y3, y4), fmax)
             f1, f2, f3, f4 = f1 + k * y1, f2 + k * y2, f3 + k * y3, f4 + k * y4
-        forces = [0.0 if f < 0.0 else fmax if f > fmax else f for f in (f1, f2, f3, f4)]
-        f1, f2, f3, f4 = forces
+        # clipped to [0, F_max] (NaN passes, as np.clip lets it)
+        f1 = 0.0 if f1 < 0.0 else fmax if f1 > fmax else f1
+        f2 = 0.0 if f2 < 0.0 else fmax if f2 > fmax else f2
+        f3 = 0.0 if f3 < 0.0 else fmax if f3 > fmax else f3
+        f4 = 0.0 if f4 < 0.0 else fmax if f4 > fmax else f4
+        forces = [f1, f2, f3, f4]
         (m00, m01, m02, m03), (m10, m11, m12, m13), (m20, m21, m22, m23), (m30, m31, m32, m33) = (
             self._rows)
         return forces, [m00 * f1 + m01 * f2 + m02 * f3 + m03 * f4,
@@ -145,8 +149,7 @@ def _max_scale(a: tuple[float, ...], b: tuple[float, ...], upper: float) -> floa
     """Largest k in [0, 1] with 0 <= a + k b <= upper (given 0 <= a <= upper)."""
     k = 1.0
     for ai, bi in zip(a, b):
-        if bi > 1e-12:
-            k = min(k, (upper - ai) / bi)
-        elif bi < -1e-12:
-            k = min(k, ai / -bi)
-    return max(k, 0.0)
+        r = (upper - ai) / bi if bi > 1e-12 else ai / -bi if bi < -1e-12 else 1.0
+        if r < k:
+            k = r
+    return k if k > 0.0 else 0.0

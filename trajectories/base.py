@@ -66,10 +66,10 @@ class RefSample:
 
     def points(self) -> list[RefPoint]:
         """An array-time sample as one RefPoint per time (converted once, for a loop)."""
-        vecs = [[tuple(r) for r in w.tolist()] for w in
+        vecs = [zip(*w.T.tolist()) for w in
                 (self.pos_enu_m, self.vel_enu_m_s, self.acc_enu_m_s2, self.jerk_enu_m_s3)]
-        return [RefPoint(*row) for row in zip(self.t_s.tolist(), *vecs, self.yaw_rad.tolist(),
-                                              self.yaw_rate_rad_s.tolist())]
+        return list(map(RefPoint._make, zip(self.t_s.tolist(), *vecs, self.yaw_rad.tolist(),
+                                            self.yaw_rate_rad_s.tolist())))
 
 
 @runtime_checkable
