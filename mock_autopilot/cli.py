@@ -211,6 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(SHA-256, as MAVProxy); without it, SETUP_SIGNING can set one")
     p.add_argument("--duration", metavar="S", type=number(0.0, 1e7, open_lo=True),
                    help="exit after S seconds of simulated time")
+    p.add_argument("--streams-on-contact", action="store_true",
+                   help="start the telemetry streams when the first message arrives on the "
+                   "onboard link instead of at boot (a client that is still starting is not "
+                   "sent a backlog; offboard's embedded mock)")
     return p
 
 
@@ -278,7 +282,7 @@ def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> M
     try:
         return MockConfig(link=link, lock_peer=lock, speed=args.speed,
                           link_local_port=local_port, extra_links=tuple(extra),
-                          lint=args.lint,
+                          lint=args.lint, streams_on_contact=args.streams_on_contact,
                           vehicle=vehicle,
                           autopilot_params=params.autopilot if params else {},
                           params_source=params.source if params else "",

@@ -99,6 +99,10 @@ class MockConfig:
     extra_links: tuple[LinkSpec, ...] = ()
     #: report client messages that PX4 accepts but that are likely bugs (STATUSTEXT, summary)
     lint: bool = False
+    #: until the first message arrives on the onboard link only the heartbeat is sent (1 Hz),
+    #: the streams start at that contact: a client still starting up (the embedded mock's app,
+    #: designing its controller) is not sent a backlog of telemetry to read through first
+    streams_on_contact: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and 0.0 < self.speed <= 1000.0):
@@ -177,6 +181,8 @@ class MockAutopilot:
         self.tlog_path: Path | None = None
         self._up = self.link.up if sc.link_up.active else None
         self._down = self.link.down if sc.link_down.active else None
+        self._awaiting_contact = cfg.streams_on_contact
+        self._contact_beat_s = 0.0  #: sim time of the next heartbeat while awaiting contact
 
     # -- life cycle ---------------------------------------------------------------------------
 
@@ -328,6 +334,8 @@ class MockAutopilot:
         for link in self.links:
             ep = link.endpoint
             while (msg := ep.recv_nowait()) is not None:
+                if ep is self.endpoint:
+                    self._awaiting_contact = False
                 if up is not None and ep is self.endpoint:  # the radio: lost, late, doubled
                     up.push(msg, self.vehicle.t_s)  # or reordered on the way in
                     continue
@@ -413,7 +421,15 @@ class MockAutopilot:
             self._send(msg)
 
     def _send_streams(self, t_s: float) -> None:
-        """Each link's streams that are due, on that link."""
+        """Each link's streams that are due, on that link. With streams_on_contact, before the
+        first contact: the heartbeat alone (a client learns the link from it); the streams'
+        schedules then start at that contact, all due at once."""
+        if self._awaiting_contact:
+            if t_s >= self._contact_beat_s:
+                self._contact_beat_s = t_s + 1.0
+                for link in self.links:
+                    self._send_on(link, self.telemetry.heartbeat())
+            return
         for link in self.links:
             if t_s >= link.streams.next_due_s:
                 for msg in link.streams.due(t_s):

@@ -21,9 +21,11 @@ class EmbeddedMock:
                  mass_scale: float = 1.0, seed: int = 0, log_dir: Path | None = None,
                  vehicle: Path | None = None, scenario: str | None = None,
                  signing_key: Path | None = None, params: Path | None = None) -> None:
+        # its streams start when the app first speaks (its heartbeat, once the controller is
+        # designed), so the app does not first read through what was sent while it designed
         self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
                      "--speed", f"{speed:g}", "--mass-scale", f"{mass_scale:g}",
-                     "--seed", str(seed)]
+                     "--seed", str(seed), "--streams-on-contact"]
         if wind_enu_m_s is not None:
             self.args += ["--wind", ",".join(f"{w:g}" for w in wind_enu_m_s)]
         if log_dir is not None:

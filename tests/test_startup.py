@@ -67,3 +67,44 @@ def test_figures_side_by_side_all_run_and_a_failure_is_raised(tmp_path) -> None:
         raise ValueError("this figure cannot be drawn")
     with pytest.raises(ValueError, match="cannot be drawn"):
         render_side_by_side([fails, lambda: None])
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("on_contact", [True, False])
+async def test_mock_streams_on_contact_heartbeat_only_until_the_client_speaks(
+        on_contact: bool) -> None:
+    import asyncio
+
+    from pymavlink.dialects.v20 import common as M
+
+    from mavio import open_endpoint
+    from mock_autopilot.runner import MockAutopilot, MockConfig
+    client = await open_endpoint("udpin:127.0.0.1:0", source_system=245, source_component=190)
+    assert client.local_address is not None
+    config = MockConfig(link=f"udpout:127.0.0.1:{client.local_address[1]}", lock_peer=True,
+                        speed=10.0, streams_on_contact=on_contact)
+    try:
+        async with MockAutopilot(config) as mock:
+            async with asyncio.timeout(30.0):
+                while mock.sim_time_s < 3.0:  # three heartbeats' worth of simulated time
+                    await asyncio.sleep(0.01)
+            before = {m.get_type() for m in client.drain_nowait() if m is not None}
+            if not on_contact:  # PX4: every stream from boot
+                assert {"HEARTBEAT", "ODOMETRY", "ATTITUDE"} <= before
+                return
+            # the heartbeat, and the loop's own slow messages, none of the streams
+            assert "HEARTBEAT" in before
+            assert before <= {"HEARTBEAT", "MISSION_CURRENT", "STATUSTEXT"}
+            client.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                    M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                    M.MAV_STATE_ACTIVE, 3))
+            contact_s = mock.sim_time_s
+            seen: dict[str, float] = {}
+            async with asyncio.timeout(30.0):
+                while not {"ODOMETRY", "HEARTBEAT", "SYS_STATUS"} <= seen.keys():
+                    msg = await client.recv()
+                    seen.setdefault(msg.get_type(), mock.sim_time_s)
+            # the streams start at the contact, all at once, and not a second later
+            assert seen["ODOMETRY"] - contact_s < 0.5
+    finally:
+        client.close()
