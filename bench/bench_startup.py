@@ -64,16 +64,30 @@ def armed_duration_s(tlog: Path) -> float:
 
 
 def _flight(runs: int, speed: float, duration: float, plot: bool, out: Path
-            ) -> tuple[float, float]:
-    """Median wall time of the embedded flight and the median simulated armed duration."""
-    walls, sims = [], []
-    for k in range(runs):
+            ) -> tuple[float, float, int]:
+    """Median wall time of the embedded flight over successful flights, the median simulated
+    armed duration and the number of failed flights (each retried, up to ``runs`` times)."""
+    walls, sims, failed = [], [], 0
+    k = 0
+    while len(walls) < runs and failed < runs:
         log_dir = out / f"{'plot' if plot else 'noplot'}-{k}"
+        k += 1
         cmd = [PY, "-m", "offboard", "--traj", "helix", "--duration", f"{duration:g}",
                "--speed", f"{speed:g}", "--log", str(log_dir)] + ([] if plot else ["--no-plot"])
-        walls.append(_wall(cmd))
+        t0 = time.perf_counter()
+        done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        wall = time.perf_counter() - t0
+        if done.returncode != 0:
+            failed += 1
+            reason = (done.stderr.strip().splitlines() or ["no output"])[-1]
+            print(f"bench: a flight failed (exit {done.returncode}, {wall:.1f} s): {reason}",
+                  file=sys.stderr)
+            continue
+        walls.append(wall)
         sims.append(armed_duration_s(log_dir / "flight.tlog"))
-    return statistics.median(walls), statistics.median(sims)
+    if not walls:
+        raise SystemExit("bench: every flight failed")
+    return statistics.median(walls), statistics.median(sims), failed
 
 
 def main() -> None:
@@ -94,19 +108,20 @@ def main() -> None:
              None)]
     with tempfile.TemporaryDirectory(prefix="bench-startup-") as tmp:
         for plot in (False,) if args.no_plot_only else (False, True):
-            wall, sim = _flight(runs, args.speed, args.duration, plot, Path(tmp))
+            wall, sim, failed = _flight(runs, args.speed, args.duration, plot, Path(tmp))
             name = (f"helix {args.duration:g} s at speed {args.speed:g}"
-                    f"{'' if plot else ' --no-plot'} (armed {sim:.1f} s sim)")
+                    f"{'' if plot else ' --no-plot'} (armed {sim:.1f} s sim)"
+                    + (f" ({failed} failed)" if failed else ""))
             rows.append((name, wall, sim / args.speed + floor, TARGET_FLIGHT_S if not plot
                          else None))
     print(f"medians of {runs} run(s) (help rows: {runs + 2}); python {sys.version.split()[0]}")
     print()
-    print(f"| {'command':<52} | {'wall s':>7} | {'floor s':>7} | {'target s':>8} |")
-    print(f"|{'-' * 54}|{'-' * 9}|{'-' * 9}|{'-' * 10}|")
+    print(f"| {'command':<62} | {'wall s':>7} | {'floor s':>7} | {'target s':>8} |")
+    print(f"|{'-' * 64}|{'-' * 9}|{'-' * 9}|{'-' * 10}|")
     for name, wall, fl, target in rows:
         fls = f"{fl:7.3f}" if fl is not None else f"{'':>7}"
         ts = f"{target:8.2f}" if target is not None else f"{'':>8}"
-        print(f"| {name:<52} | {wall:7.3f} | {fls} | {ts} |")
+        print(f"| {name:<62} | {wall:7.3f} | {fls} | {ts} |")
 
 
 if __name__ == "__main__":
