@@ -255,13 +255,13 @@ def main() -> None:
     field = load_scenario(args.scenario)
     worlds = {"calm": {}, args.scenario: {"aero": quadmodel.default_vehicle().aero,
                                           "world": field.world, "estimator": field.estimator}}
+    floor = plant_step_cost()
     for name, kw in worlds.items():
         costs = step_costs(**kw)
         print(f"per step (1 ms of sim time), hovering, {name}: flight core "
               f"{costs['flight_core_us']:.1f} us; whole mock step (commander + core + telemetry) "
-              f"{costs['mock_step_us']:.1f} us -> at most {1e3 / costs['mock_step_us']:.0f}x "
-              f"real time on one core")
-    floor = plant_step_cost()
+              f"{costs['mock_step_us']:.1f} us = {costs['mock_step_us'] / floor:.1f} floors "
+              f"-> at most {1e3 / costs['mock_step_us']:.0f}x real time on one core")
     print(f"floor: the plant's RK4 step alone (Plant.advance) {floor:.1f} us "
           f"-> no mock step passes {1e3 / floor:.0f}x")
     r = asyncio.run(fly(args.speed, args.seconds, args.scenario))
