@@ -4,7 +4,8 @@ Default rates are PX4's for a link in mode "onboard" (notes/px4-offboard.md sect
 be changed with SET_MESSAGE_INTERVAL (-1 disables, 0 restores the default). Fields are filled as
 PX4's streams/*.hpp fill them (section 3.2). Timestamps are simulated time since boot. Global
 positions come from a flat-earth projection of the local NED position about the --home origin
-(the EKF origin; PX4's map projection reduces to it over a few km).
+(the EKF origin; PX4's map projection reduces to it over a few km). A message is built only when
+its stream is due; builders read the state's floats and attitude, computed once per state.
 """
 
 from __future__ import annotations
