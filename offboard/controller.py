@@ -35,7 +35,7 @@ Floats = tuple[float, ...]
 #: A limiter maps a requested u (plain floats) to (the u that will really act, saturated?).
 Limiter = Callable[[list[float]], tuple[list[float] | tuple[float, ...], bool]]
 ScheduleOn = Literal["state", "reference"]
-_X, _Y, _Z, _PSI = S.X, S.Y, S.Z, S.PSI  # the tracked outputs (Eq. 26), for the per-step path
+assert (S.X, S.Y, S.Z, S.PSI, S.N_STATES) == (0, 1, 2, 8, 12)  # the step unpacks the state
 
 
 def mixer_limiter(mixer: Mixer) -> Limiter:
@@ -107,11 +107,14 @@ class LqiController:
         if len(xs) != S.N_STATES or not math.isfinite(sum(xs)):
             _check_state(xs)
         x_ref, u_ss = self.reference(ref)
-        e = [a - b for a, b in zip(xs, x_ref)]
-        e[_PSI] = wrap_pi_float(e[_PSI])
-        psi_sched = xs[_PSI] if self._on_state else x_ref[_PSI]
+        x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = xs
+        r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11 = x_ref
         sigma = self.sigma
-        f1, f2, f3, f4 = self.schedule.feedback(psi_sched, e + sigma)
+        # the error (x - x_ref, psi wrapped, then sigma) of Eq. 29
+        e = (x0 - r0, x1 - r1, x2 - r2, x3 - r3, x4 - r4, x5 - r5, x6 - r6, x7 - r7,
+             wrap_pi_float(x8 - r8), x9 - r9, x10 - r10, x11 - r11, *sigma)
+        psi_sched = x8 if self._on_state else r8
+        f1, f2, f3, f4 = self.schedule.feedback(psi_sched, e)
         s1, s2, s3, s4 = u_ss
         u = [s1 - f1, s2 - f2, s3 - f3, s4 - f4]
         u_unlimited = tuple(u)
@@ -121,8 +124,8 @@ class LqiController:
         if self._integral and self._t_last is not None and not saturated:
             dt = t - self._t_last
             if dt > 0.0 and math.isfinite(dt):  # Eq. 27, psi wrapped
-                self.sigma = sigma = [sigma[0] + dt * e[_X], sigma[1] + dt * e[_Y],
-                                      sigma[2] + dt * e[_Z], sigma[3] + dt * e[_PSI]]
+                self.sigma = sigma = [sigma[0] + dt * e[0], sigma[1] + dt * e[1],
+                                      sigma[2] + dt * e[2], sigma[3] + dt * e[8]]
         self._t_last = t
         u_out = tuple(u_lim.tolist() if isinstance(u_lim, np.ndarray) else u_lim)
         return ControlOutput(u_out, u_unlimited, saturated, x_ref, tuple(sigma), psi_sched)
