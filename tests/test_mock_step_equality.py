@@ -244,8 +244,7 @@ def run_core(world: str, steps: int = 12500) -> _Record:
     return rec
 
 
-CASES = (("calm", run_mock), ("field", run_mock), ("core_calm", run_core),
-         ("core_field", run_core))
+CASES = ("calm", "field", "core_calm", "core_field")
 
 
 def _run(name: str) -> _Record:
@@ -253,7 +252,7 @@ def _run(name: str) -> _Record:
     return run_core(world) if name.startswith("core_") else run_mock(world)
 
 
-def _compare(prefix: str, rec: _Record, ref: Any, steps: int | None = None) -> None:
+def _compare(prefix: str, rec: _Record, ref: Any) -> None:
     got = rec.arrays(prefix)
     for key in ("plant", "state"):
         a, b = got[f"{prefix}_{key}"], ref[f"{prefix}_{key}"][:len(got[f"{prefix}_{key}"])]
@@ -283,7 +282,7 @@ def reference() -> Any:
     return np.load(FIXTURE)
 
 
-@pytest.mark.parametrize("name", [c[0] for c in CASES])
+@pytest.mark.parametrize("name", CASES)
 def test_step_equals_recorded(name: str, reference: Any) -> None:
     rec = _run(name)
     assert len(rec.plant) == len(reference[f"{name}_plant"])
@@ -299,7 +298,7 @@ def test_the_comparison_sees_a_small_change(reference: Any) -> None:
 
 def record() -> None:
     arrays: dict[str, np.ndarray] = {}
-    for name, _ in CASES:
+    for name in CASES:
         arrays.update(_run(name).arrays(name))
     FIXTURE.parent.mkdir(exist_ok=True)
     np.savez_compressed(FIXTURE, **arrays)
