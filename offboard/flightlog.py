@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import inspect
 import io
 import json
 from collections.abc import Iterable, Sequence
@@ -18,11 +19,14 @@ from numpy.typing import NDArray
 from mavio.tlog import BackgroundWriter
 from offboard import metrics
 from quadmodel import state as S
+from quadmodel.frames import wrap_pi
 
 FloatArray = NDArray[np.float64]
 TRACK_PHASE = "track"  #: the phase the summary's tracking figures are on
 PLOT_ROWS = 50_000  #: rows of the full record kept; longer flights keep every k-th row
 CHUNK_ROWS = 4096  #: rows a record column allocates at a time
+SUMMARY_BLOCK = 65_536  #: rows tracking_summary takes at a time
+SS_TAIL = inspect.signature(metrics.ss_error).parameters["tail"].default  #: its share of rows
 
 COLUMNS = (["t_s", "phase"] + [f"x_{n}" for n in S.STATE_NAMES]
            + [f"ref_{n}" for n in S.STATE_NAMES] + [f"u{i}" for i in range(1, 5)]
@@ -175,9 +179,7 @@ class FlightRecord:
         if self.stride > 1 and phase == TRACK_PHASE:  # every row, the summary's columns only
             t = np.array(self.t_s)[np.array(self.phase_code) == self._code(phase)]
             tracked = np.array(self.track)
-            x, x_ref = np.full((len(t), 12), np.nan), np.full((len(t), 12), np.nan)
-            x[:, _TRACKED], x_ref[:, _TRACKED] = tracked[:, :4], tracked[:, 4:]
-            return t, x, x_ref, np.full((len(t), 4), np.nan)
+            return t, tracked[:, :4], tracked[:, 4:], np.broadcast_to(np.nan, (len(t), 4))
         full = np.array(self.full)
         if phase is not None:
             full = full[np.array(self.full_phase) == self._code(phase)]
@@ -233,8 +235,9 @@ class FlightLog:
         """(t, x, x_ref, u) of one phase (all rows if None), float64 copies.
 
         Exactly the rows added, up to PLOT_ROWS rows. A longer flight gives every k-th row
-        (FlightRecord), except arrays(TRACK_PHASE): every track row, with the tracked columns
-        (x, y, z, psi) of x and x_ref, the others and u NaN -- what the summary needs.
+        (FlightRecord), except arrays(TRACK_PHASE): every track row, but x and x_ref only as
+        their tracked columns (x, y, z, psi; shape (n, 4)) and u NaN (read-only) -- what
+        tracking_summary needs, without 12-column copies of an hour's flight.
         """
         self._bg.sync()
         with self._bg.lock:
@@ -243,18 +246,33 @@ class FlightLog:
 
 def tracking_summary(t: FloatArray, x: FloatArray, x_ref: FloatArray,
                      skip_s: float = 5.0) -> dict[str, Any]:
-    """rmse_m (3-D position RMSE after the first skip_s of tracking), max_error_m, ss_error."""
+    """rmse_m (3-D position RMSE after the first skip_s of tracking), max_error_m, ss_error.
+
+    x and x_ref: all 12 states, or only the tracked ones (x, y, z, psi; a long flight's
+    FlightLog.arrays(TRACK_PHASE)). Computed in blocks of SUMMARY_BLOCK rows and the steady
+    state on its tail only: the same figures as on whole arrays, in a fraction of the memory.
+    """
     if len(t) < 2:
         return {"rmse_m": None, "max_error_m": None,
                 "ss_error": {a: None for a in metrics.AXES}}
     keep = t >= t[0] + skip_s
     if keep.sum() < 2:
         keep = np.ones_like(t, dtype=bool)
-    err3 = np.linalg.norm(x[keep, 0:3] - x_ref[keep, 0:3], axis=1)
+    err3 = np.concatenate([  # row by row: the same norms as on the whole (k, 3) difference
+        np.linalg.norm(x[i:i + SUMMARY_BLOCK][keep[i:i + SUMMARY_BLOCK], 0:3]
+                       - x_ref[i:i + SUMMARY_BLOCK][keep[i:i + SUMMARY_BLOCK], 0:3], axis=1)
+        for i in range(0, len(t), SUMMARY_BLOCK)])
+    n = max(1, int(round(len(x) * SS_TAIL)))  # metrics.ss_error's tail of the errors
+    if x.shape[1] == len(S.TRACKED):  # as metrics.tracking_errors on the 12 states (its
+        cols = list(range(len(S.TRACKED)))  # indexing: its memory order, so the same sums)
+        errors = x[-n:][:, cols] - x_ref[-n:][:, cols]
+        errors[:, 3] = wrap_pi(errors[:, 3])
+    else:
+        errors = metrics.tracking_errors(x[-n:], x_ref[-n:])
     return {
         "rmse_m": float(np.sqrt(np.mean(err3**2))),
         "max_error_m": float(err3.max()),
-        "ss_error": metrics.ss_error(metrics.tracking_errors(x, x_ref)),
+        "ss_error": metrics.ss_error(errors, tail=1.0),
     }
 
 

@@ -28,6 +28,7 @@ from pymavlink import mavutil
 from mavio import tlog as tlog_mod
 from mavio.tlog import LogWriteError, TlogWriter
 from offboard import flightlog as fl
+from offboard import metrics
 from offboard.flightlog import FlightLog, latency_summary, tracking_summary
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,6 +70,16 @@ def reference_arrays(rows: list[tuple[Any, ...]], phase: str | None) -> tuple[np
             np.asarray([np.asarray(r[2]) for r in rows])[idx],
             np.asarray([np.asarray(r[3]) for r in rows])[idx],
             np.asarray([np.asarray(r[4]) for r in rows])[idx])
+
+
+def reference_tracking_summary(t: np.ndarray, x: np.ndarray, x_ref: np.ndarray,
+                               skip_s: float = 5.0) -> dict[str, Any]:
+    """tracking_summary as it was, on whole 12-state arrays (of 2 rows or more)."""
+    keep = t >= t[0] + skip_s
+    keep = keep if keep.sum() >= 2 else np.ones_like(t, dtype=bool)
+    err3 = np.linalg.norm(x[keep, 0:3] - x_ref[keep, 0:3], axis=1)
+    return {"rmse_m": float(np.sqrt(np.mean(err3**2))), "max_error_m": float(err3.max()),
+            "ss_error": metrics.ss_error(metrics.tracking_errors(x, x_ref))}
 
 
 def make_rows(n: int, seed: int, phases: list[str] | None = None,
@@ -245,6 +256,7 @@ def test_long_flights_keep_every_kth_row_and_the_exact_summary(
         n: int, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(fl, "PLOT_ROWS", 100)
     monkeypatch.setattr(fl, "CHUNK_ROWS", 7)  # every column over many chunks
+    monkeypatch.setattr(fl, "SUMMARY_BLOCK", 64)  # and the summary over many blocks
     phases = ["takeoff"] * (n // 10) + ["track"] * (n - n // 5) + ["hold"] * (n // 10)
     rows = make_rows(len(phases), seed=n, phases=phases, wild=False)  # summaries compare with ==
     log = FlightLog(None)
@@ -259,9 +271,29 @@ def test_long_flights_keep_every_kth_row_and_the_exact_summary(
     tt, xt, xrt, _ = log.arrays("track")
     want = reference_arrays(rows, "track")
     np.testing.assert_array_equal(tt, want[0])
-    assert tracking_summary(tt, xt, xrt) == tracking_summary(*want[:3])
+    if k > 1:  # every track row, x and x_ref as their tracked columns (x, y, z, psi)
+        tracked = [0, 1, 2, 8]
+        np.testing.assert_array_equal(xt, want[1][:, tracked])
+        np.testing.assert_array_equal(xrt, want[2][:, tracked])
+    else:
+        assert_arrays_equal((tt, xt, xrt), want[:3])
+    assert tracking_summary(tt, xt, xrt) == reference_tracking_summary(*want[:3])
     assert (latency_summary(log.record.latency_us, 100.0, 3)
             == latency_summary([r[7] for r in rows], 100.0, 3))
+
+
+@pytest.mark.parametrize("n, block", [(2, 1), (3, 64), (500, 7), (1003, 64), (20_000, 65_536),
+                                      (200_001, 65_536)])
+def test_tracking_summary_in_blocks_is_exactly_the_whole_arrays_one(
+        n: int, block: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(fl, "SUMMARY_BLOCK", block)
+    rng = np.random.default_rng(n)
+    t = np.cumsum(rng.uniform(0.005, 0.015, size=n))
+    x, x_ref = rng.normal(size=(n, 12)) * 3.0, rng.normal(size=(n, 12)) * 3.0
+    want = reference_tracking_summary(t, x, x_ref)
+    assert tracking_summary(t, x, x_ref) == want
+    tracked = [0, 1, 2, 8]
+    assert tracking_summary(t, x[:, tracked], x_ref[:, tracked]) == want
 
 
 def test_record_memory_per_row_is_bounded() -> None:
