@@ -630,20 +630,18 @@ def _outputs(args: argparse.Namespace, config: FlightConfig, flight: Flight,
 
 
 def _plots(log: FlightLog, log_dir: Path, setpoint: str) -> None:
-    from offboard.plots import inputs_figure, render_side_by_side, tracking_figure
+    from offboard.plots import inputs_figure, tracking_figure
     t, x, x_ref, u = log.arrays(None)
     if len(t) < 2:
         return
+    tracking_figure(log_dir / "tracking.png", "Flight: states against references", t, x, x_ref)
     labels = (("u1 [m/s^2]", "p_sp [rad/s]", "q_sp [rad/s]", "r_sp [rad/s]")
               if setpoint == "rates" else
               ("u1 [m/s^2]", "phi_sp [rad]", "theta_sp [rad]", "psi_sp [rad]"))
     title = ("Flight: the autopilot's attitude target (position setpoints, ENU/FLU)"
              if setpoint == "position" else
              f"Flight: controller output ({setpoint} setpoints, ENU/FLU)")
-    render_side_by_side([
-        lambda: inputs_figure(log_dir / "inputs.png", title, {"": (t, u)}, labels=labels),
-        lambda: tracking_figure(log_dir / "tracking.png", "Flight: states against references",
-                                t, x, x_ref)])
+    inputs_figure(log_dir / "inputs.png", title, {"": (t, u)}, labels=labels)
 
 
 def _print_summary(s: dict[str, Any], log_dir: Path) -> None:

@@ -6,9 +6,7 @@ Red dotted lines are references and blue lines the flown trajectory, as in the p
 from __future__ import annotations
 
 import math
-import os
-import signal
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -24,34 +22,6 @@ from quadmodel import state as S  # noqa: E402
 FloatArray = NDArray[np.float64]
 _REF = dict(color="tab:red", linestyle=":", linewidth=1.6, label="reference")
 _ACT = dict(color="tab:blue", linewidth=1.0, label="flown")
-
-
-def render_side_by_side(jobs: Sequence[Callable[[], object]]) -> None:
-    """Run independent figure jobs at once: all but the last in forked children (matplotlib
-    renders on one core, and the child inherits the loaded modules), the last here. A job that
-    fails in its child is run again here, so that its error is raised as it would have been."""
-    children: list[tuple[int, Callable[[], object]]] = []
-    here = list(jobs)
-    if hasattr(os, "fork") and len(jobs) > 1:
-        here = [jobs[-1]]
-        for job in jobs[:-1]:
-            pid = os.fork()
-            if pid == 0:  # the child: this figure only, then exit without the parent's clean-up
-                code = 1
-                try:
-                    signal.set_wakeup_fd(-1)
-                    signal.signal(signal.SIGINT, signal.SIG_DFL)
-                    job()
-                    code = 0
-                finally:
-                    os._exit(code)
-            children.append((pid, job))
-    for job in here:
-        job()
-    for pid, job in children:
-        _, status = os.waitpid(pid, 0)
-        if not (os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0):
-            job()
 
 
 def tracking_figure(path: Path, title: str, t_s: FloatArray, x: FloatArray,

@@ -57,18 +57,6 @@ def test_mock_help_lists_the_shipped_scenarios() -> None:
         assert name in text
 
 
-def test_figures_side_by_side_all_run_and_a_failure_is_raised(tmp_path) -> None:
-    from offboard.plots import render_side_by_side
-    paths = [tmp_path / f"{k}.txt" for k in range(3)]
-    render_side_by_side([lambda p=p: p.write_text("done") for p in paths])
-    assert all(p.read_text() == "done" for p in paths)
-
-    def fails() -> None:
-        raise ValueError("this figure cannot be drawn")
-    with pytest.raises(ValueError, match="cannot be drawn"):
-        render_side_by_side([fails, lambda: None])
-
-
 @pytest.mark.asyncio
 @pytest.mark.parametrize("on_contact", [True, False])
 async def test_mock_streams_on_contact_heartbeat_only_until_the_client_speaks(
