@@ -150,6 +150,7 @@ def main() -> int:
     limit_s = max(args.duration / args.speed * 3, args.duration / 4) + 180.0  # a slow mock too
     samples: dict[str, list[tuple[float, int]]] = {"app": [], "mock": []}
     track_at: dict[str, int | None] = {"app": None, "mock": None}
+    track_end: dict[str, int | None] = {"app": None, "mock": None}  # last sample in tracking
     t0 = time.monotonic()
     with open(out / "app.out", "wb") as app_out:
         app = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=app_out, stderr=app_out,
@@ -159,12 +160,15 @@ def main() -> int:
             while True:
                 if mock is None:
                     mock = next(iter(children(app.pid)), None)
+                tracking = last_phase(log_dir / "flight.csv") == "track"
                 for name, pid in (("app", app.pid), ("mock", mock)):
                     kb = rss_kb(pid) if pid is not None else None
                     if kb is not None:
                         samples[name].append((time.monotonic() - t0, kb))
-                        if track_at[name] is None and last_phase(log_dir / "flight.csv") == "track":
-                            track_at[name] = len(samples[name]) - 1
+                        if tracking:
+                            track_end[name] = len(samples[name]) - 1
+                            if track_at[name] is None:
+                                track_at[name] = track_end[name]
                 try:
                     app.wait(timeout=1.0)
                     break
@@ -182,8 +186,9 @@ def main() -> int:
     print(f"exit code {app.returncode}, {wall_s:.0f} s of wall time, {len(samples['app'])} samples;"
           f" outputs in {out}")
     print(f"floor (a bare python after {FLOOR_IMPORTS.removeprefix('import ')}): {mb(floor)}")
-    print(f"{'':5} {'start':>10} {'tracking':>10} {'peak':>10} {'end':>10} "
-          f"{'growth':>10}  (tracking -> peak; target < {TARGET_GROWTH_MB:g} MB)")
+    print(f"{'':5} {'start':>10} {'tracking':>10} {'track end':>10} {'peak':>10} {'end':>10} "
+          f"{'growth':>10}  (tracking -> peak, with the landing and the summary; "
+          f"target < {TARGET_GROWTH_MB:g} MB)")
     verdict = True
     for name in ("app", "mock"):
         s = samples[name]
@@ -197,12 +202,14 @@ def main() -> int:
         growth = (peak - base) / 1024
         ok = growth < TARGET_GROWTH_MB
         verdict &= ok
-        print(f"{name:5} {mb(s[0][1])} {mb(base)} {mb(peak)} {mb(s[-1][1])} "
+        end = s[track_end[name]][1] if track_end[name] is not None else None
+        print(f"{name:5} {mb(s[0][1])} {mb(base)} {mb(end)} {mb(peak)} {mb(s[-1][1])} "
               f"{growth:7.1f} MB  {'ok' if ok else 'OVER'}")
         third = max(1, (len(s) - i) // 3)  # growth per third of the tracking: steady or not
         marks = [s[min(len(s) - 1, i + k * third)][1] for k in range(4)]
         print(f"{'':5} along the tracking: " + " -> ".join(f"{m / 1024:.1f}" for m in marks)
               + " MB")
+    (out / "rss_samples.json").write_text(json.dumps(samples))
     summary: dict[str, Any] = {}
     if summary_path.exists():
         summary = json.loads(summary_path.read_text())
@@ -233,8 +240,8 @@ def main() -> int:
     if rows and samples["app"] and track_at["app"] is not None:
         s = samples["app"]
         per_row = (max(kb for _, kb in s[track_at["app"]:]) - s[track_at["app"]][1]) * 1024 / rows
-        print(f"app growth a row: {per_row:.0f} B; at 360000 rows (an hour at 100 Hz): "
-              f"{per_row * 360000 / 2**20:.1f} MB")
+        print(f"app growth a row: {per_row:.0f} B (the first {50_000} rows are kept whole: "
+              f"233 B each, then 81 B; with the summary's transient)")
     for path in [log_dir / "flight.tlog", *sorted((log_dir / "mock").glob("*.tlog"))]:
         if not path.exists():
             print(f"{path.name}: missing")
