@@ -38,7 +38,7 @@ def fly(rate_hz: float, duration_s: float, speed: float, out: Path, uvloop: bool
            "--speed", f"{speed:g}", "--rate", f"{rate_hz:g}", "--summary", str(summary),
            "--log", str(out / f"flight_{rate_hz:g}"), "--no-plot"]
     if uvloop:
-        cmd.append("--uvloop")
+        cmd += ["--event-loop", "uvloop"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"flight at {rate_hz:g} Hz failed: {proc.stderr.strip()}")

@@ -182,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--home", metavar="LAT,LON,ALT", type=floats(3, "LAT,LON,ALT (deg, deg, m)"),
                    help="origin of the local frame (default 47.397742,8.545594,488)")
     p.add_argument("--log", metavar="DIR", help="write a .tlog of all traffic into DIR")
+    p.add_argument("--event-loop", choices=("asyncio", "uvloop"), default="asyncio",
+                   help="asyncio's own event loop (default) or uvloop, the optional extra "
+                   "pip install '.[fast]'")
     p.add_argument("--sensor-noise", action="store_true",
                    help="extra seeded noise on the reported IMU and rates (the estimate's own "
                    "errors are set with --estimator)")
@@ -358,8 +361,13 @@ async def _until_sim(mock: MockAutopilot, duration_s: float) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from mavio.eventloop import loop_factory, run
+    try:
+        loop_factory(args.event_loop)
+    except ValueError as exc:
+        parser.error(str(exc))
     config = build_config(args, parser)
-    return asyncio.run(serve(config, args.duration))
+    return run(serve(config, args.duration), args.event_loop)
 
 
 if __name__ == "__main__":

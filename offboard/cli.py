@@ -100,6 +100,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
                         help="write PNG plots (default on)")
     parser.add_argument("-v", "--verbose", action="store_true", help="print the phases")
+    parser.add_argument("--event-loop", choices=("asyncio", "uvloop"), default="asyncio",
+                        help="the app's (and the embedded mock's) event loop: asyncio's own "
+                        "(default) or uvloop, the optional extra pip install '.[fast]' "
+                        "(docs/performance.md)")
     parser.add_argument("--check", action="store_true",
                         help="connect, run the pre-flight check of the whole reference against "
                         "the vehicle and the autopilot's limits, print the table, and exit 0 "
@@ -252,9 +256,15 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, ParamsError, TrajectoryFileError, ValueError) as exc:
         print(f"offboard: {exc}", file=sys.stderr)
         return 2
+    from mavio.eventloop import loop_factory, run
+    try:
+        loop_factory(args.event_loop)
+    except ValueError as exc:
+        print(f"offboard: {exc}", file=sys.stderr)
+        return 2
     log_dir = args.log or Path("flights") / f"{dt.datetime.now():%Y%m%d-%H%M%S}-{name}"
     try:
-        return asyncio.run(_fly(args, config, log_dir))
+        return run(_fly(args, config, log_dir), args.event_loop)
     except LinkError as exc:
         print(f"offboard: {exc}", file=sys.stderr)
         return 2
@@ -564,7 +574,8 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
         mock_cm = EmbeddedMock(ep.local_address[1], speed=args.speed, wind_enu_m_s=args.wind,
                                mass_scale=args.mass_scale, seed=args.seed, log_dir=log_dir,
                                vehicle=args.vehicle, scenario=args.scenario,
-                               signing_key=args.signing_key, params=args.mock_params)
+                               signing_key=args.signing_key, params=args.mock_params,
+                               event_loop=args.event_loop)
         if args.verbose:
             print(f"offboard: embedded mock autopilot (speed {args.speed:g}) sending to "
                   f"127.0.0.1:{ep.local_address[1]}", file=sys.stderr)

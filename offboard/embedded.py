@@ -20,7 +20,8 @@ class EmbeddedMock:
     def __init__(self, port: int, *, speed: float = 1.0, wind_enu_m_s: tuple[float, ...] | None = None,
                  mass_scale: float = 1.0, seed: int = 0, log_dir: Path | None = None,
                  vehicle: Path | None = None, scenario: str | None = None,
-                 signing_key: Path | None = None, params: Path | None = None) -> None:
+                 signing_key: Path | None = None, params: Path | None = None,
+                 event_loop: str = "asyncio") -> None:
         # its streams start when the app first speaks (its heartbeat, once the controller is
         # designed), so the app does not first read through what was sent while it designed
         self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
@@ -38,6 +39,8 @@ class EmbeddedMock:
             self.args += ["--scenario", scenario]
         if signing_key is not None:  # the same key: a signed link from the first frame
             self.args += ["--signing-key", str(signing_key)]
+        if event_loop != "asyncio":  # the app's choice of event loop for the mock too
+            self.args += ["--event-loop", event_loop]
         self.log_dir = log_dir
         self.process: asyncio.subprocess.Process | None = None
         self._log: Any = None

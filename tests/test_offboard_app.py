@@ -61,6 +61,34 @@ def test_embedded_helix_flight_lands_and_tracks(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_the_same_flight_on_uvloop(tmp_path: Path) -> None:
+    """The optional event loop (the fast extra, which CI installs) flies the app and the
+    embedded mock the same way."""
+    pytest.importorskip("uvloop")
+    summary = tmp_path / "s.json"
+    proc = run_cli(["--traj", "helix", "--duration", "8", "--speed", str(SPEED),
+                    "--event-loop", "uvloop", "--summary", str(summary),
+                    "--log", str(tmp_path / "log"), "--no-plot"])
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(summary.read_text())
+    assert s["ok"] and s["landed"] and s["rmse_m"] <= 0.06
+    assert 0.0 < s["loop"]["latency_us_p50"] < 5000.0
+
+
+def test_event_loop_names_are_checked() -> None:
+    from mavio.eventloop import loop_factory, run
+    assert loop_factory("asyncio") is None
+    with pytest.raises(ValueError, match="--event-loop must be one of asyncio, uvloop, got 'trio'"):
+        loop_factory("trio")
+
+    async def answer() -> int:
+        return 42
+    assert run(answer()) == 42
+    with pytest.raises(ValueError, match="trio"):
+        run(answer(), "trio")  # the coroutine is closed, not left un-awaited
+
+
+@pytest.mark.slow
 def test_ctrl_c_holds_then_lands(tmp_path: Path) -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
