@@ -112,6 +112,16 @@ class Column:
     def nbytes(self) -> int:
         return self._n * self.width * self.dtype.itemsize
 
+    def every_other(self) -> Column:
+        """A column of rows 0, 2, 4, ...; built (and this one emptied) a chunk at a time."""
+        out, offset = Column(self.width, self.dtype), 0
+        while self._chunks:
+            chunk = self._chunks.pop(0)[:self._n - offset]
+            out.extend(chunk[offset % 2::2])
+            offset += len(chunk)
+        self._n = 0
+        return out
+
 
 class FlightRecord:
     """The flight kept in memory for the summary and the plots, in float64 columns.
@@ -167,10 +177,7 @@ class FlightRecord:
 
     def _decimate(self) -> None:
         """Keep every other full row: those whose index is a multiple of twice the stride."""
-        rows, codes = np.array(self.full)[::2], np.array(self.full_phase)[::2]
-        self.full, self.full_phase = Column(_WIDTH), Column(dtype=np.uint8)
-        self.full.extend(rows)
-        self.full_phase.extend(codes)
+        self.full, self.full_phase = self.full.every_other(), self.full_phase.every_other()
         self.stride *= 2
 
     def arrays(self, phase: str | None) -> tuple[FloatArray, FloatArray, FloatArray,
