@@ -17,8 +17,11 @@ from typing import IO, Any, Generic, TypeVar
 
 WRITE_PERIOD_S = 0.5  #: written and flushed at least this often: a kill loses about this much
 FLUSH_PERIOD_S = WRITE_PERIOD_S  #: the former name
-CHUNK = 64  #: items handled between two yields of the GIL to the caller's thread
+CHUNK = 64  #: items taken at a time
+SLICE_S = 1e-3  #: work between two yields of the GIL to the caller's thread
 WAKE_ITEMS = 4096  #: this many queued wakes the writer before its period (bounds the queue)
+FILE_BUFFER = 1 << 20  #: bytes: a write into the buffer keeps the GIL (an OS write hands it
+#: to the caller's thread, and a busy caller keeps it for a whole switch interval, 5 ms)
 YIELD_S = 1e-4  #: a real sleep: sleep(0) does not reliably hand the GIL over
 
 T = TypeVar("T")
@@ -35,7 +38,7 @@ class BackgroundWriter(Generic[T]):
     put() is a deque append (thread-safe, no lock). Every `period_s`, when WAKE_ITEMS are
     queued and at close, the thread takes the queued items in chunks, passes each chunk to
     `absorb` (an in-memory copy; under `lock`, so readers can `sync()`), then to
-    `write(file, chunk)`, yielding the GIL between chunks; then it flushes the file.
+    `write(file, chunk)`, yielding the GIL every SLICE_S; then it flushes the file.
     The first exception of absorb/write/flush/close is kept, stops further writing (items are
     still absorbed) and is raised by close() as LogWriteError naming the file.
     """
@@ -102,6 +105,7 @@ class BackgroundWriter(Generic[T]):
     def _cycle(self, yielding: bool) -> None:
         """Write what is queued at the start of the cycle (in chunks), then flush."""
         left = len(self._items)
+        slice_end = time.perf_counter() + SLICE_S
         while True:
             with self.lock:
                 items = self._held + self._take(CHUNK)
@@ -111,8 +115,9 @@ class BackgroundWriter(Generic[T]):
                 self._guard(self._write, self._file, items)
             if left <= 0:
                 break
-            if yielding:
+            if yielding and time.perf_counter() > slice_end:
                 time.sleep(YIELD_S)
+                slice_end = time.perf_counter() + SLICE_S
         if self._file is not None and self.error is None:
             self._guard(self._file.flush)
 
@@ -169,7 +174,7 @@ class TlogWriter:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        file = open(self.path, "ab")  # noqa: SIM115 (closed by the writer's close())
+        file = open(self.path, "ab", buffering=FILE_BUFFER)  # noqa: SIM115 (the writer closes)
         self._bg: BackgroundWriter[tuple[float, bytes]] | None = BackgroundWriter(
             self.path, file, _write_frames)
 

@@ -16,7 +16,7 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mavio.tlog import BackgroundWriter
+from mavio.tlog import FILE_BUFFER, BackgroundWriter
 from offboard import metrics
 from quadmodel import state as S
 from quadmodel.frames import wrap_pi
@@ -217,7 +217,8 @@ class FlightLog:
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
             path = directory / "flight.csv"
-            file = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (writer closes)
+            file = open(path, "w", newline="", encoding="utf-8",  # noqa: SIM115 (writer closes)
+                        buffering=FILE_BUFFER)
             csv.writer(file).writerow(COLUMNS)
         self._bg: BackgroundWriter[Row] = BackgroundWriter(path, file, _write_rows,
                                                            self._record.extend)

@@ -221,6 +221,23 @@ def test_tlog_writer_error_is_raised_at_close_naming_the_file() -> None:
         w.close()
 
 
+def test_a_busy_caller_does_not_outrun_the_writer(tmp_path: Path) -> None:
+    w = TlogWriter(tmp_path / "a.tlog")
+    frame, peak, n = bytes(150), 0, 0
+    end = time.monotonic() + 3.0
+    try:
+        while time.monotonic() < end:  # as a simulation at full speed: it never waits
+            sum(i * i for i in range(300))  # a step of work (tens of us)
+            w.write(frame)
+            n += 1
+            assert w._bg is not None
+            peak = max(peak, len(w._bg._items))
+    finally:
+        w.close()
+    assert (tmp_path / "a.tlog").stat().st_size == n * 158
+    assert peak < 4 * tlog_mod.WAKE_ITEMS, (peak, n)
+
+
 def test_a_writer_left_open_is_written_at_exit(tmp_path: Path) -> None:
     path = tmp_path / "a.tlog"
     code = ("import sys; from mavio import TlogWriter; w = TlogWriter(sys.argv[1]); "
