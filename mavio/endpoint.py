@@ -285,13 +285,15 @@ class Endpoint:
             self._serial_fd = None
         for task in self._tasks:
             task.cancel()
-        if self.tlog is not None:
-            self.tlog.close()
-        if self.signing is not None:
-            self.signing.save()
-        self._closed.set()
-        with contextlib.suppress(asyncio.QueueFull):
-            self._queue.put_nowait(None)
+        try:  # a .tlog that could not be written raises here (LogWriteError), after the rest
+            if self.tlog is not None:
+                self.tlog.close()
+        finally:
+            if self.signing is not None:
+                self.signing.save()
+            self._closed.set()
+            with contextlib.suppress(asyncio.QueueFull):
+                self._queue.put_nowait(None)
 
     async def __aenter__(self) -> Endpoint:
         return await self.open()

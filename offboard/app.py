@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavio import Endpoint, Px4Mode
 from mavio.px4 import PX4_ONBOARD_RATES_HZ
+from mavio.tlog import LogWriteError
 from offboard.controller import LqiController
 from offboard.design import Design, DesignModel, Weights
 from offboard.estimate import Estimate, EstimateTracker
@@ -174,6 +175,8 @@ class Flight:
         self._last_progress = 0.0
         self._estimate_source = "ODOMETRY"
         self.resets: list[dict[str, Any]] = []  #: estimator resets the reference followed
+        #: the logs that could not be written (disk full, the medium gone), each naming its file
+        self.log_errors: list[str] = []
         self.hover = HoverThrustEstimator(config.vehicle.vehicle.gravity_m_s2)
         self._heard: dict[str, list[float]] | None = None  #: stream stamps, while listening
         self._changed_streams: dict[int, int] = {}  #: message id -> interval before (us)
@@ -827,7 +830,10 @@ class Flight:
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
-            self.log.close()
+            try:
+                self.log.close()
+            except LogWriteError as exc:  # the flight is over either way: said in the summary
+                self.log_errors.append(str(exc))
             if self.progress:
                 sys.stderr.write("\n")
         return FlightResult(ok, reason, self.summary(ok, reason), 0 if ok else exit_code)
@@ -853,6 +859,7 @@ class Flight:
             "telemetry_rejected": self.tracker.rejected,
             "estimator_resets": self.resets,
             "streams_not_restored": sorted(self._changed_streams),
+            "log_errors": list(self.log_errors),
             "hover_thrust_estimated": self.hover_estimate(),
             "signing": (self.ep.signing.counters.as_dict() if self.ep.signing is not None
                         else None),

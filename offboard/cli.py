@@ -537,6 +537,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
     from mavio import TlogWriter, open_endpoint
     from mavio.endpoint import LinkError
     from mavio.signing import CLIENT_UNSIGNED_ALLOWED, SigningError, load_key
+    from mavio.tlog import LogWriteError
     from offboard.app import Flight
     from offboard.embedded import EmbeddedMock
     from offboard.flightlog import FlightLog
@@ -605,9 +606,13 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
                     exited.cancel()
                     result = await flying
             finally:
-                ep.close()
+                try:
+                    ep.close()
+                except LogWriteError as exc:  # the .tlog: reported with the flight's outputs
+                    flight.log_errors.append(str(exc))
             if embedded:  # it shuts down while the outputs are written; leaving the block waits
                 mock_cm.terminate()
+            result.summary["log_errors"] = list(flight.log_errors)
             return _outputs(args, config, flight, result, log_dir)
     except BaseException:
         ep.close()  # the mock did not start (or the outputs failed): the link is closed
@@ -637,7 +642,9 @@ def _outputs(args: argparse.Namespace, config: FlightConfig, flight: Flight,
     _print_summary(summary, log_dir)
     if not result.ok:
         print(f"offboard: flight failed: {result.reason}", file=sys.stderr)
-    return result.exit_code
+    for error in flight.log_errors:  # the flight flew; its record is incomplete
+        print(f"offboard: {error}", file=sys.stderr)
+    return result.exit_code or (1 if flight.log_errors else 0)
 
 
 def _plots(log: FlightLog, log_dir: Path, setpoint: str) -> None:

@@ -20,7 +20,7 @@ from quadmodel import Mixer, VehicleFile
 from quadmodel import state as S
 from quadmodel.flatness import reference_point
 from quadmodel.plant import Plant
-from tests.legacy import core as legacy
+from legacy import core as legacy
 from trajectories import (Helix, Hover, Line, Lissajous, RefPoint, Shifted, SmoothStart,
                           SmoothStop, Sysid, Transfer)
 from trajectories.file import FileTrajectory

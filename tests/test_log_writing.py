@@ -413,3 +413,28 @@ def test_a_kill_loses_at_most_a_second_of_log(tmp_path: Path) -> None:
     stamp, t_odo = min(odometry, key=lambda o: abs(o[1] - t_last))
     wall_last = stamp + (t_last - t_odo) / speed
     assert t_kill - wall_last <= 1.0, t_kill - wall_last
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (a full disk)")
+def test_a_full_disk_is_reported_with_the_flights_outputs(tmp_path: Path) -> None:
+    """The CSV on a full disk: the flight still flies, lands and writes its summary; the failed
+    log is named in it and on stderr, and the exit code is 1 (no traceback)."""
+    log = tmp_path / "log"
+    log.mkdir()
+    (log / "flight.csv").symlink_to("/dev/full")  # every write fails with ENOSPC
+    summary = tmp_path / "s.json"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run([sys.executable, "-m", "offboard", "--traj", "hover", "--duration", "2",
+                           "--speed", "10", "--log", str(log), "--summary", str(summary),
+                           "--no-plot"], capture_output=True, text=True, timeout=240, env=env,
+                          cwd=ROOT)
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "flight.csv failed" in proc.stderr and "No space left" in proc.stderr
+    import json
+    s = json.loads(summary.read_text())
+    assert s["ok"] and s["landed"]
+    assert len(s["log_errors"]) == 1 and "flight.csv" in s["log_errors"][0]
+    assert (log / "flight.tlog").stat().st_size > 1000  # the other log is whole
