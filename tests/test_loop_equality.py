@@ -6,6 +6,7 @@ pi and far from zero, saturated commands, the body-frame velocity of PX4 <= 1.13
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -93,9 +94,18 @@ def test_limits_and_setpoints_equal_the_array_forms() -> None:
     assert setpoint_limits([math.nan, 0.0, 0.0, 0.0], "attitude", g, hover, tilt)[1]
 
 
-def test_the_prediction_equals_the_matrix_rotation(vehicle_file: VehicleFile) -> None:
-    design = Design(DesignModel("attitude", vehicle_file.design_vehicle,
-                                vehicle_file.inner_loop), flight_weights("attitude"))
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_the_prediction_equals_the_matrix_rotation(vehicle_file: VehicleFile,
+                                                   symmetric: bool) -> None:
+    """On the rotation identity (one discretization turned to each heading) and without it
+    (Ktx != Kty: a discretization per heading bucket, no rotation)."""
+    vehicle = vehicle_file.design_vehicle
+    if not symmetric:
+        ktx, kty, ktz = vehicle.trans_drag_n_s_m
+        vehicle = replace(vehicle, trans_drag_n_s_m=(ktx, 1.5 * kty + 0.05, ktz))
+    design = Design(DesignModel("attitude", vehicle, vehicle_file.inner_loop),
+                    flight_weights("attitude"))
+    assert design.rotation_exact == symmetric
     p = DelayPredictor(design)
     rng = np.random.default_rng(RNG_SEED)
     for k in range(300):
