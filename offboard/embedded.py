@@ -22,11 +22,12 @@ class EmbeddedMock:
                  vehicle: Path | None = None, scenario: str | None = None,
                  signing_key: Path | None = None, params: Path | None = None,
                  event_loop: str = "asyncio") -> None:
-        # its streams start when the app first speaks (its heartbeat, once the controller is
-        # designed), so the app does not first read through what was sent while it designed
+        # it streams from boot, as PX4 SITL does: the app reads through what was sent while it
+        # designed (mock-autopilot --streams-on-contact would spare that, but a real autopilot
+        # does not)
         self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
                      "--speed", f"{speed:g}", "--mass-scale", f"{mass_scale:g}",
-                     "--seed", str(seed), "--streams-on-contact"]
+                     "--seed", str(seed)]
         if wind_enu_m_s is not None:
             self.args += ["--wind", ",".join(f"{w:g}" for w in wind_enu_m_s)]
         if log_dir is not None:
