@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import IO, Any, Generic, TypeVar
 
 WRITE_PERIOD_S = 0.5  #: written and flushed at least this often: a kill loses about this much
-FLUSH_PERIOD_S = WRITE_PERIOD_S  #: the former name
 CHUNK = 64  #: items taken at a time
 SLICE_S = 1e-3  #: work between two yields of the GIL to the caller's thread
 WAKE_ITEMS = 4096  #: this many queued wakes the writer before its period (bounds the queue)
