@@ -114,9 +114,16 @@ class RotationSchedule:
         (sigma_x, sigma_y) pairs of the error (indices 0-1, 3-4, 12-13), so K is never rotated."""
         c, s = math.cos(psi_rad), math.sin(psi_rad)
         e0, e1, e2, e3, e4, e5, e6, e7, e8, e9, e10, e11, e12, e13, e14, e15 = error
-        return times_rows(self._rows0, (
-            c * e0 + s * e1, c * e1 - s * e0, e2, c * e3 + s * e4, c * e4 - s * e3, e5, e6, e7,
-            e8, e9, e10, e11, c * e12 + s * e13, c * e13 - s * e12, e14, e15))
+        # T(psi) e, then times_rows's product written out here (one call less per step)
+        e0, e1 = c * e0 + s * e1, c * e1 - s * e0
+        e3, e4 = c * e3 + s * e4, c * e4 - s * e3
+        e12, e13 = c * e12 + s * e13, c * e13 - s * e12
+        out = []
+        for k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15 in self._rows0:
+            out.append(k0 * e0 + k1 * e1 + k2 * e2 + k3 * e3 + k4 * e4 + k5 * e5 + k6 * e6
+                       + k7 * e7 + k8 * e8 + k9 * e9 + k10 * e10 + k11 * e11 + k12 * e12
+                       + k13 * e13 + k14 * e14 + k15 * e15)
+        return out
 
 
 class TableSchedule:

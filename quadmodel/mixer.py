@@ -58,6 +58,8 @@ class Mixer:
         # Plain-float copies for the per-step paths (a 4x4 product is faster without numpy).
         self._rows = [[float(v) for v in row] for row in self.matrix]
         self._inverse_rows = [[float(v) for v in row] for row in self.inverse]
+        self._flat = tuple(v for row in self._rows for v in row)
+        self._inverse_flat = tuple(v for row in self._inverse_rows for v in row)
         self._b = float(params.thrust_coeff_n_s2)
 
     def u_from_forces(self, forces_n: ArrayLike) -> FloatArray:
@@ -104,16 +106,31 @@ class Mixer:
                            self.rotor_speed_net(f))
 
     def allocate_floats(self, u: list[float]) -> tuple[list[float], list[float], bool]:
-        """allocate() on plain floats: (rotor forces, achieved u, saturated?) for u1..u4."""
-        forces = self.exact_forces(u)
-        if forces is not None:
-            return forces, list(u), False
+        """allocate() on plain floats: (rotor forces, achieved u, saturated?) for u1..u4.
+        Written out in full (no helper calls): it is on every control step."""
         u1, u2, u3, u4 = u
+        a0, b0, c0, d0, a1, b1, c1, d1, a2, b2, c2, d2, a3, b3, c3, d3 = self._inverse_flat
         fmax = self.force_max_n
-        (a0, b0, c0, d0), (_, b1, c1, d1), (_, b2, c2, d2), (_, b3, c3, d3) = self._inverse_rows
+        # the exact forces (exact_forces())
+        f1, f2 = a0 * u1 + b0 * u2 + c0 * u3 + d0 * u4, a1 * u1 + b1 * u2 + c1 * u3 + d1 * u4
+        f3, f4 = a2 * u1 + b2 * u2 + c2 * u3 + d2 * u4, a3 * u1 + b3 * u2 + c3 * u3 + d3 * u4
+        if 0.0 <= f1 <= fmax and 0.0 <= f2 <= fmax and 0.0 <= f3 <= fmax and 0.0 <= f4 <= fmax:
+            return [f1, f2, f3, f4], list(u), False
         # the roll/pitch differential of each rotor
         p0, p1, p2, p3 = b0 * u2 + c0 * u3, b1 * u2 + c1 * u3, b2 * u2 + c2 * u3, b3 * u2 + c3 * u3
-        lo, hi = min(p0, p1, p2, p3), max(p0, p1, p2, p3)
+        lo = hi = p0  # min() and max() of the four, compared in their order (NaN as they do)
+        if p1 < lo:
+            lo = p1
+        if p2 < lo:
+            lo = p2
+        if p3 < lo:
+            lo = p3
+        if p1 > hi:
+            hi = p1
+        if p2 > hi:
+            hi = p2
+        if p3 > hi:
+            hi = p3
         span_rp = hi - lo
         fit = span_rp <= fmax
         if not fit:  # roll/pitch alone do not fit: scaled down, no room for yaw
@@ -121,35 +138,36 @@ class Mixer:
             p0, p1, p2, p3 = p0 * k, p1 * k, p2 * k, p3 * k
             lo, hi = lo * k, hi * k  # a positive scale keeps the order (and the rounding)
         # Thrust is shifted only as far as roll/pitch need; yaw gets what room is left.
-        collective = min(max(a0 * u1, -lo), fmax - hi)
+        collective, floor, ceiling = a0 * u1, -lo, fmax - hi  # min(max(a0 u1, -lo), fmax - hi)
+        if floor > collective:
+            collective = floor
+        if ceiling < collective:
+            collective = ceiling
         f1, f2, f3, f4 = collective + p0, collective + p1, collective + p2, collective + p3
         if fit:
+            # the largest k in [0, 1] with 0 <= f_i + k y_i <= F_max for every rotor
             y1, y2, y3, y4 = d0 * u4, d1 * u4, d2 * u4, d3 * u4
-            k = _max_scale((f1, f2, f3, f4), (y1, y2, y3, y4), fmax)
+            k = 1.0
+            for fi, yi in ((f1, y1), (f2, y2), (f3, y3), (f4, y4)):
+                r = (fmax - fi) / yi if yi > 1e-12 else fi / -yi if yi < -1e-12 else 1.0
+                if r < k:
+                    k = r
+            if not k > 0.0:
+                k = 0.0
             f1, f2, f3, f4 = f1 + k * y1, f2 + k * y2, f3 + k * y3, f4 + k * y4
         # clipped to [0, F_max] (NaN passes, as np.clip lets it)
         f1 = 0.0 if f1 < 0.0 else fmax if f1 > fmax else f1
         f2 = 0.0 if f2 < 0.0 else fmax if f2 > fmax else f2
         f3 = 0.0 if f3 < 0.0 else fmax if f3 > fmax else f3
         f4 = 0.0 if f4 < 0.0 else fmax if f4 > fmax else f4
-        forces = [f1, f2, f3, f4]
-        (m00, m01, m02, m03), (m10, m11, m12, m13), (m20, m21, m22, m23), (m30, m31, m32, m33) = (
-            self._rows)
-        return forces, [m00 * f1 + m01 * f2 + m02 * f3 + m03 * f4,
-                        m10 * f1 + m11 * f2 + m12 * f3 + m13 * f4,
-                        m20 * f1 + m21 * f2 + m22 * f3 + m23 * f4,
-                        m30 * f1 + m31 * f2 + m32 * f3 + m33 * f4], True
+        m00, m01, m02, m03, m10, m11, m12, m13, m20, m21, m22, m23, m30, m31, m32, m33 = (
+            self._flat)
+        return [f1, f2, f3, f4], [m00 * f1 + m01 * f2 + m02 * f3 + m03 * f4,
+                                  m10 * f1 + m11 * f2 + m12 * f3 + m13 * f4,
+                                  m20 * f1 + m21 * f2 + m22 * f3 + m23 * f4,
+                                  m30 * f1 + m31 * f2 + m32 * f3 + m33 * f4], True
 
     def input_range(self) -> FloatArray:
         """Span (max - min) of each u channel over the admissible rotor forces, (4,)."""
         return self.force_max_n * np.abs(self.matrix).sum(axis=1)
 
-
-def _max_scale(a: tuple[float, ...], b: tuple[float, ...], upper: float) -> float:
-    """Largest k in [0, 1] with 0 <= a + k b <= upper (given 0 <= a <= upper)."""
-    k = 1.0
-    for ai, bi in zip(a, b):
-        r = (upper - ai) / bi if bi > 1e-12 else ai / -bi if bi < -1e-12 else 1.0
-        if r < k:
-            k = r
-    return k if k > 0.0 else 0.0
