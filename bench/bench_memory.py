@@ -8,7 +8,9 @@ growth over the tracking against the 50 MB target; beside them the floor: the RS
 interpreter that imports what the app imports. It then checks that the logs are whole: the CSV's
 rows against the summary's setpoints and the duration x rate, and each .tlog readable with
 pymavlink's mavutil and framed to its last byte. A flight that fails or misses cycles is
-reported as measured, not retried.
+reported as measured, not retried. Last, in this process: the memory the app's record holds for
+the same tracking at a true --rate (duration x rate rows, whatever speed the mock reached) and
+the transient of its summary, measured with tracemalloc.
 
 Run: ``python bench/bench_memory.py [--duration S] [--speed N] [--rate HZ] [--out DIR]``.
 """
@@ -22,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tracemalloc
 from pathlib import Path
 from typing import Any
 
@@ -123,6 +126,32 @@ def csv_check(path: Path) -> dict[str, Any]:
                 first = last if track == 0 else first
                 track += 1
     return {"rows": rows, "whole": whole, "track_rows": track, "track_span_s": last - first}
+
+
+def record_of(duration_s: float, rate_hz: float) -> tuple[int, int]:
+    """(bytes held, bytes of the summary's transient) of the app's in-memory record of a
+    tracking of duration_s at rate_hz, every row added (FlightLog with no files), measured with
+    tracemalloc: what the app holds for that flight however fast the mock ran."""
+    from types import SimpleNamespace
+
+    from offboard.flightlog import FlightLog, latency_summary
+    x = tuple(0.1 * i for i in range(12))
+    sp = SimpleNamespace(q_ned_frd=(1.0, 0.0, 0.0, 0.0), rates_frd_rad_s=(0.0, 0.0, 0.0),
+                         thrust_norm=0.5)
+    tracemalloc.start()
+    try:
+        log = FlightLog(None)
+        for i in range(int(duration_s * rate_hz)):
+            log.add(i / rate_hz, "track", x, x, x[:4], sp, False, 50.0)
+        log.close()
+        held = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        log.tracking_summary()
+        latency_summary(log.record.latency_us, rate_hz, 0)
+        transient = tracemalloc.get_traced_memory()[1] - held
+    finally:
+        tracemalloc.stop()
+    return held, transient
 
 
 def mb(kb: float | None) -> str:
@@ -241,7 +270,15 @@ def main() -> int:
         s = samples["app"]
         per_row = (max(kb for _, kb in s[track_at["app"]:]) - s[track_at["app"]][1]) * 1024 / rows
         print(f"app growth a row: {per_row:.0f} B (the first {50_000} rows are kept whole: "
-              f"233 B each, then 81 B; with the summary's transient)")
+              f"233 B each, then 49 B; with the summary's transient)")
+    held, transient = record_of(args.duration, args.rate)
+    ok = (held + transient) / 1e6 < TARGET_GROWTH_MB
+    verdict &= ok
+    print(f"the record of {args.duration:g} s at a true {args.rate:g} Hz "
+          f"({int(args.duration * args.rate)} rows, whatever speed the mock reached), in-process "
+          f"(tracemalloc): held {held / 1e6:.1f} MB, the summary's transient "
+          f"{transient / 1e6:.1f} MB, together {(held + transient) / 1e6:.1f} MB "
+          f"({'ok' if ok else 'OVER'}, target < {TARGET_GROWTH_MB:g} MB)")
     for path in [log_dir / "flight.tlog", *sorted((log_dir / "mock").glob("*.tlog"))]:
         if not path.exists():
             print(f"{path.name}: missing")

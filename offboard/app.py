@@ -35,7 +35,7 @@ from mavio.tlog import LogWriteError
 from offboard.controller import LqiController
 from offboard.design import Design, DesignModel, Weights
 from offboard.estimate import Estimate, EstimateTracker
-from offboard.flightlog import FlightLog, latency_summary, tracking_summary
+from offboard.flightlog import FlightLog, latency_summary
 from offboard.hover import HoverThrustEstimator
 from offboard.link import AutopilotLink, FlightError
 from offboard.predictor import DelayPredictor
@@ -843,7 +843,6 @@ class Flight:
         return None if h is None else round(h, 4)
 
     def summary(self, ok: bool, reason: str) -> dict[str, Any]:
-        t, x, x_ref, _ = self.log.arrays("track")
         s = self.link.state
         # landed: seen landing and disarming, or never armed (it never left the ground)
         landed = self._landed_seen or (not self._armed_seen and not s.armed and s.sysid != 0)
@@ -851,8 +850,7 @@ class Flight:
             "ok": ok,
             "landed": bool(landed),
             "reason": reason,
-            "duration_s": float(t[-1] - t[0]) if len(t) > 1 else 0.0,
-            **tracking_summary(t, x, x_ref),
+            **self.log.tracking_summary(),  # duration_s, rmse_m, max_error_m, ss_error
             "setpoints_sent": self.stats.setpoints_sent,
             "telemetry_received": self.ep.stats.received,
             "bad_frames": self.ep.stats.bad_frames,

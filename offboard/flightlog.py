@@ -33,7 +33,6 @@ COLUMNS = (["t_s", "phase"] + [f"x_{n}" for n in S.STATE_NAMES]
            + ["sp_q_w", "sp_q_x", "sp_q_y", "sp_q_z", "sp_rate_x", "sp_rate_y", "sp_rate_z",
               "sp_thrust", "saturated", "latency_us"])
 _WIDTH = 1 + 12 + 12 + 4  # a full row: t, x, x_ref, u
-_TRACKED = list(S.TRACKED)
 _ROW = "{:.4f},{}," + ",".join(["{:.6g}"] * 35) + ",{:.5f},{},{:.1f}\r\n"  # csv.writer's bytes
 
 #: one control step: t, phase, x, x_ref, u, sp quaternion, sp rates, sp thrust, saturated, latency
@@ -109,6 +108,11 @@ class Column:
         out = np.concatenate(chunks)[:n] if chunks else np.empty(shape, self.dtype)
         return out if dtype is None else out.astype(dtype, copy=False)
 
+    def blocks(self) -> list[np.ndarray]:
+        """The filled rows, chunk by chunk (views, no copy)."""
+        n, chunks = self._n, list(self._chunks)
+        return [c[:n - i * CHUNK_ROWS] for i, c in enumerate(chunks)]
+
     def nbytes(self) -> int:
         return self._n * self.width * self.dtype.itemsize
 
@@ -127,10 +131,10 @@ class FlightRecord:
     """The flight kept in memory for the summary and the plots, in float64 columns.
 
     Every row: t_s, latency_us (8 bytes each) and a phase code (1 byte). Every track-phase row:
-    the tracked states (x, y, z, psi) of x and x_ref (64 bytes) -- all the summary needs, at
+    its tracking errors on (x, y, z, psi), psi wrapped (32 bytes) -- all the summary needs, at
     full rate. The full rows (t, x, x_ref, u: 232 bytes) of at most PLOT_ROWS rows: a flight
     longer than that keeps every k-th row only (k doubles each time the limit is reached), which
-    is plenty for a plot. About 81 bytes a row in a long flight, plus at most 11.7 MB.
+    is plenty for a plot. About 49 bytes a row in a long flight, plus at most 11.7 MB.
     """
 
     def __init__(self) -> None:
@@ -138,7 +142,7 @@ class FlightRecord:
         self.latency_us = Column()
         self.phase_code = Column(dtype=np.uint8)
         self.phases: list[str] = []  #: code -> phase name
-        self.track = Column(8)  #: per track row: x[TRACKED], x_ref[TRACKED]
+        self.track_errors = Column(4)  #: per track row: metrics.tracking_errors(x, x_ref)
         self.full = Column(_WIDTH)  #: per kept row: t, x, x_ref, u
         self.full_phase = Column(dtype=np.uint8)
         self.stride = 1  #: the full rows are those whose index is a multiple of this
@@ -166,7 +170,8 @@ class FlightRecord:
         self.phase_code.extend(codes)
         track = codes == self._code(TRACK_PHASE)
         if track.any():
-            self.track.extend(np.hstack([x[track][:, _TRACKED], x_ref[track][:, _TRACKED]]))
+            with np.errstate(invalid="ignore"):  # a non-finite state is logged as it is
+                self.track_errors.extend(metrics.tracking_errors(x[track], x_ref[track]))
         keep = np.arange(n0, n0 + m) % self.stride == 0
         if keep.any():
             u = np.array([r[4] for r in rows], dtype=np.float64).reshape(m, 4)
@@ -182,11 +187,7 @@ class FlightRecord:
 
     def arrays(self, phase: str | None) -> tuple[FloatArray, FloatArray, FloatArray,
                                                  FloatArray]:
-        """(t, x, x_ref, u) of one phase, or of all rows if None (copies)."""
-        if self.stride > 1 and phase == TRACK_PHASE:  # every row, the summary's columns only
-            t = np.array(self.t_s)[np.array(self.phase_code) == self._code(phase)]
-            tracked = np.array(self.track)
-            return t, tracked[:, :4], tracked[:, 4:], np.broadcast_to(np.nan, (len(t), 4))
+        """(t, x, x_ref, u) of one phase's full rows, or of all of them if None (copies)."""
         full = np.array(self.full)
         if phase is not None:
             full = full[np.array(self.full_phase) == self._code(phase)]
@@ -195,10 +196,26 @@ class FlightRecord:
         return (full[:, 0].copy(), full[:, 1:13].copy(), full[:, 13:25].copy(),
                 full[:, 25:29].copy())
 
+    def times(self, phase: str) -> FloatArray:
+        """t_s of every row of one phase (however long the flight)."""
+        code = self._code(phase)
+        blocks = list(zip(self.t_s.blocks(), self.phase_code.blocks()))
+        out = np.empty(sum(int(np.count_nonzero(pc == code)) for _, pc in blocks))
+        at = 0
+        for tc, pc in blocks:  # filled in place: one copy of the phase's times, no more
+            piece = tc[pc == code]
+            out[at:at + len(piece)] = piece
+            at += len(piece)
+        return out
+
+    def tracking_summary(self, skip_s: float = 5.0) -> dict[str, Any]:
+        """tracking_summary() of every track row, from the stored errors a chunk at a time."""
+        return _summary_of_errors(self.times(TRACK_PHASE), self.track_errors.blocks(), skip_s)
+
     def nbytes(self) -> int:
         """Bytes of the values held (the last chunk of each column is filled as it grows)."""
         return sum(c.nbytes() for c in (self.t_s, self.latency_us, self.phase_code,
-                                         self.track, self.full, self.full_phase))
+                                         self.track_errors, self.full, self.full_phase))
 
 
 class FlightLog:
@@ -240,47 +257,71 @@ class FlightLog:
 
     def arrays(self, phase: str | None = None) -> tuple[FloatArray, FloatArray, FloatArray,
                                                         FloatArray]:
-        """(t, x, x_ref, u) of one phase (all rows if None), float64 copies.
-
-        Exactly the rows added, up to PLOT_ROWS rows. A longer flight gives every k-th row
-        (FlightRecord), except arrays(TRACK_PHASE): every track row, but x and x_ref only as
-        their tracked columns (x, y, z, psi; shape (n, 4)) and u NaN (read-only) -- what
-        tracking_summary needs, without 12-column copies of an hour's flight.
-        """
+        """(t, x, x_ref, u) of one phase (all rows if None), float64 copies: exactly the rows
+        added, up to PLOT_ROWS rows; a longer flight gives every k-th row (FlightRecord)."""
         self._bg.sync()
         with self._bg.lock:
             return self._record.arrays(phase)
+
+    def tracking_summary(self, skip_s: float = 5.0) -> dict[str, Any]:
+        """tracking_summary() of every track row (the record's errors, however long the
+        flight), with duration_s, the track phase's span."""
+        self._bg.sync()
+        with self._bg.lock:
+            t = self._record.times(TRACK_PHASE)
+            return {"duration_s": float(t[-1] - t[0]) if len(t) > 1 else 0.0,
+                    **_summary_of_errors(t, self._record.track_errors.blocks(), skip_s)}
 
 
 def tracking_summary(t: FloatArray, x: FloatArray, x_ref: FloatArray,
                      skip_s: float = 5.0) -> dict[str, Any]:
     """rmse_m (3-D position RMSE after the first skip_s of tracking), max_error_m, ss_error.
 
-    x and x_ref: all 12 states, or only the tracked ones (x, y, z, psi; a long flight's
-    FlightLog.arrays(TRACK_PHASE)). Computed in blocks of SUMMARY_BLOCK rows and the steady
-    state on its tail only: the same figures as on whole arrays, in a fraction of the memory.
+    x and x_ref: all 12 states, or only the tracked ones (x, y, z, psi). Computed in blocks of
+    SUMMARY_BLOCK rows and the steady state on its tail only: the same figures as on whole
+    arrays, in a fraction of the memory.
     """
+    tracked = x.shape[1] == len(S.TRACKED)
+
+    def errors(i: int) -> FloatArray:
+        xb, rb = x[i:i + SUMMARY_BLOCK], x_ref[i:i + SUMMARY_BLOCK]
+        if not tracked:
+            return metrics.tracking_errors(xb, rb)
+        e = xb - rb  # as metrics.tracking_errors on the 12 states
+        e[:, 3] = wrap_pi(e[:, 3])
+        return e
+    return _summary_of_errors(t, (errors(i) for i in range(0, len(t), SUMMARY_BLOCK)), skip_s)
+
+
+def _summary_of_errors(t: FloatArray, blocks: Iterable[FloatArray], skip_s: float
+                       ) -> dict[str, Any]:
+    """tracking_summary's figures from the times and the tracking errors (metrics.
+    tracking_errors), given as consecutive blocks of rows."""
     if len(t) < 2:
         return {"rmse_m": None, "max_error_m": None,
                 "ss_error": {a: None for a in metrics.AXES}}
     keep = t >= t[0] + skip_s
     if keep.sum() < 2:
         keep = np.ones_like(t, dtype=bool)
-    err3 = np.concatenate([  # row by row: the same norms as on the whole (k, 3) difference
-        np.linalg.norm(x[i:i + SUMMARY_BLOCK][keep[i:i + SUMMARY_BLOCK], 0:3]
-                       - x_ref[i:i + SUMMARY_BLOCK][keep[i:i + SUMMARY_BLOCK], 0:3], axis=1)
-        for i in range(0, len(t), SUMMARY_BLOCK)])
-    n = max(1, int(round(len(x) * SS_TAIL)))  # metrics.ss_error's tail of the errors
-    if x.shape[1] == len(S.TRACKED):  # as metrics.tracking_errors on the 12 states (its
-        cols = list(range(len(S.TRACKED)))  # indexing: its memory order, so the same sums)
-        errors = x[-n:][:, cols] - x_ref[-n:][:, cols]
-        errors[:, 3] = wrap_pi(errors[:, 3])
-    else:
-        errors = metrics.tracking_errors(x[-n:], x_ref[-n:])
+    n_rows = len(t)
+    n = max(1, int(round(n_rows * SS_TAIL)))  # metrics.ss_error's tail of the errors
+    err = np.empty(int(np.count_nonzero(keep)))  # filled in place, block by block
+    # column-major, as metrics.tracking_errors gives it: ss_error sums in the same order
+    tail = np.empty((n, len(S.TRACKED)), order="F")
+    at = done = 0
+    for e in blocks:  # row by row: the same norms as on the whole (k, 3) difference
+        m = len(e)
+        norms = np.linalg.norm(e[keep[at:at + m], 0:3], axis=1)
+        err[done:done + len(norms)] = norms
+        done += len(norms)
+        if at + m > n_rows - n:
+            first = max(n_rows - n - at, 0)
+            tail[at + first - (n_rows - n):at + m - (n_rows - n)] = e[first:]
+        at += m
     return {
-        "rmse_m": float(np.sqrt(np.mean(err3**2))),
-        "max_error_m": float(err3.max()),
-        "ss_error": metrics.ss_error(errors, tail=1.0),
+        "rmse_m": float(np.sqrt(np.mean(err**2))),
+        "max_error_m": float(err.max()),
+        "ss_error": metrics.ss_error(tail, tail=1.0),
     }
 
 

@@ -285,16 +285,14 @@ def test_long_flights_keep_every_kth_row_and_the_exact_summary(
         assert k == 1
     assert len(t) <= 100 and k & (k - 1) == 0 and len(t) == len(range(0, len(rows), k))
     assert_arrays_equal((t, x, x_ref, u), tuple(a[::k] for a in reference_arrays(rows, None)))
-    tt, xt, xrt, _ = log.arrays("track")
     want = reference_arrays(rows, "track")
-    np.testing.assert_array_equal(tt, want[0])
-    if k > 1:  # every track row, x and x_ref as their tracked columns (x, y, z, psi)
-        tracked = [0, 1, 2, 8]
-        np.testing.assert_array_equal(xt, want[1][:, tracked])
-        np.testing.assert_array_equal(xrt, want[2][:, tracked])
-    else:
-        assert_arrays_equal((tt, xt, xrt), want[:3])
-    assert tracking_summary(tt, xt, xrt) == reference_tracking_summary(*want[:3])
+    tt, xt, xrt, ut = log.arrays("track")  # the kept full rows of the phase
+    keep = [i for i in range(0, len(rows), k) if rows[i][1] == "track"]
+    assert_arrays_equal((tt, xt, xrt, ut), tuple(a[keep] for a in reference_arrays(rows, None)))
+    # the summary is on every track row, exactly
+    summary = log.tracking_summary()
+    assert summary.pop("duration_s") == float(want[0][-1] - want[0][0])
+    assert summary == reference_tracking_summary(*want[:3])
     assert (latency_summary(log.record.latency_us, 100.0, 3)
             == latency_summary([r[7] for r in rows], 100.0, 3))
 
@@ -327,12 +325,19 @@ def test_record_memory_per_row_is_bounded() -> None:
         log.close()
         gc.collect()
         used = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        summary = log.tracking_summary()
+        latency_summary(log.record.latency_us, 100.0, 0)
+        summary_peak = tracemalloc.get_traced_memory()[1] - used
     finally:
         tracemalloc.stop()
+    assert summary["duration_s"] == pytest.approx((n - 1) * 0.01) and summary["rmse_m"] == 0.0
+    # the summary of every row costs a few columns of one value a row, not the rows' copies
+    assert summary_peak < n * 40, summary_peak / n
     assert log.record.stride > 1
-    # 81 bytes a row (t, latency, phase, 8 tracked states) and at most PLOT_ROWS full rows
-    assert log.record.nbytes() <= n * 81 + fl.PLOT_ROWS * 233
-    assert used < n * 81 * 1.15 + fl.PLOT_ROWS * 233 + 1_000_000, used / n
+    # 49 bytes a row (t, latency, phase, 4 tracking errors) and at most PLOT_ROWS full rows
+    assert log.record.nbytes() <= n * 49 + fl.PLOT_ROWS * 233
+    assert used < n * 49 * 1.15 + fl.PLOT_ROWS * 233 + 1_000_000, used / n
 
 
 # -- a kill -9 in flight ------------------------------------------------------------------------
