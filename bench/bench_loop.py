@@ -93,7 +93,7 @@ async def run(n: int, rate_hz: float, profile: bool = False) -> None:
         (type(flight.controller), "update", "    controller.update"),
         (Flight, "_send", "    send (pack, sendto, .tlog)"),
         (type(flight.reference), "point", "    reference point (x2 with the predictor)"),
-        (type(flight.predictor), "predict", "    delay predictor"),
+        (type(flight.predictor), "predict_floats", "    delay predictor"),
         (FlightLog, "add", "    log row"),
         (Flight, "_check_safety", "    safety limits"),
     ]

@@ -136,7 +136,7 @@ def fly_case(case: CaseConfig, weights: Any = None) -> dict[str, Any]:
             x_ref = ctl.reference(ref)[0]
         elif predictor is not None:  # as the app: act on the state the setpoint will meet
             t_ctl = t + delay
-            x_ctl = predictor.predict(x, t, delay)
+            x_ctl = predictor.predict_floats(x, t, delay)
             out = ctl.update(t_ctl, x_ctl, plan.track.point(t_ctl))
             predictor.command_sent(t, out.u)
             asp = make_setpoint("attitude", out.u, hover, g, heading_rad=float(x_ctl[S.PSI]))

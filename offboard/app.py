@@ -407,7 +407,7 @@ class Flight:
                 # act on the state the setpoint will meet: t + the link's round trip
                 assert predictor is not None
                 t_ctl = est.t_s + delay
-                x_ctl = predictor.predict(xs, est.t_s, delay).tolist()
+                x_ctl = predictor.predict_floats(xs, est.t_s, delay)
                 out = self.controller.update(t_ctl, x_ctl, reference.point(t_ctl))
             else:
                 x_ctl = xs  #: the state the control acts on (and whose heading its tilt uses)

@@ -40,7 +40,7 @@ class DelayPredictor:
 
     def __init__(self, design: Design) -> None:
         self.design = design
-        self._sent: deque[tuple[float, FloatArray]] = deque()  # (estimate time, u), in order
+        self._sent: deque[tuple[float, tuple[float, float, float, float]]] = deque()  # (t, u)
         self._times: deque[float] = deque()  # the same estimate times, for bisect
         self._key: float = math.nan  # the heading bucket of the cached discretization
         self._rotation_exact = design.rotation_exact
@@ -48,19 +48,21 @@ class DelayPredictor:
         self._bd = np.zeros((S.N_STATES, 4))
         #: m -> [Ad^m | sum_{i<m} Ad^i Bd] (12 x 16): m steps under one held command at once
         self._held: list[FloatArray] = [np.hstack([self._ad, np.zeros((S.N_STATES, 4))])]
-        self._z = np.zeros(S.N_STATES + 4)  #: (dx, du), the held steps' operand
+        #: (steps, the step each command's run starts at) -> [Ad^N | G_N | G_(N-a2) | ...]
+        self._stacked: dict[tuple[int, ...], FloatArray] = {}
 
     def reset(self) -> None:
         """Forget the commands (the controller is not flying)."""
         self._sent.clear()
         self._times.clear()
 
-    def command_sent(self, t_s: float, u: FloatArray) -> None:
+    def command_sent(self, t_s: float, u: ArrayLike) -> None:
         """The command computed from the estimate at t_s (it acts from t_s + delay on)."""
         sent = self._sent
         if sent and t_s <= sent[-1][0]:
             return
-        sent.append((t_s, np.array(u, dtype=float)))
+        u1, u2, u3, u4 = (float(v) for v in u)  # type: ignore[union-attr]
+        sent.append((t_s, (u1, u2, u3, u4)))
         self._times.append(t_s)
         while sent[0][0] < t_s - HISTORY_S:
             sent.popleft()
@@ -86,6 +88,7 @@ class DelayPredictor:
         e = expm(block)
         self._ad, self._bd, self._key = e[:n, :n], e[:n, n:], bucket
         self._held = self._held[:1]
+        self._stacked = {}
 
     def _held_steps(self, m: int) -> FloatArray:
         """[Ad^m | G_m] with G_m = Ad G_{m-1} + Bd (G_0 = 0): m steps of x' = Ad x + Bd du with
@@ -97,35 +100,55 @@ class DelayPredictor:
                                    self._ad @ prev[:, S.N_STATES:] + self._bd]))
         return held[m]
 
+    def _stack(self, steps: int, starts: tuple[int, ...]) -> FloatArray:
+        """[Ad^N | G_N | G_(N-a_2) | ... | G_(N-a_R)] for N steps whose commands change at
+        steps a_2 < ... < a_R (one product gives the prediction; kept per pattern)."""
+        held = self._held_steps(steps)
+        n = S.N_STATES
+        blocks = [held] + [self._held[steps - a][:, n:] for a in starts[1:]]
+        if len(self._stacked) >= 512:  # the patterns repeat; a bound in case they do not
+            self._stacked.clear()
+        out = self._stacked[(steps, *starts)] = np.hstack(blocks)
+        return out
+
     def predict(self, x: ArrayLike, t_s: float, delay_s: float) -> FloatArray:
+        """predict_floats() as an array."""
+        return np.array(self.predict_floats(x, t_s, delay_s))
+
+    def predict_floats(self, x: ArrayLike, t_s: float, delay_s: float) -> list[float]:
         """The state at t_s + delay_s (delay clipped to MAX_DELAY_S) from the estimate x at t_s.
         Linear about hover at the estimate's heading: dx' = A dx + B (u - u_hover); the commands
-        in effect at tau are those computed at tau - delay (the latest before it)."""
+        in effect at tau are those computed at tau - delay (the latest before it).
+
+        N steps of dx' = Ad dx + Bd du_i, with du_i held over runs that start at steps
+        a_1 = 0 < a_2 < ... < a_R, sum to dx_N = Ad^N dx_0 + sum_r G_(N-a_r) (du_r - du_(r-1))
+        (du_0 = 0; G_m = sum_(l<m) Ad^l Bd): one product, whatever the delay."""
+        xs = x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]  # type: ignore[union-attr]
         delay = min(max(delay_s, 0.0), MAX_DELAY_S)
         steps = int(delay / STEP_S + 0.5)
         if steps == 0 or not self._sent:
-            return np.array(x, dtype=float)
-        xs = x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
+            return xs
         px, py, pz, vx, vy, vz, phi, theta, psi, p, q, r = xs
         h = STEP_S
         delay = steps * h
         self._discretize(psi)
         model = self.design.model
         # about hover at (position, psi): dx is zero in position and heading
-        hover = (px, py, pz, 0.0, 0.0, 0.0, 0.0, 0.0, psi, 0.0, 0.0, 0.0)
-        u_hover = np.array(model.trim_input_floats(hover, model.vehicle.gravity_m_s2))
+        h1, h2, h3, h4 = model.trim_input_floats(
+            (px, py, pz, 0.0, 0.0, 0.0, 0.0, 0.0, psi, 0.0, 0.0, 0.0), model.vehicle.gravity_m_s2)
         rotate = self._rotation_exact
         if rotate:  # into the heading frame, where the psi = 0 model holds: T(psi) dx
             c, s = math.cos(psi), math.sin(psi)
             vx, vy = c * vx + s * vy, -s * vx + c * vy
-        dx = np.array((0.0, 0.0, 0.0, vx, vy, vz, phi, theta, 0.0, p, q, r))
+        operand = [0.0, 0.0, 0.0, vx, vy, vz, phi, theta, 0.0, p, q, r]
         sent, times = self._sent, self._times
         n = len(sent)
         k = max(bisect.bisect_right(times, t_s - delay + 1e-9) - 1, 0)
         attitude = model.kind == "attitude"
-        z = self._z
+        starts = []
+        e1 = e2 = e3 = e4 = 0.0  # the previous run's du
         i = 0
-        while i < steps:  # runs of steps under one command, each as one product
+        while i < steps:  # the runs of steps under one command
             tau = t_s + i * h - delay + 1e-9  # the command computed at or before tau acts now
             while k + 1 < n and times[k + 1] <= tau:
                 k += 1
@@ -133,19 +156,23 @@ class DelayPredictor:
             while i + m < steps and not (k + 1 < n
                                          and times[k + 1] <= t_s + (i + m) * h - delay + 1e-9):
                 m += 1
-            du = sent[k][1] - u_hover
+            u1, u2, u3, u4 = sent[k][1]
+            d1, d2, d3, d4 = u1 - h1, u2 - h2, u3 - h3, u4 - h4
             if attitude:  # u4 is a heading: the wrapped difference
-                du[3] = math.remainder(float(du[3]), math.tau)
-            z[:S.N_STATES] = dx
-            z[S.N_STATES:] = du
-            dx = self._held_steps(m) @ z
+                d4 = math.remainder(d4, math.tau)
+            operand += (d1 - e1, d2 - e2, d3 - e3, d4 - e4)
+            e1, e2, e3, e4 = d1, d2, d3, d4
+            starts.append(i)
             i += m
-        out = dx.tolist()
+        key = (steps, *starts)
+        stacked = self._stacked.get(key)
+        if stacked is None:
+            stacked = self._stack(steps, tuple(starts))
+        o0, o1, o2, o3, o4, o5, o6, o7, o8, o9, o10, o11 = (stacked @ np.array(operand)).tolist()
         if rotate:  # back: T(psi)^T dx on the position and velocity pairs
-            for i, j in ((S.X, S.Y), (S.VX, S.VY)):
-                vi, vj = out[i], out[j]
-                out[i], out[j] = c * vi - s * vj, s * vi + c * vj
-        return np.array(hover) + np.array(out)
+            o0, o1 = c * o0 - s * o1, s * o0 + c * o1
+            o3, o4 = c * o3 - s * o4, s * o3 + c * o4
+        return [px + o0, py + o1, pz + o2, o3, o4, o5, o6, o7, psi + o8, o9, o10, o11]
 
 
 class BatchDelayPredictor:
