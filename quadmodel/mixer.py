@@ -91,11 +91,18 @@ class Mixer:
     def u_and_rotor_speed_net(self, forces_n: list[float]) -> list[float]:
         """[u1, u2, u3, u4, w_r] for rotor forces, on plain floats (Eqs. 10-13 and 7-8)."""
         f1, f2, f3, f4 = forces_n
-        out = [r0 * f1 + r1 * f2 + r2 * f3 + r3 * f4 for r0, r1, r2, r3 in self._rows]
+        m00, m01, m02, m03, m10, m11, m12, m13, m20, m21, m22, m23, m30, m31, m32, m33 = (
+            self._flat)
         b, sqrt = self._b, math.sqrt
-        w1, w2, w3, w4 = (sqrt(fi / b) if fi > 0.0 else 0.0 for fi in forces_n)
-        out.append(w1 - w2 + w3 - w4)
-        return out
+        w1 = sqrt(f1 / b) if f1 > 0.0 else 0.0
+        w2 = sqrt(f2 / b) if f2 > 0.0 else 0.0
+        w3 = sqrt(f3 / b) if f3 > 0.0 else 0.0
+        w4 = sqrt(f4 / b) if f4 > 0.0 else 0.0
+        return [m00 * f1 + m01 * f2 + m02 * f3 + m03 * f4,
+                m10 * f1 + m11 * f2 + m12 * f3 + m13 * f4,
+                m20 * f1 + m21 * f2 + m22 * f3 + m23 * f4,
+                m30 * f1 + m31 * f2 + m32 * f3 + m33 * f4,
+                w1 - w2 + w3 - w4]
 
     def allocate(self, u: ArrayLike) -> MixerOutput:
         """Rotor forces in [0, F_max] for u, with the u they really produce (see module doc)."""

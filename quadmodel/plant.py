@@ -228,8 +228,11 @@ class Plant:
             if dt_s != self._lag_dt:
                 self._lag_dt, self._lag_alpha = dt_s, 1.0 - math.exp(-dt_s / tau)
             alpha = self._lag_alpha
-            self._f = [f + alpha * (c - f) for f, c in zip(self._f, self._fcmd)]
-            self._update_u()
+            f1, f2, f3, f4 = self._f
+            c1, c2, c3, c4 = self._fcmd
+            self._f = [f1 + alpha * (c1 - f1), f2 + alpha * (c2 - f2), f3 + alpha * (c3 - f3),
+                       f4 + alpha * (c4 - f4)]
+            self._u = self.mixer.u_and_rotor_speed_net(self._f)  # _update_u(), one call less
         elif self._f is not self._fcmd:
             self._f = self._fcmd
             self._update_u()
