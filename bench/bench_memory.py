@@ -272,12 +272,13 @@ def main() -> int:
         print(f"app growth a row: {per_row:.0f} B (the first {50_000} rows are kept whole: "
               f"233 B each, then 49 B; with the summary's transient)")
     held, transient = record_of(args.duration, args.rate)
-    ok = (held + transient) / 1e6 < TARGET_GROWTH_MB
+    mib = 1024.0 * 1024.0  # the unit of the RSS figures above (kB / 1024)
+    ok = (held + transient) / mib < TARGET_GROWTH_MB
     verdict &= ok
     print(f"the record of {args.duration:g} s at a true {args.rate:g} Hz "
           f"({int(args.duration * args.rate)} rows, whatever speed the mock reached), in-process "
-          f"(tracemalloc): held {held / 1e6:.1f} MB, the summary's transient "
-          f"{transient / 1e6:.1f} MB, together {(held + transient) / 1e6:.1f} MB "
+          f"(tracemalloc): held {held / mib:.1f} MB, the summary's transient "
+          f"{transient / mib:.1f} MB, together {(held + transient) / mib:.1f} MB "
           f"({'ok' if ok else 'OVER'}, target < {TARGET_GROWTH_MB:g} MB)")
     for path in [log_dir / "flight.tlog", *sorted((log_dir / "mock").glob("*.tlog"))]:
         if not path.exists():

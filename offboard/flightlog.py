@@ -318,6 +318,8 @@ def _summary_of_errors(t: FloatArray, blocks: Iterable[FloatArray], skip_s: floa
             first = max(n_rows - n - at, 0)
             tail[at + first - (n_rows - n):at + m - (n_rows - n)] = e[first:]
         at += m
+    if at != n_rows:
+        raise ValueError(f"the tracking errors have {at} rows, the times {n_rows}")
     return {
         "rmse_m": float(np.sqrt(np.mean(err**2))),
         "max_error_m": float(err.max()),

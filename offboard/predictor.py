@@ -48,8 +48,8 @@ class DelayPredictor:
         self._bd = np.zeros((S.N_STATES, 4))
         #: m -> [Ad^m | sum_{i<m} Ad^i Bd] (12 x 16): m steps under one held command at once
         self._held: list[FloatArray] = [np.hstack([self._ad, np.zeros((S.N_STATES, 4))])]
-        #: (steps, the step each command's run starts at) -> [Ad^N | G_N | G_(N-a2) | ...]
-        self._stacked: dict[tuple[int, ...], FloatArray] = {}
+        #: N -> [Ad^N | G_N | G_(N-1) | ... | G_1] (_stack)
+        self._stacked: dict[int, FloatArray] = {}
 
     def reset(self) -> None:
         """Forget the commands (the controller is not flying)."""
@@ -100,15 +100,15 @@ class DelayPredictor:
                                    self._ad @ prev[:, S.N_STATES:] + self._bd]))
         return held[m]
 
-    def _stack(self, steps: int, starts: tuple[int, ...]) -> FloatArray:
-        """[Ad^N | G_N | G_(N-a_2) | ... | G_(N-a_R)] for N steps whose commands change at
-        steps a_2 < ... < a_R (one product gives the prediction; kept per pattern)."""
+    def _stack(self, steps: int) -> FloatArray:
+        """[Ad^N | G_N | G_(N-1) | ... | G_1] for N steps (12 x (12 + 4N)): the operand
+        (dx_0, then at the 4 columns of each step a_r where a command's run starts its du_r -
+        du_(r-1), zeros elsewhere) gives the prediction in one product. Kept per N until the
+        next discretization: at most MAX_DELAY_S / STEP_S of them, about 2 MB in all."""
         held = self._held_steps(steps)
         n = S.N_STATES
-        blocks = [held] + [self._held[steps - a][:, n:] for a in starts[1:]]
-        if len(self._stacked) >= 512:  # the patterns repeat; a bound in case they do not
-            self._stacked.clear()
-        out = self._stacked[(steps, *starts)] = np.hstack(blocks)
+        out = self._stacked[steps] = np.hstack(
+            [held] + [self._held[steps - a][:, n:] for a in range(1, steps)])
         return out
 
     def predict(self, x: ArrayLike, t_s: float, delay_s: float) -> FloatArray:
@@ -123,7 +123,8 @@ class DelayPredictor:
         N steps of dx' = Ad dx + Bd du_i, with du_i held over runs that start at steps
         a_1 = 0 < a_2 < ... < a_R, sum to dx_N = Ad^N dx_0 + sum_r G_(N-a_r) (du_r - du_(r-1))
         (du_0 = 0; G_m = sum_(l<m) Ad^l Bd): one product, whatever the delay."""
-        xs = x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]  # type: ignore[union-attr]
+        xs = (x.tolist() if isinstance(x, np.ndarray)
+              else [float(v) for v in x])  # type: ignore[union-attr]
         delay = min(max(delay_s, 0.0), MAX_DELAY_S)
         steps = int(delay / STEP_S + 0.5)
         if steps == 0 or not self._sent:
@@ -140,12 +141,11 @@ class DelayPredictor:
         if rotate:  # into the heading frame, where the psi = 0 model holds: T(psi) dx
             c, s = math.cos(psi), math.sin(psi)
             vx, vy = c * vx + s * vy, -s * vx + c * vy
-        operand = [0.0, 0.0, 0.0, vx, vy, vz, phi, theta, 0.0, p, q, r]
+        operand = [0.0, 0.0, 0.0, vx, vy, vz, phi, theta, 0.0, p, q, r] + [0.0] * (4 * steps)
         sent, times = self._sent, self._times
         n = len(sent)
         k = max(bisect.bisect_right(times, t_s - delay + 1e-9) - 1, 0)
         attitude = model.kind == "attitude"
-        starts = []
         e1 = e2 = e3 = e4 = 0.0  # the previous run's du
         i = 0
         while i < steps:  # the runs of steps under one command
@@ -160,14 +160,13 @@ class DelayPredictor:
             d1, d2, d3, d4 = u1 - h1, u2 - h2, u3 - h3, u4 - h4
             if attitude:  # u4 is a heading: the wrapped difference
                 d4 = math.remainder(d4, math.tau)
-            operand += (d1 - e1, d2 - e2, d3 - e3, d4 - e4)
+            at = S.N_STATES + 4 * i  # the columns of G_(N-i)
+            operand[at:at + 4] = (d1 - e1, d2 - e2, d3 - e3, d4 - e4)
             e1, e2, e3, e4 = d1, d2, d3, d4
-            starts.append(i)
             i += m
-        key = (steps, *starts)
-        stacked = self._stacked.get(key)
+        stacked = self._stacked.get(steps)
         if stacked is None:
-            stacked = self._stack(steps, tuple(starts))
+            stacked = self._stack(steps)
         o0, o1, o2, o3, o4, o5, o6, o7, o8, o9, o10, o11 = (stacked @ np.array(operand)).tolist()
         if rotate:  # back: T(psi)^T dx on the position and velocity pairs
             o0, o1 = c * o0 - s * o1, s * o0 + c * o1

@@ -311,6 +311,11 @@ def test_tracking_summary_in_blocks_is_exactly_the_whole_arrays_one(
     assert tracking_summary(t, x[:, tracked], x_ref[:, tracked]) == want
 
 
+def test_a_summary_of_errors_that_do_not_match_the_times_is_refused() -> None:
+    with pytest.raises(ValueError, match="4 rows, the times 5"):
+        fl._summary_of_errors(np.arange(5.0), [np.zeros((4, 4))], 0.0)
+
+
 def test_record_memory_per_row_is_bounded() -> None:
     n = 120_000  # beyond PLOT_ROWS: the full rows are decimated
     x = tuple(float(i) for i in range(12))

@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as M
 from offboard.app import flight_weights
 from offboard.design import Design, DesignModel
 from offboard.estimate import EstimateTracker
-from offboard.predictor import DelayPredictor
+from offboard.predictor import STEP_S, DelayPredictor
 from offboard.setpoints import hold_setpoint, make_setpoint, setpoint_limits
 from quadmodel import VehicleFile
 from quadmodel import frames as F
@@ -118,3 +118,29 @@ def test_the_prediction_equals_the_matrix_rotation(vehicle_file: VehicleFile,
         got = p.predict(x.tolist(), t, delay)
         want = old.predict(p, x, t, delay)
         assert close(got, want, TOL * max(1.0, float(np.abs(want).max())))
+
+
+def test_the_prediction_with_irregular_commands_equals_the_step_by_step_one(
+        vehicle_file: VehicleFile) -> None:
+    """Commands at jittered intervals (some closer than a 5 ms step, some gaps of 50 ms) and
+    jittered delays: every pattern of command changes, against the step-by-step code; the
+    kept matrices are one per number of steps, not one per pattern."""
+    design = Design(DesignModel("attitude", vehicle_file.design_vehicle,
+                                vehicle_file.inner_loop), flight_weights("attitude"))
+    p = DelayPredictor(design)
+    rng = np.random.default_rng(RNG_SEED + 1)
+    t, steps_seen = 0.0, set()
+    for _ in range(600):
+        t += float(rng.choice([rng.uniform(0.0005, 0.004), rng.uniform(0.008, 0.012), 0.05],
+                              p=[0.3, 0.65, 0.05]))
+        p.command_sent(t, np.array([9.81 + rng.normal(0, 0.5), *rng.normal(0, 0.05, 2),
+                                    rng.normal(0, 4.0)]))
+        x = np.concatenate([rng.normal(0, 10, 3), rng.normal(0, 3, 3), rng.normal(0, 0.2, 2),
+                            [rng.normal(0, 4.0)], rng.normal(0, 1, 3)])
+        delay = max(0.0, 0.1 + float(rng.normal(0, 0.02)))
+        t_est = t + float(rng.uniform(0.0, 0.003))
+        steps_seen.add(int(delay / STEP_S + 0.5))
+        got = p.predict_floats(x.tolist(), t_est, delay)
+        want = old.predict(p, x, t_est, delay)
+        assert close(got, want, TOL * max(1.0, float(np.abs(want).max())))
+    assert 1 <= len(p._stacked) <= len(steps_seen)
