@@ -303,6 +303,7 @@ def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> M
 
 async def serve(config: MockConfig, duration_s: float | None = None) -> int:
     """Run a mock until SIGINT/SIGTERM or duration_s of sim time; returns the exit code."""
+    from mavio.eventloop import freeze_heap
     from mock_autopilot.runner import MockAutopilot
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
@@ -313,6 +314,7 @@ async def serve(config: MockConfig, duration_s: float | None = None) -> int:
     except ValueError as exc:  # e.g. a mass the rotors cannot lift (--mass-scale, --params)
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    freeze_heap()  # set up: no full collection of the start-up heap while serving
     try:
         await mock.start()
     except LinkError as exc:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import math
 import sys
 import time
@@ -30,6 +31,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavio import Endpoint, Px4Mode
+from mavio.eventloop import GcPauses
 from mavio.px4 import PX4_ONBOARD_RATES_HZ
 from mavio.tlog import LogWriteError
 from offboard.controller import LqiController
@@ -148,6 +150,7 @@ class Flight:
         self.link = AutopilotLink(endpoint)
         self.tracker = EstimateTracker()
         self.stats = LoopStats()
+        self._gc = GcPauses()  #: the collector's pauses while flying (the summary's loop)
         self.progress = progress
         self.verbose = verbose
         self.phase = "connect"
@@ -797,6 +800,7 @@ class Flight:
         """Fly; always returns a result with the summary (never raises FlightError)."""
         ok, reason, exit_code = False, "", 1
         tasks: list[asyncio.Task[Any]] = []
+        self._gc.start()
         try:
             tasks = [asyncio.create_task(c) for c in
                      (self._receive(), self._heartbeat(), self._watchdog())]
@@ -836,6 +840,7 @@ class Flight:
                 self.log_errors.append(str(exc))
             if self.progress:
                 sys.stderr.write("\n")
+            self._gc.stop()
         return FlightResult(ok, reason, self.summary(ok, reason), 0 if ok else exit_code)
 
     def hover_estimate(self) -> float | None:
@@ -861,8 +866,11 @@ class Flight:
             "hover_thrust_estimated": self.hover_estimate(),
             "signing": (self.ep.signing.counters.as_dict() if self.ep.signing is not None
                         else None),
-            "loop": latency_summary(self.log.record.latency_us, self.telemetry_rate_hz,
-                                    self.stats.missed, self.stats.stale_skipped),
+            "loop": {**latency_summary(self.log.record.latency_us, self.telemetry_rate_hz,
+                                       self.stats.missed, self.stats.stale_skipped),
+                     "gc_pauses": self._gc.count,
+                     "gc_longest_pause_ms": round(self._gc.longest_ms, 3),
+                     "gc_frozen_objects": gc.get_freeze_count()},
             "config": {"trajectory": self.config.trajectory.name,
                        "setpoint": self.config.setpoint, "schedule": self.config.schedule,
                        "integral": self.config.integral,

@@ -536,6 +536,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
 
     from mavio import TlogWriter, open_endpoint
     from mavio.endpoint import LinkError
+    from mavio.eventloop import freeze_heap
     from mavio.signing import CLIENT_UNSIGNED_ALLOWED, SigningError, load_key
     from mavio.tlog import LogWriteError
     from offboard.app import Flight
@@ -589,6 +590,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
                                 verbose=args.verbose)
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     loop.add_signal_handler(sig, flight.interrupt)
+                freeze_heap()  # set up: no full collection of the start-up heap in flight
                 if not embedded:
                     result = await flight.run()
                 else:  # a mock that refuses its arguments (a bad --scenario) ends the run

@@ -55,6 +55,8 @@ def test_embedded_helix_flight_lands_and_tracks(tmp_path: Path) -> None:
     assert s["rmse_m"] <= 0.06  # docs/controller.md: 0.030 m at speed 10 (2x for CPU load)
     assert s["setpoints_sent"] > 1000 and s["telemetry_received"] > 1000
     assert 0.0 < s["loop"]["latency_us_p50"] < 5000.0  # a control step, well under a period
+    # the start-up heap was frozen before the flight; the collector's pauses were measured
+    assert s["loop"]["gc_frozen_objects"] > 10_000 and s["loop"]["gc_pauses"] >= 0
     rows = (tmp_path / "log" / "flight.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,phase,x_x") and len(rows) > 1000
     assert (tmp_path / "log" / "flight.tlog").stat().st_size > 10000
@@ -73,6 +75,27 @@ def test_the_same_flight_on_uvloop(tmp_path: Path) -> None:
     s = json.loads(summary.read_text())
     assert s["ok"] and s["landed"] and s["rmse_m"] <= 0.06
     assert 0.0 < s["loop"]["latency_us_p50"] < 5000.0
+
+
+def test_gc_pauses_are_measured_while_started_and_the_heap_freezes() -> None:
+    import gc
+
+    from mavio.eventloop import GcPauses, freeze_heap
+    pauses = GcPauses()
+    pauses.start()
+    pauses.start()  # one callback however often it is started
+    try:
+        gc.collect()
+    finally:
+        pauses.stop()
+    assert pauses.count >= 1 and pauses.longest_ms > 0.0
+    count = pauses.count
+    gc.collect()
+    assert pauses.count == count  # stopped: nothing more is counted
+    try:
+        assert freeze_heap() == gc.get_freeze_count() > 1000
+    finally:
+        gc.unfreeze()
 
 
 def test_event_loop_names_are_checked() -> None:
