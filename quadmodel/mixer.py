@@ -56,10 +56,8 @@ class Mixer:
         self.inverse = np.linalg.inv(self.matrix)
         self.force_max_n = params.rotor_force_max_n
         # Plain-float copies for the per-step paths (a 4x4 product is faster without numpy).
-        self._rows = [[float(v) for v in row] for row in self.matrix]
-        self._inverse_rows = [[float(v) for v in row] for row in self.inverse]
-        self._flat = tuple(v for row in self._rows for v in row)
-        self._inverse_flat = tuple(v for row in self._inverse_rows for v in row)
+        self._flat = tuple(float(v) for v in self.matrix.ravel())  #: M, row by row
+        self._inverse_flat = tuple(float(v) for v in self.inverse.ravel())  #: M^-1, row by row
         self._b = float(params.thrust_coeff_n_s2)
 
     def u_from_forces(self, forces_n: ArrayLike) -> FloatArray:
@@ -74,19 +72,6 @@ class Mixer:
         """w_r = w1 - w2 + w3 - w4 with w_i = sqrt(F_i / b)."""
         w = np.sqrt(np.maximum(forces_n, 0.0) / self.params.thrust_coeff_n_s2)
         return float(w[0] - w[1] + w[2] - w[3])
-
-    def exact_forces(self, u: list[float]) -> list[float] | None:
-        """Rotor forces for u on plain floats when they are within [0, F_max], else None
-        (the unsaturated case of allocate(), for per-step use)."""
-        u1, u2, u3, u4 = u
-        (a0, b0, c0, d0), (a1, b1, c1, d1), (a2, b2, c2, d2), (a3, b3, c3, d3) = (
-            self._inverse_rows)
-        f1, f2 = a0 * u1 + b0 * u2 + c0 * u3 + d0 * u4, a1 * u1 + b1 * u2 + c1 * u3 + d1 * u4
-        f3, f4 = a2 * u1 + b2 * u2 + c2 * u3 + d2 * u4, a3 * u1 + b3 * u2 + c3 * u3 + d3 * u4
-        fmax = self.force_max_n
-        if 0.0 <= f1 <= fmax and 0.0 <= f2 <= fmax and 0.0 <= f3 <= fmax and 0.0 <= f4 <= fmax:
-            return [f1, f2, f3, f4]
-        return None
 
     def u_and_rotor_speed_net(self, forces_n: list[float]) -> list[float]:
         """[u1, u2, u3, u4, w_r] for rotor forces, on plain floats (Eqs. 10-13 and 7-8)."""
@@ -118,7 +103,7 @@ class Mixer:
         u1, u2, u3, u4 = u
         a0, b0, c0, d0, a1, b1, c1, d1, a2, b2, c2, d2, a3, b3, c3, d3 = self._inverse_flat
         fmax = self.force_max_n
-        # the exact forces (exact_forces())
+        # the forces that produce u exactly: the answer when they are within [0, F_max]
         f1, f2 = a0 * u1 + b0 * u2 + c0 * u3 + d0 * u4, a1 * u1 + b1 * u2 + c1 * u3 + d1 * u4
         f3, f4 = a2 * u1 + b2 * u2 + c2 * u3 + d2 * u4, a3 * u1 + b3 * u2 + c3 * u3 + d3 * u4
         if 0.0 <= f1 <= fmax and 0.0 <= f2 <= fmax and 0.0 <= f3 <= fmax and 0.0 <= f4 <= fmax:

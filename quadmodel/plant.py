@@ -200,14 +200,7 @@ class Plant:
             u = np.asarray(u_cmd, dtype=float).ravel().tolist()
         if len(u) != 4 or not all(map(math.isfinite, u)):
             raise ValueError(f"u_cmd must be 4 finite numbers, got {u}")
-        forces = self.command_mixer.exact_forces(u)
-        if forces is not None:
-            self._u_alloc, self.saturated = u, False
-        else:
-            out = self.command_mixer.allocate(u)
-            forces = out.forces_n.tolist()
-            self._u_alloc = out.u_achieved.tolist()
-            self.saturated = out.saturated
+        forces, self._u_alloc, self.saturated = self.command_mixer.allocate_floats(u)
         self._fcmd_alloc = forces
         scale = self._thrust_scale
         self._fcmd = forces if scale is None else [f * k for f, k in zip(forces, scale)]
