@@ -10,7 +10,13 @@ For each telemetry rate (ODOMETRY, which triggers each control step, at 100 Hz a
   sends a precomputed SET_ATTITUDE_TARGET. The latency is taken the same way (from the read to
   the send). Nothing can be faster than this floor with this decoder on this machine.
 
-Run: ``python bench/bench_offboard.py [--duration S] [--speed N] [--floor-s S] [--uvloop]``.
+With ``--wake-profile``, the floor loop is run again at 100 Hz with a fixed amount of busy work
+(0-500 us) before each send, standing in for the app's step, and the ``sendto`` is timed on its
+own: the cost of waking the mock's process depends on how long it has been idle, so the
+latency is not the floor plus the step's cost once the step is long enough.
+
+Run: ``python bench/bench_offboard.py [--duration S] [--speed N] [--floor-s S] [--uvloop]
+[--wake-profile]``.
 """
 
 from __future__ import annotations
@@ -49,8 +55,11 @@ def percentile(values: list[float], q: float) -> float:
     return statistics.quantiles(values, n=100, method="inclusive")[int(q) - 1]
 
 
-async def floor_loop(rate_hz: float, seconds: float, speed: float) -> list[float]:
-    """Latencies [us] of the bare loop (see the module doc) against a mock at ``speed``."""
+async def floor_loop(rate_hz: float, seconds: float, speed: float, work_us: float = 0.0,
+                     sends_us: list[float] | None = None) -> list[float]:
+    """Latencies [us] of the bare loop (see the module doc) against a mock at ``speed``; with
+    ``work_us``, that much busy work before each send, and each sendto's own duration [us]
+    appended to ``sends_us``."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     sock.setblocking(False)
@@ -77,8 +86,16 @@ async def floor_loop(rate_hz: float, seconds: float, speed: float) -> list[float
                 peer.append(addr)
             for msg in mav.parse_buffer(data) or []:
                 if msg.get_type() == "ODOMETRY":
+                    if work_us > 0.0:  # the app's step, as time spent before the send
+                        end = t0 + int(work_us * 1e3)
+                        while time.perf_counter_ns() < end:
+                            pass
+                    t1 = time.perf_counter_ns()
                     sock.sendto(setpoint, addr)
-                    latencies.append((time.perf_counter_ns() - t0) / 1e3)
+                    t2 = time.perf_counter_ns()
+                    latencies.append((t2 - t0) / 1e3)
+                    if sends_us is not None:
+                        sends_us.append((t2 - t1) / 1e3)
             if len(latencies) >= seconds * rate_hz * speed and not done.done():
                 done.set_result(None)
 
@@ -98,6 +115,8 @@ async def floor_loop(rate_hz: float, seconds: float, speed: float) -> list[float
         sock.sendto(heartbeat, peer[0])
         sock.sendto(interval, peer[0])
         latencies.clear()
+        if sends_us is not None:
+            sends_us.clear()
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(seconds * 3 + 10):
                 while not done.done():
@@ -118,6 +137,8 @@ def main() -> None:
     parser.add_argument("--floor-s", type=float, default=10.0,
                         help="autopilot seconds of the floor loop per rate")
     parser.add_argument("--uvloop", action="store_true", help="the app and the floor on uvloop")
+    parser.add_argument("--wake-profile", action="store_true",
+                        help="also: the floor at 100 Hz with 0-500 us of work before each send")
     args = parser.parse_args()
     if args.uvloop:
         import uvloop  # an optional extra: pip install '.[fast]'
@@ -135,6 +156,22 @@ def main() -> None:
             print(f"{rate:>8g} Hz {s['setpoints_sent']:>7} {loop['latency_us_p50']:>9.0f} "
                   f"{loop['latency_us_p99']:>9.0f} {percentile(floor, 50):>10.0f} "
                   f"{percentile(floor, 99):>10.0f} {loop['missed']:>7} {s['rmse_m']:>9.3f}")
+        if args.wake_profile:
+            wake_profile(args.floor_s, args.speed)
+
+
+def wake_profile(seconds: float, speed: float) -> None:
+    """The floor at 100 Hz with busy work before each send: the latency and the sendto's own
+    cost, by the time spent between the read and the send."""
+    print("\nthe floor at 100 Hz with work before the send (the sendto timed on its own)")
+    print(f"{'work [us]':>10} {'p50 [us]':>9} {'p99 [us]':>9} {'sendto p50':>11} "
+          f"{'sendto p90':>11} {'sendto p99':>11}")
+    for work_us in (0.0, 100.0, 200.0, 300.0, 500.0):
+        sends: list[float] = []
+        lat = asyncio.run(floor_loop(100.0, seconds, speed, work_us, sends))
+        print(f"{work_us:>10g} {percentile(lat, 50):>9.0f} {percentile(lat, 99):>9.0f} "
+              f"{percentile(sends, 50):>11.0f} {percentile(sends, 90):>11.0f} "
+              f"{percentile(sends, 99):>11.0f}")
 
 
 if __name__ == "__main__":

@@ -624,7 +624,17 @@ class Flight:
             for message_id in unused:
                 with contextlib.suppress(FlightError):
                     await self._set_rate(message_id, 0.0)
-        self.telemetry_rate_hz = rate
+        self._stream_rate_known(rate)
+
+    def _stream_rate_known(self, rate_hz: float) -> None:
+        """The estimate's rate is now known (set on a dedicated link, measured on a shared one):
+        missed cycles count from the next estimate on, at that rate. What came before came at
+        the autopilot's own rate (PX4's onboard default for ODOMETRY is 30 Hz, and the
+        embedded mock's first messages wait in the socket while the app starts): judged at the
+        control rate, each of those gaps would count as two missed cycles that never were."""
+        self.telemetry_rate_hz = rate_hz
+        self.stats.missed = 0
+        self.stats.last_t_s = None
 
     async def _pick_streamed_estimate(self) -> None:
         """On a shared link: change nothing, fly on what the autopilot streams (ODOMETRY, else
@@ -663,7 +673,7 @@ class Flight:
                 f"the estimate ({kind}) is streamed at {rate:.0f} Hz on this shared link, below "
                 f"the {MIN_STREAMED_RATE_HZ:g} Hz the controller needs: raise it on the "
                 "autopilot or give --dedicated-link")
-        self.telemetry_rate_hz = rate
+        self._stream_rate_known(rate)
 
     async def _restore_streams(self) -> None:
         """Give back every stream rate the app changed, as it was (PX4 does not restore a

@@ -98,6 +98,38 @@ def test_gc_pauses_are_measured_while_started_and_the_heap_freezes() -> None:
         gc.unfreeze()
 
 
+@pytest.mark.asyncio
+async def test_missed_cycles_count_at_the_rate_set_not_before() -> None:
+    """Before the app sets the estimate's rate, it comes at the autopilot's own (PX4's onboard
+    default for ODOMETRY: 30 Hz; the embedded mock's first messages wait in the socket while
+    the app starts): those gaps are no missed cycle. Once the rate is set, a gap of three
+    periods is two missed cycles."""
+    import numpy as np
+
+    from offboard.estimate import Estimate
+    ep = await open_endpoint("udpin:127.0.0.1:0", source_system=245, source_component=190)
+    try:
+        flight = Flight(ep, FlightConfig(trajectory=Hover(), vehicle=default_vehicle(),
+                                         telemetry_rate_hz=100.0), FlightLog(None))
+
+        def estimate(t_s: float) -> None:
+            xs = (0.0,) * 12
+            flight._on_estimate(Estimate(t_s, np.zeros(12), (1.0, 0.0, 0.0, 0.0), None, xs))
+        for k in range(10):  # 30 Hz, judged at 100 Hz
+            estimate(k / 30.0)
+        assert flight.stats.missed > 0  # what the count said before the rate was known
+        flight._stream_rate_known(100.0)
+        for k in range(10):
+            estimate(1.0 + k * 0.01)
+        assert flight.stats.missed == 0
+        estimate(1.09 + 0.03)  # two estimates lost
+        estimate(1.13)
+        assert flight.stats.missed == 2
+        assert flight.telemetry_rate_hz == 100.0
+    finally:
+        ep.close()
+
+
 def test_event_loop_names_are_checked() -> None:
     from mavio.eventloop import loop_factory, run
     assert loop_factory("asyncio") is None
