@@ -184,6 +184,9 @@ class Flight:
         self._heard: dict[str, list[float]] | None = None  #: stream stamps, while listening
         self._changed_streams: dict[int, int] = {}  #: message id -> interval before (us)
         self.telemetry_rate_hz = config.telemetry_rate_hz  #: what the estimate comes at
+        #: the estimate's period the missed cycles are judged at; None while its rate is not
+        #: the app's (before it is set or measured, and once it is being given back)
+        self._missed_period_s: float | None = None
         self.check_rows: list[CheckRow] = []  #: the pre-flight check's envelope table
         self.limits_read: dict[str, float] = {}  #: the autopilot's limits it answered
         vehicle = config.vehicle
@@ -353,8 +356,8 @@ class Flight:
         while clock[-1][0] - clock[0][0] > CLOCK_WINDOW_S:
             clock.popleft()
         st = self.stats
-        period = 1.0 / self.telemetry_rate_hz
-        if st.last_t_s is not None and est.t_s - st.last_t_s > 1.5 * period:
+        period = self._missed_period_s
+        if period is not None and st.last_t_s is not None and est.t_s - st.last_t_s > 1.5 * period:
             st.missed += int(round((est.t_s - st.last_t_s) / period)) - 1
         st.last_t_s = est.t_s
         self._wake.set()
@@ -633,7 +636,7 @@ class Flight:
         embedded mock's first messages wait in the socket while the app starts): judged at the
         control rate, each of those gaps would count as two missed cycles that never were."""
         self.telemetry_rate_hz = rate_hz
-        self.stats.missed = 0
+        self._missed_period_s = 1.0 / rate_hz
         self.stats.last_t_s = None
 
     async def _pick_streamed_estimate(self) -> None:
@@ -677,7 +680,9 @@ class Flight:
 
     async def _restore_streams(self) -> None:
         """Give back every stream rate the app changed, as it was (PX4 does not restore a
-        rate on interval 0, so the interval read before the change is sent)."""
+        rate on interval 0, so the interval read before the change is sent). From here the
+        estimate slows to the autopilot's rate: no more missed cycles are counted."""
+        self._missed_period_s = None
         for message_id, interval_us in list(self._changed_streams.items()):
             with contextlib.suppress(FlightError):
                 await self.link.set_message_interval_us(message_id, interval_us)

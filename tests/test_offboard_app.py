@@ -102,8 +102,8 @@ def test_gc_pauses_are_measured_while_started_and_the_heap_freezes() -> None:
 async def test_missed_cycles_count_at_the_rate_set_not_before() -> None:
     """Before the app sets the estimate's rate, it comes at the autopilot's own (PX4's onboard
     default for ODOMETRY: 30 Hz; the embedded mock's first messages wait in the socket while
-    the app starts): those gaps are no missed cycle. Once the rate is set, a gap of three
-    periods is two missed cycles."""
+    the app starts), and again once the app gives the streams back: those gaps are no missed
+    cycle. While the rate is the app's, a gap of three periods is two missed cycles."""
     import numpy as np
 
     from offboard.estimate import Estimate
@@ -115,9 +115,9 @@ async def test_missed_cycles_count_at_the_rate_set_not_before() -> None:
         def estimate(t_s: float) -> None:
             xs = (0.0,) * 12
             flight._on_estimate(Estimate(t_s, np.zeros(12), (1.0, 0.0, 0.0, 0.0), None, xs))
-        for k in range(10):  # 30 Hz, judged at 100 Hz
+        for k in range(10):  # at PX4's default, before the app's rate is set
             estimate(k / 30.0)
-        assert flight.stats.missed > 0  # what the count said before the rate was known
+        assert flight.stats.missed == 0
         flight._stream_rate_known(100.0)
         for k in range(10):
             estimate(1.0 + k * 0.01)
@@ -126,6 +126,10 @@ async def test_missed_cycles_count_at_the_rate_set_not_before() -> None:
         estimate(1.13)
         assert flight.stats.missed == 2
         assert flight.telemetry_rate_hz == 100.0
+        await flight._restore_streams()  # back to the autopilot's rate: nothing more counted
+        for k in range(1, 10):
+            estimate(1.13 + k / 30.0)
+        assert flight.stats.missed == 2
     finally:
         ep.close()
 
