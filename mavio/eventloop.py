@@ -1,14 +1,18 @@
 """The run time a program's loop runs on: the event loop, asyncio's own (the default, nothing to
 install) or libuv's through uvloop (the optional extra ``pip install '.[fast]'``), and the
-garbage collector's pauses (frozen start-up heap, measured pauses). docs/performance.md has
-what each changes. One place, so that the app and the mock run the same way."""
+garbage collector's pauses (frozen start-up heap, measured pauses), and the cores a program and
+the autopilot it starts run on. docs/performance.md has what each changes. One place, so that
+the app and the mock run the same way."""
 
 from __future__ import annotations
 
 import asyncio
 import gc
+import os
 import time
 from collections.abc import Callable, Coroutine
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -39,6 +43,79 @@ def run(main: Coroutine[Any, Any, T], event_loop: str = "asyncio") -> T:
         raise
     with asyncio.Runner(loop_factory=factory) as runner:
         return runner.run(main)
+
+
+@dataclass(frozen=True)
+class CpuSplit:
+    """The cores of a program and of a process it started: disjoint sets of CPU numbers."""
+
+    app: frozenset[int]
+    other: frozenset[int]
+    before: frozenset[int]  #: the program's own set before the split
+
+    def as_dict(self) -> dict[str, list[int]]:
+        return {"app": sorted(self.app), "mock": sorted(self.other)}
+
+    def undo(self) -> None:
+        """Give this program's threads their set from before the split back (for a program
+        that starts another pair of processes after; the app never needs it)."""
+        _set_threads(self.before)
+
+
+def _set_threads(cpus: set[int] | frozenset[int]) -> bool:
+    """Every thread of this program on ``cpus`` (threads it starts later inherit the set of
+    the thread that starts them); False if the OS refused."""
+    try:
+        tasks = [int(t) for t in os.listdir("/proc/self/task")]
+    except (OSError, ValueError):
+        return False
+    for task in tasks:
+        try:
+            os.sched_setaffinity(task, cpus)
+        except ProcessLookupError:
+            continue  # a thread that ended meanwhile
+        except OSError:
+            return False
+    return True
+
+
+def _current_cpu() -> int | None:
+    """The CPU this process last ran on (Linux: field 39 of /proc/self/stat), else None."""
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        return int(stat[stat.rindex(")") + 2:].split()[36])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def split_cpus(pid: int) -> CpuSplit | None:
+    """Keep this program and process ``pid`` (an autopilot it started on the same machine) on
+    separate cores: this program on the CPU it runs on now, ``pid`` on the others it may use.
+
+    A setpoint sent over loopback wakes the receiver inside the sender's ``sendto``. When the
+    scheduler wakes it on the sender's core, it can run there at once, and the send then lasts
+    as long as the receiver does: 90-200 us on 2 cores, against 11-18 us with the two
+    processes apart (docs/performance.md). A real autopilot is a board of its own, so this is
+    what the field does. Every thread of this program moves (its log writers too). None,
+    changing nothing, where the OS has no affinity call or fewer than two CPUs are usable."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    try:
+        usable = os.sched_getaffinity(0)
+    except OSError:
+        return None
+    if len(usable) < 2:
+        return None
+    here = _current_cpu()
+    app = {here if here in usable else min(usable)}
+    other = usable - app
+    try:
+        os.sched_setaffinity(pid, other)
+    except OSError:
+        return None
+    if not _set_threads(app):
+        return None
+    return CpuSplit(frozenset(app), frozenset(other), frozenset(usable))
 
 
 def freeze_heap() -> int:

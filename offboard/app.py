@@ -634,10 +634,20 @@ class Flight:
         missed cycles count from the next estimate on, at that rate. What came before came at
         the autopilot's own rate (PX4's onboard default for ODOMETRY is 30 Hz, and the
         embedded mock's first messages wait in the socket while the app starts): judged at the
-        control rate, each of those gaps would count as two missed cycles that never were."""
+        control rate, each of those gaps would count as two missed cycles that never were.
+
+        The link's delay starts afresh too. While the app started, its loop was blocked and it
+        then read the telemetry queued meanwhile in one burst: those estimates give the
+        autopilot's clock a rate many times its own, and the TIMESYNC answers of that time a
+        round trip many times the link's. Their product predicted the state up to the
+        predictor's 0.5 s limit ahead through take-off and into tracking (a thrust limit cycle
+        of 0.3 m at --speed 40). So the clock's rate and the round trip are measured from here
+        on; until both are, the step acts on the estimate as it is."""
         self.telemetry_rate_hz = rate_hz
         self._missed_period_s = 1.0 / rate_hz
         self.stats.last_t_s = None
+        self._clock.clear()
+        self.link.forget_round_trips()
 
     async def _pick_streamed_estimate(self) -> None:
         """On a shared link: change nothing, fly on what the autopilot streams (ODOMETRY, else

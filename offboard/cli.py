@@ -139,6 +139,10 @@ def _parser() -> argparse.ArgumentParser:
                       "ekf-reset, battery-sag or a scenario TOML file (docs/mock_autopilot.md)")
     mock.add_argument("--seed", type=number(0, 2 ** 32 - 1, integer=True), default=0,
                       metavar="N", help="seed of the mock's world, estimate and radio (default 0)")
+    mock.add_argument("--pin-cpus", choices=("auto", "off"), default="auto",
+                      help="auto (default): with two CPUs or more, the app on the one it runs "
+                      "on and the mock on the others, as an autopilot on a board of its own "
+                      "(docs/performance.md); off: leave both to the scheduler")
     sub = parser.add_subparsers(dest="command", metavar="study|compare|campaign|identify")
     study = sub.add_parser(
         "study", help="reproduce the paper's simulation cases and write results and figures",
@@ -536,7 +540,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
 
     from mavio import TlogWriter, open_endpoint
     from mavio.endpoint import LinkError
-    from mavio.eventloop import freeze_heap
+    from mavio.eventloop import freeze_heap, split_cpus
     from mavio.signing import CLIENT_UNSIGNED_ALLOWED, SigningError, load_key
     from mavio.tlog import LogWriteError
     from offboard.app import Flight
@@ -583,6 +587,10 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
                   f"127.0.0.1:{ep.local_address[1]}", file=sys.stderr)
     try:
         async with mock_cm:
+            split = None
+            if embedded and args.pin_cpus == "auto":  # apart, as on a board of its own
+                assert mock_cm.process is not None
+                split = split_cpus(mock_cm.process.pid)
             try:
                 # designed while the embedded mock boots in its own process (its first messages
                 # wait in the socket's buffer)
@@ -615,6 +623,7 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
             if embedded:  # it shuts down while the outputs are written; leaving the block waits
                 mock_cm.terminate()
             result.summary["log_errors"] = list(flight.log_errors)
+            result.summary["loop"]["cpus"] = None if split is None else split.as_dict()
             return _outputs(args, config, flight, result, log_dir)
     except BaseException:
         ep.close()  # the mock did not start (or the outputs failed): the link is closed

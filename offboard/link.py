@@ -162,6 +162,13 @@ class AutopilotLink:
         self._timesync_sent.append(ts1)
         self.ep.send(mavlink2.MAVLink_timesync_message(0, ts1))
 
+    def forget_round_trips(self) -> None:
+        """Drop the round trips measured so far, and the requests still unanswered (for a
+        caller whose loop was blocked while they were answered: they measured its start-up)."""
+        self._timesync_sent.clear()
+        self._round_trips_ns.clear()
+        self._round_trip_s = None
+
     @property
     def round_trip_s(self) -> float | None:
         """Median round trip of the recent TIMESYNC requests (our clock), None before any (kept

@@ -315,6 +315,8 @@ async def test_a_shared_link_keeps_the_other_clients_streams(tmp_path: Path) -> 
         before = {m: h.mock.telemetry.interval_us(m) for m in h.mock.telemetry.streams}
         await h.until(lambda: h.flight.phase == "track")
         during = {m: h.mock.telemetry.interval_us(m) for m in h.mock.telemetry.streams}
+        # missed cycles are judged at the rate measured while listening
+        assert h.flight._missed_period_s == pytest.approx(1.0 / h.flight.telemetry_rate_hz)
         result = await h.result()
         after = {m: h.mock.telemetry.interval_us(m) for m in h.mock.telemetry.streams}
     assert result.ok, result.reason
@@ -328,6 +330,7 @@ async def test_a_dedicated_link_gets_its_rates_back(tmp_path: Path) -> None:
         before = {m: h.mock.telemetry.interval_us(m) for m in h.mock.telemetry.streams}
         await h.until(lambda: h.flight.phase == "track")
         during = h.mock.telemetry.interval_us(M.MAVLINK_MSG_ID_ODOMETRY)
+        assert h.flight._missed_period_s == pytest.approx(1.0 / 50.0)  # judged at the rate set
         result = await h.result()
         after = {m: h.mock.telemetry.interval_us(m) for m in h.mock.telemetry.streams}
     assert result.ok, result.reason

@@ -103,7 +103,8 @@ async def test_missed_cycles_count_at_the_rate_set_not_before() -> None:
     """Before the app sets the estimate's rate, it comes at the autopilot's own (PX4's onboard
     default for ODOMETRY: 30 Hz; the embedded mock's first messages wait in the socket while
     the app starts), and again once the app gives the streams back: those gaps are no missed
-    cycle. While the rate is the app's, a gap of three periods is two missed cycles."""
+    cycle. While the rate is the app's (here 50 Hz, set or measured: not the configured
+    100 Hz), a gap of three periods is two missed cycles."""
     import numpy as np
 
     from offboard.estimate import Estimate
@@ -118,20 +119,63 @@ async def test_missed_cycles_count_at_the_rate_set_not_before() -> None:
         for k in range(10):  # at PX4's default, before the app's rate is set
             estimate(k / 30.0)
         assert flight.stats.missed == 0
-        flight._stream_rate_known(100.0)
+        flight._stream_rate_known(50.0)  # not the configured 100 Hz: what the link gives
         for k in range(10):
-            estimate(1.0 + k * 0.01)
+            estimate(1.0 + k * 0.02)
         assert flight.stats.missed == 0
-        estimate(1.09 + 0.03)  # two estimates lost
-        estimate(1.13)
+        estimate(1.18 + 0.06)  # two estimates lost
+        estimate(1.26)
         assert flight.stats.missed == 2
-        assert flight.telemetry_rate_hz == 100.0
+        assert flight.telemetry_rate_hz == 50.0
         await flight._restore_streams()  # back to the autopilot's rate: nothing more counted
         for k in range(1, 10):
-            estimate(1.13 + k / 30.0)
+            estimate(1.26 + k / 10.0)
         assert flight.stats.missed == 2
     finally:
         ep.close()
+
+
+@pytest.mark.asyncio
+async def test_the_links_delay_is_measured_afresh_once_the_streams_are_set() -> None:
+    """While the app starts, its loop is blocked: it then reads the telemetry queued meanwhile
+    in one burst (the autopilot's clock seems to run many times its rate) and TIMESYNC answers
+    that waited (a round trip many times the link's). Their product must not drive the delay
+    predictor once flying: both are measured afresh from the moment the streams are set."""
+    ep = await open_endpoint("udpin:127.0.0.1:0", source_system=245, source_component=190)
+    try:
+        flight = Flight(ep, FlightConfig(trajectory=Hover(), vehicle=default_vehicle()),
+                        FlightLog(None))
+        # what start-up leaves: 10 s of the autopilot's clock read in 0.2 s, a 20 ms round trip
+        flight._clock.extend([(100.0, 0.0), (100.2, 10.0)])
+        flight.link._round_trips_ns.append(20_000_000)
+        flight.link._round_trip_s = 0.02
+        assert flight.loop_delay_s == pytest.approx(1.0)  # 0.02 s x a clock at 50x
+        flight._stream_rate_known(100.0)
+        assert flight.loop_delay_s == 0.0  # until measured again: act on the estimate as it is
+        assert not flight._clock and flight.link.round_trip_s is None
+        flight.link.send_timesync()  # answered after the reset: measured
+        ts1 = flight.link._timesync_sent[-1]
+        reply = M.MAVLink_timesync_message(1, ts1)
+        reply._header.srcSystem, reply._header.srcComponent = 1, 1
+        flight.link.state.sysid, flight.link.state.compid = 1, 1
+        flight.link.feed(reply)
+        assert flight.link.round_trip_s is not None and flight.link.round_trip_s < 1.0
+    finally:
+        ep.close()
+
+
+@pytest.mark.slow
+def test_a_fast_mock_is_tracked_from_the_start(tmp_path: Path) -> None:
+    """At --speed 40 take-off and the start of tracking take 0.2 s of wall time, inside the
+    window where start-up's burst made the link's delay look 20-50 times longer (a thrust limit
+    cycle with errors of 0.08-0.29 m); measured afresh, the error stays that of the track."""
+    summary = tmp_path / "s.json"
+    proc = run_cli(["--traj", "helix", "--duration", "20", "--speed", "40", "--climb-rate", "0",
+                    "--summary", str(summary), "--log", str(tmp_path / "log"), "--no-plot"])
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(summary.read_text())
+    assert s["ok"] and s["landed"]
+    assert s["max_error_m"] <= 0.06, s["max_error_m"]
 
 
 def test_event_loop_names_are_checked() -> None:
