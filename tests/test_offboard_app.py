@@ -57,6 +57,11 @@ def test_embedded_helix_flight_lands_and_tracks(tmp_path: Path) -> None:
     assert 0.0 < s["loop"]["latency_us_p50"] < 5000.0  # a control step, well under a period
     # the start-up heap was frozen before the flight; the collector's pauses were measured
     assert s["loop"]["gc_frozen_objects"] > 10_000 and s["loop"]["gc_pauses"] >= 0
+    cpus = s["loop"]["cpus"]  # the embedded mock on cores apart from the app's (--pin-cpus)
+    if len(os.sched_getaffinity(0)) >= 2:
+        assert cpus["app"] and cpus["mock"] and not set(cpus["app"]) & set(cpus["mock"])
+    else:
+        assert cpus is None
     rows = (tmp_path / "log" / "flight.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,phase,x_x") and len(rows) > 1000
     assert (tmp_path / "log" / "flight.tlog").stat().st_size > 10000
@@ -176,6 +181,49 @@ def test_a_fast_mock_is_tracked_from_the_start(tmp_path: Path) -> None:
     s = json.loads(summary.read_text())
     assert s["ok"] and s["landed"]
     assert s["max_error_m"] <= 0.06, s["max_error_m"]
+
+
+def test_the_app_and_its_autopilot_get_cores_apart() -> None:
+    """split_cpus: this program on one core, the process it started on the others (what the
+    embedded mock gets by default), and undo() gives this program its set back."""
+    import threading
+
+    from mavio.eventloop import split_cpus
+    child = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"],
+                             stdin=subprocess.PIPE)
+    started = threading.Event()
+    stop = threading.Event()
+
+    def worker() -> None:  # a thread alive at the split moves too
+        started.set()
+        stop.wait(30.0)
+    thread = threading.Thread(target=worker)
+    thread.start()
+    started.wait(10.0)
+    usable = os.sched_getaffinity(0)
+    split = None
+    try:
+        split = split_cpus(child.pid)
+        if len(usable) < 2:
+            assert split is None and os.sched_getaffinity(0) == usable
+            return
+        assert split is not None
+        assert split.app and split.other and not split.app & split.other
+        assert split.app | split.other == usable
+        assert os.sched_getaffinity(child.pid) == split.other
+        assert os.sched_getaffinity(0) == split.app
+        assert os.sched_getaffinity(thread.native_id) == split.app
+        assert split.as_dict() == {"app": sorted(split.app), "mock": sorted(split.other)}
+        split.undo()
+        assert os.sched_getaffinity(0) == usable
+    finally:
+        if split is not None:
+            split.undo()  # every thread of the test process, as it was
+        stop.set()
+        thread.join()
+        assert child.stdin is not None
+        child.stdin.close()
+        child.wait(10)
 
 
 def test_event_loop_names_are_checked() -> None:
