@@ -7,6 +7,7 @@ the app and the mock run the same way."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import gc
 import os
 import time
@@ -80,9 +81,10 @@ def _set_threads(cpus: set[int] | frozenset[int]) -> bool:
 
 
 def _current_cpu() -> int | None:
-    """The CPU this process last ran on (Linux: field 39 of /proc/self/stat), else None."""
+    """The CPU the calling thread last ran on (Linux: field 39 of /proc/thread-self/stat),
+    else None."""
     try:
-        stat = Path("/proc/self/stat").read_text()
+        stat = Path("/proc/thread-self/stat").read_text()
         return int(stat[stat.rindex(")") + 2:].split()[36])
     except (OSError, ValueError, IndexError):
         return None
@@ -94,10 +96,11 @@ def split_cpus(pid: int) -> CpuSplit | None:
 
     A setpoint sent over loopback wakes the receiver inside the sender's ``sendto``. When the
     scheduler wakes it on the sender's core, it can run there at once, and the send then lasts
-    as long as the receiver does: 90-200 us on 2 cores, against 11-18 us with the two
+    as long as the receiver does: 85-210 us at p50 on 2 cores, against 22-25 us with the two
     processes apart (docs/performance.md). A real autopilot is a board of its own, so this is
     what the field does. Every thread of this program moves (its log writers too). None,
-    changing nothing, where the OS has no affinity call or fewer than two CPUs are usable."""
+    changing nothing (what was moved is moved back), where the OS has no affinity call, fewer
+    than two CPUs are usable or a move is refused."""
     if not hasattr(os, "sched_setaffinity"):
         return None
     try:
@@ -114,6 +117,9 @@ def split_cpus(pid: int) -> CpuSplit | None:
     except OSError:
         return None
     if not _set_threads(app):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(pid, usable)
+        _set_threads(usable)
         return None
     return CpuSplit(frozenset(app), frozenset(other), frozenset(usable))
 

@@ -638,11 +638,11 @@ class Flight:
 
         The link's delay starts afresh too. While the app started, its loop was blocked and it
         then read the telemetry queued meanwhile in one burst: those estimates give the
-        autopilot's clock a rate many times its own, and the TIMESYNC answers of that time a
-        round trip many times the link's. Their product predicted the state up to the
-        predictor's 0.5 s limit ahead through take-off and into tracking (a thrust limit cycle
-        of 0.3 m at --speed 40). So the clock's rate and the round trip are measured from here
-        on; until both are, the step acts on the estimate as it is."""
+        autopilot's clock a rate about 3 times its own, and the TIMESYNC answers of that time a
+        round trip 5-18 times the link's. Their product predicted the state up to the
+        predictor's 0.5 s limit ahead through take-off and into tracking (a thrust limit cycle,
+        errors of 0.08-0.29 m at --speed 40). So the clock's rate and the round trip are
+        measured from here on; until both are, the step acts on the estimate as it is."""
         self.telemetry_rate_hz = rate_hz
         self._missed_period_s = 1.0 / rate_hz
         self.stats.last_t_s = None

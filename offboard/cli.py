@@ -624,6 +624,8 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
                 mock_cm.terminate()
             result.summary["log_errors"] = list(flight.log_errors)
             result.summary["loop"]["cpus"] = None if split is None else split.as_dict()
+            if split is not None:  # the flight is over: the outputs on every core again
+                split.undo()
             return _outputs(args, config, flight, result, log_dir)
     except BaseException:
         ep.close()  # the mock did not start (or the outputs failed): the link is closed

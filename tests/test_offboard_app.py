@@ -58,7 +58,7 @@ def test_embedded_helix_flight_lands_and_tracks(tmp_path: Path) -> None:
     # the start-up heap was frozen before the flight; the collector's pauses were measured
     assert s["loop"]["gc_frozen_objects"] > 10_000 and s["loop"]["gc_pauses"] >= 0
     cpus = s["loop"]["cpus"]  # the embedded mock on cores apart from the app's (--pin-cpus)
-    if len(os.sched_getaffinity(0)) >= 2:
+    if hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) >= 2:
         assert cpus["app"] and cpus["mock"] and not set(cpus["app"]) & set(cpus["mock"])
     else:
         assert cpus is None
@@ -155,15 +155,21 @@ async def test_the_links_delay_is_measured_afresh_once_the_streams_are_set() -> 
         flight.link._round_trips_ns.append(20_000_000)
         flight.link._round_trip_s = 0.02
         assert flight.loop_delay_s == pytest.approx(1.0)  # 0.02 s x a clock at 50x
+        flight.link.state.sysid, flight.link.state.compid = 1, 1
+
+        def reply_to_last_request() -> Any:
+            reply = M.MAVLink_timesync_message(1, flight.link._timesync_sent[-1])
+            reply._header.srcSystem, reply._header.srcComponent = 1, 1
+            return reply
+        flight.link.send_timesync()  # asked during start-up, answered after the reset
+        late = reply_to_last_request()
         flight._stream_rate_known(100.0)
         assert flight.loop_delay_s == 0.0  # until measured again: act on the estimate as it is
         assert not flight._clock and flight.link.round_trip_s is None
-        flight.link.send_timesync()  # answered after the reset: measured
-        ts1 = flight.link._timesync_sent[-1]
-        reply = M.MAVLink_timesync_message(1, ts1)
-        reply._header.srcSystem, reply._header.srcComponent = 1, 1
-        flight.link.state.sysid, flight.link.state.compid = 1, 1
-        flight.link.feed(reply)
+        flight.link.feed(late)
+        assert flight.link.round_trip_s is None  # its round trip measured the start-up
+        flight.link.send_timesync()  # asked and answered after the reset: measured
+        flight.link.feed(reply_to_last_request())
         assert flight.link.round_trip_s is not None and flight.link.round_trip_s < 1.0
     finally:
         ep.close()
@@ -183,6 +189,7 @@ def test_a_fast_mock_is_tracked_from_the_start(tmp_path: Path) -> None:
     assert s["max_error_m"] <= 0.06, s["max_error_m"]
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="no CPU affinity on this OS")
 def test_the_app_and_its_autopilot_get_cores_apart() -> None:
     """split_cpus: this program on one core, the process it started on the others (what the
     embedded mock gets by default), and undo() gives this program its set back."""
