@@ -58,8 +58,8 @@ class CpuSplit:
         return {"app": sorted(self.app), "mock": sorted(self.other)}
 
     def undo(self) -> None:
-        """Give this program's threads their set from before the split back (for a program
-        that starts another pair of processes after; the app never needs it)."""
+        """Give this program's threads their set from before the split back, once the pair is
+        done with (the app's outputs after the flight; a bench's next pair)."""
         _set_threads(self.before)
 
 
