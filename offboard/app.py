@@ -8,10 +8,13 @@ supervisor, which walks the offboard protocol:
     heartbeat -> streams -> estimate -> stream setpoints -> OFFBOARD -> arm -> take-off ->
     track -> hold -> LAND -> wait for disarm
 
-Every wait has a timeout, or is bounded by the stale-estimate watchdog while setpoints stream;
-a background task that dies ends the flight; a refusal fails with the autopilot's STATUSTEXT. The autopilot leaving OFFBOARD on its own (pilot or failsafe) ends commanding at once
-and is never fought. A stale estimate commands HOLD and fails. An interrupt commands HOLD, then
-LAND, and waits for the landing.
+PHASES is the one table of what the autopilot's heartbeat may do in each phase: what a disarm
+means, whether a mode the app did not ask for (the pilot, another client, a failsafe) ends it,
+and whether an arming by someone else does. Every wait has a timeout, or is bounded by the
+stale-estimate watchdog while setpoints stream; a background task that dies ends the flight; a
+refusal fails with the autopilot's STATUSTEXT. Once someone else has the vehicle the app sends
+nothing more that changes its mode, in any phase. A stale estimate commands HOLD and fails. An
+interrupt commands HOLD, then LAND, and waits for the landing.
 """
 
 from __future__ import annotations
@@ -54,11 +57,58 @@ from trajectories import Shifted, SmoothStart, SmoothStop, Sysid, Trajectory, Tr
 #: attitude, rates: the LQI through SET_ATTITUDE_TARGET; position: the reference as
 #: SET_POSITION_TARGET_LOCAL_NED, flown by the autopilot's own position controller (the baseline)
 SetpointKind = Literal["attitude", "rates", "position"]
+
+
+@dataclass(frozen=True, slots=True)
+class PhaseRule:
+    """What the autopilot's heartbeat means in one phase of the flight.
+
+    ``disarm``: "-" (nothing to judge: not armed by the app yet, or over), "fail" (a disarm in
+    the air: the flight failed, hands off) or "landing" (the end of LAND: a landing only if the
+    vehicle was on the ground when it disarmed, else a failure). ``foreign_mode``: "fail" when
+    a mode the app did not ask for ends the flight, hands off (judged once the heartbeat has
+    shown OFFBOARD). ``armed_by_other``: "fail" when an arming the app did not command ends it.
+    """
+
+    ends_when: str
+    disarm: Literal["-", "fail", "landing"]
+    foreign_mode: Literal["-", "fail"]
+    armed_by_other: Literal["-", "fail"]
+
+
+#: The supervisor's phases, in order, and what ends each. A disarm, another's mode and another's
+#: arming are judged on every heartbeat by this table (Flight._on_heartbeat); the stale estimate
+#: (watchdog), the tracking error, the geofence and the tilt (every estimate while the
+#: controller flies) and an interrupt end any phase they occur in.
+PHASES: dict[str, PhaseRule] = {
+    "connect": PhaseRule("the autopilot's first HEARTBEAT", "-", "-", "-"),
+    "estimate": PhaseRule("a state estimate (already armed: refused)", "-", "-", "-"),
+    "check": PhaseRule("the pre-flight check passes (else exit 2)", "-", "-", "fail"),
+    "prestream": PhaseRule("10 setpoints streamed", "-", "-", "fail"),
+    "offboard": PhaseRule("OFFBOARD in the heartbeat", "-", "fail", "fail"),
+    "arm": PhaseRule("armed in the heartbeat, still in OFFBOARD", "-", "fail", "-"),
+    "takeoff": PhaseRule("the take-off's end on the autopilot's clock", "fail", "fail", "-"),
+    "track": PhaseRule("the trajectory's end", "fail", "fail", "-"),
+    "hold": PhaseRule("the hold's end", "fail", "fail", "-"),
+    "land": PhaseRule("disarmed on the ground", "landing", "fail", "-"),
+    "landed": PhaseRule("-", "-", "-", "-"),
+}
 FLIGHT_PHASES = ("takeoff", "track", "hold")
 #: Phases in which the controller flies while the autopilot is in OFFBOARD. "land" is one: until
 #: the autopilot confirms LAND, the vehicle keeps holding its reference (never zero thrust).
 CONTROL_PHASES = FLIGHT_PHASES + ("land",)
 MAV_LANDED_STATE_ON_GROUND = 1
+MAV_LANDED_STATE_IN_AIR = 2
+#: On the ground, for a disarm at the end of LAND: every estimate since the last armed heartbeat
+#: within this height of the take-off point and below this vertical speed. PX4's land detector
+#: asks for less than LNDMC_Z_VEL_MAX (0.5 m/s) of vertical speed; the height tolerance leaves
+#: an estimate's vertical drift over a flight (a barometer: decimetres).
+LANDED_MAX_HEIGHT_M = 1.0
+LANDED_MAX_VZ_M_S = 0.5
+#: A flight whose vehicle never climbed this share of the take-off height never left the ground.
+LEFT_GROUND_SHARE = 0.5
+#: loop.degraded: the share of control periods the app must act on, free-running
+MIN_ACTED_SHARE = 0.95
 LANDING_TIMEOUT_WALL_S = 300.0  #: bound of the disarm wait even if telemetry stops
 CLOCK_WINDOW_S = 2.0  #: wall seconds of estimates over which the autopilot clock's rate is taken
 #: High-rate onboard-link streams the app never reads (PX4 defaults 50-100 Hz): stopped on our
@@ -125,6 +175,15 @@ class LoopStats:
     stale_skipped: int = 0  #: estimates not acted on, a newer one having come with them
     setpoints_sent: int = 0
     last_t_s: float | None = None
+    #: take-off to the end of the hold: estimates received, estimates acted on (a setpoint
+    #: sent), and the autopilot times of the first and last of them (loop.degraded)
+    flight_estimates: int = 0
+    flight_acted: int = 0
+    flight_t0_s: float | None = None
+    flight_t1_s: float | None = None
+    flight_wall0_s: float = math.nan  #: monotonic wall times of the same two estimates
+    flight_wall1_s: float = math.nan
+    track_steps: int = 0  #: control steps in the track phase (a flight that never tracked)
 
 
 @dataclass
@@ -164,9 +223,16 @@ class Flight:
         self.hover_thrust = config.hover_thrust or (
             thrust_file.hover_thrust_norm if thrust_file is not None else 0.5)
         self.origin_enu_m = np.zeros(3)
-        self._expect_mode_change = False
-        self._offboard_confirmed = False
+        #: the modes the app has asked for; once the heartbeat has shown OFFBOARD (mode_watch),
+        #: any other mode is someone else's (the pilot, another client, a failsafe)
+        self._modes_requested: set[Px4Mode] = set()
+        self._mode_watch = False
+        self._armed_by_app = False  #: the app's arm command went out
+        self._hands_off = False  #: someone else has the vehicle: no more mode commands
         self._armed_seen = False  #: the autopilot's heartbeat showed it armed
+        self._armed_last = False  #: the armed state of the last heartbeat
+        self._ground_window = False  #: on the ground at every estimate since the last armed beat
+        self._max_height_m = 0.0  #: the highest the estimate went above the take-off point
         self._frd_reported = False
         self._pending_est: tuple[Estimate, int] | None = None  #: the burst's newest estimate
         self._landed_seen = False  #: the app saw the vehicle land and disarm
@@ -230,6 +296,14 @@ class Flight:
             self._abort = reason
             self._recovery = recovery
             self._wake.set()
+
+    def _release(self, reason: str) -> None:
+        """Someone else has the vehicle (its mode or its arming is not the app's doing): stop
+        commanding and end the flight; no mode command goes out from here on."""
+        self.streaming = False
+        self.controller.reset()
+        self._hands_off = True
+        self.abort(reason, recovery="none")
 
     def interrupt(self) -> None:
         """Ctrl-C / SIGTERM: hold, then land."""
@@ -316,26 +390,58 @@ class Flight:
                 self._pending_est = (est, getattr(msg, "arrival_ns", time.perf_counter_ns()))
 
     def _on_heartbeat(self) -> None:
+        """Judge the heartbeat by the phase's rule (PHASES): a disarm, a mode the app did not
+        ask for, an arming it did not command."""
         self._wake.set()  # waits on armed/mode re-check on every heartbeat too
         s = self.link.state
+        rule = PHASES.get(self.phase, PHASES["landed"])
+        was_armed, self._armed_last = self._armed_last, s.armed
         self._armed_seen = self._armed_seen or s.armed
-        if s.mode == Px4Mode.OFFBOARD and s.armed:
-            self._offboard_confirmed = True
-        if self._offboard_confirmed and self.phase in FLIGHT_PHASES and not s.armed:
-            self.streaming = False
-            self.controller.reset()
-            self.abort(f"the vehicle disarmed in flight at t {self._t():.2f} s ({self.phase}): "
-                       "kill switch, failsafe or auto-disarm"
-                       + (f"; autopilot said: {self.link.statustext[-1]!r}"
-                          if self.link.statustext else ""), recovery="none")
+        if s.mode == Px4Mode.OFFBOARD and Px4Mode.OFFBOARD in self._modes_requested:
+            self._mode_watch = True
+        said = (f"; autopilot said: {self.link.statustext[-1]!r}" if self.link.statustext
+                else "")
+        if s.armed and not self._armed_by_app and rule.armed_by_other == "fail":
+            self._release(f"the vehicle was armed by someone else at t {self._t():.2f} s "
+                          f"({self.phase}), before the app armed it; the app stopped")
             return
-        if (self._offboard_confirmed and self.phase in FLIGHT_PHASES
-                and s.mode != Px4Mode.OFFBOARD and not self._expect_mode_change):
+        if was_armed and not s.armed:
+            if rule.disarm == "fail":
+                self._release(f"the vehicle disarmed in flight at t {self._t():.2f} s "
+                              f"({self.phase}): kill switch, failsafe or auto-disarm" + said)
+                return
+            if rule.disarm == "landing":
+                self._judge_landing(said)
+                return
+        if (rule.foreign_mode == "fail" and self._mode_watch and not self._landed_seen
+                and s.mode not in self._modes_requested):
             name = s.mode.name if s.mode else f"custom_mode {s.custom_mode}"
-            self.streaming = False
-            self.controller.reset()
-            self.abort(f"the autopilot left OFFBOARD (now {name}): pilot or failsafe took "
-                       "over; the app stopped commanding", recovery="none")
+            self._release(f"the autopilot left the app's modes at t {self._t():.2f} s "
+                          f"({self.phase}; now {name}): the pilot, another client or a "
+                          "failsafe took over; the app stopped commanding" + said)
+            return
+        if s.armed and self.phase == "land" and self.tracker.last is not None:
+            self._ground_window = self._on_ground(self.tracker.last)  # a new window
+
+    def _on_ground(self, est: Estimate) -> bool:
+        """The estimate is at the take-off point's height and still (a landing's end)."""
+        height = est.xs[S.Z] - float(self.origin_enu_m[2])
+        return abs(height) <= LANDED_MAX_HEIGHT_M and abs(est.xs[S.VZ]) <= LANDED_MAX_VZ_M_S
+
+    def _judge_landing(self, said: str) -> None:
+        """The disarm that ends LAND: a landing only if every estimate since the last armed
+        heartbeat was on the ground (and the land detector does not say in air). PX4's land
+        detector says ON_GROUND once disarmed, so its word after the disarm proves nothing."""
+        last = self.tracker.last
+        in_air = self.link.state.landed_state == MAV_LANDED_STATE_IN_AIR
+        if self._ground_window and not in_air:
+            self._landed_seen = True
+            return
+        height = (float(last.xs[S.Z] - self.origin_enu_m[2]) if last is not None
+                  else math.nan)
+        self._release(f"the vehicle disarmed during LAND at t {self._t():.2f} s, "
+                      f"{height:.1f} m above the take-off point, before it was seen on the "
+                      "ground: a kill switch, a force-disarm or a failsafe" + said)
 
     @property
     def loop_delay_s(self) -> float:
@@ -360,6 +466,16 @@ class Flight:
         if period is not None and st.last_t_s is not None and est.t_s - st.last_t_s > 1.5 * period:
             st.missed += int(round((est.t_s - st.last_t_s) / period)) - 1
         st.last_t_s = est.t_s
+        if self.phase in CONTROL_PHASES:
+            self._max_height_m = max(self._max_height_m,
+                                     est.xs[S.Z] - float(self.origin_enu_m[2]))
+            if self.phase == "land":
+                self._ground_window = self._ground_window and self._on_ground(est)
+            else:
+                st.flight_estimates += 1
+                if st.flight_t0_s is None:
+                    st.flight_t0_s, st.flight_wall0_s = est.t_s, self._last_est_wall
+                st.flight_t1_s, st.flight_wall1_s = est.t_s, self._last_est_wall
         self._wake.set()
         if self.streaming and est.reset is not None:
             self._reanchor(est)
@@ -396,6 +512,7 @@ class Flight:
                 return
             self._send_position(psp, est.t_s)
             latency = (time.perf_counter_ns() - arrival_ns) / 1e3
+            self._count_step()
             xs = est.xs
             x_ref_now = self.controller.reference(ref)[0]
             u, att = self._att_target or ((math.nan,) * 4, hold_setpoint(est.q_ned_frd, 0.0))
@@ -431,6 +548,7 @@ class Flight:
             self._send(sp, est.t_s)
             latency = (time.perf_counter_ns() - arrival_ns) / 1e3
             # the setpoint is out: the bookkeeping
+            self._count_step()
             if compensate:
                 assert predictor is not None
                 predictor.command_sent(est.t_s, u)
@@ -450,6 +568,14 @@ class Flight:
                 self._send(hold_setpoint(est.q_ned_frd, self.hover_thrust, 0.0), est.t_s)
         if self.progress:
             self._show_progress(est)
+
+    def _count_step(self) -> None:
+        """A control step acted on in flight (loop.degraded, and a flight that never tracked)."""
+        st = self.stats
+        if self.phase in FLIGHT_PHASES:
+            st.flight_acted += 1
+            if self.phase == "track":
+                st.track_steps += 1
 
     def _reanchor(self, est: Estimate) -> None:
         """An estimator reset: move the reference, the take-off point and the geofence with
@@ -717,12 +843,17 @@ class Flight:
         n0 = self.stats.setpoints_sent
         await self._until(lambda: self.stats.setpoints_sent - n0 >= 10, "setpoint stream", 5.0)
         self._enter_phase("offboard")
-        await self.link.set_mode(Px4Mode.OFFBOARD, retries=5)
-        await self.link.wait_for(lambda: self.link.state.mode == Px4Mode.OFFBOARD, 5.0,
-                                 "the OFFBOARD mode in the autopilot's heartbeat")
+        await self._set_mode(Px4Mode.OFFBOARD, retries=5)
+        await self._until(lambda: self.link.state.mode == Px4Mode.OFFBOARD,
+                          "the OFFBOARD mode in the autopilot's heartbeat", 5.0)
         self._enter_phase("arm")
+        if self._abort is not None:  # someone else changed the mode meanwhile: never arm
+            raise FlightError(self._abort)
+        self._armed_by_app = True
         await self.link.arm(True)
-        await self.link.wait_for(lambda: self.link.state.armed, 5.0, "armed heartbeat")
+        await self._until(lambda: self.link.state.armed
+                          and self.link.state.mode == Px4Mode.OFFBOARD,
+                          "armed in OFFBOARD in the autopilot's heartbeat", 5.0)
         # Take off along a rest-to-rest transfer to the trajectory's start, track, hold.
         est = self.tracker.last
         assert est is not None
@@ -739,8 +870,27 @@ class Flight:
         # Come smoothly to rest on the trajectory, hold there, then land.
         self._enter_phase("hold")
         await self._until(lambda: self._t() >= plan.end_s, "hold")
+        self._check_flown(plan)
         await self._land()
         return "flight complete"
+
+    def _check_flown(self, plan: FlightPlan) -> None:
+        """The plan's time has passed: it must also have been flown (a vehicle left on the
+        ground, or a track with no control step, is not a flight)."""
+        if self._max_height_m < LEFT_GROUND_SHARE * self.config.takeoff_alt_m:
+            raise FlightError(
+                f"the vehicle never left the ground: {self._max_height_m:.2f} m at most above "
+                f"the take-off point, for a take-off to {self.config.takeoff_alt_m:g} m")
+        if self.stats.track_steps == 0:
+            raise FlightError("the flight never tracked: no control step ran in the track "
+                              "phase")
+
+    async def _set_mode(self, mode: Px4Mode, *, retries: int = 3) -> None:
+        """Ask for a mode, unless someone else has the vehicle (never fight them)."""
+        if self._hands_off:
+            raise FlightError(self._abort or "someone else has the vehicle")
+        self._modes_requested.add(mode)
+        await self.link.set_mode(mode, retries=retries)
 
     def plan(self, origin_enu_m: np.ndarray, yaw0_rad: float, t0_s: float) -> FlightPlan:
         """The whole reference of this flight from the take-off point and heading."""
@@ -776,9 +926,10 @@ class Flight:
                 if len(bad) > 1 else ""))
 
     async def _land(self) -> None:
+        """LAND, then wait for the disarm; the heartbeat judges it (PHASES["land"])."""
         self._enter_phase("land")
-        self._expect_mode_change = True
-        await self.link.set_mode(Px4Mode.LAND, retries=5)
+        self._ground_window = False
+        await self._set_mode(Px4Mode.LAND, retries=5)
         self.streaming = False
         self.controller.reset()
         height = max(0.0, float(self.tracker.last.x[S.Z] - self.origin_enu_m[2])
@@ -790,23 +941,22 @@ class Flight:
         if self.link.state.armed:
             raise FlightError(f"not disarmed {deadline - t_land:.0f} s (autopilot time) after "
                               "LAND")
-        s = self.link.state
-        self._landed_seen = s.landed_state in (0, MAV_LANDED_STATE_ON_GROUND)
+        if not self._landed_seen:  # the heartbeat judged the disarm a landing, or aborted
+            raise FlightError(self._abort or "disarmed during LAND, not seen on the ground")
         self._enter_phase("landed")
 
     async def _recover(self) -> bool:
         """After a failure or an interrupt: HOLD, then LAND (as self._recovery says).
         Returns whether the vehicle ended landed and disarmed."""
         s = self.link.state
-        self._expect_mode_change = True
         self.streaming = False
         self.controller.reset()
-        if not s.armed or s.sysid == 0 or self._recovery == "none":
+        if not s.armed or s.sysid == 0 or self._recovery == "none" or self._hands_off:
             return not s.armed  # on the ground, never connected, or the pilot has it: hands off
         self._abort = None
         self._interrupt.clear()
         with contextlib.suppress(FlightError):
-            await self.link.set_mode(Px4Mode.HOLD)
+            await self._set_mode(Px4Mode.HOLD)
         if self._recovery == "land":
             with contextlib.suppress(FlightError, KeyboardInterrupt):  # a 2nd Ctrl-C: stop here
                 await self._land()
@@ -868,9 +1018,48 @@ class Flight:
             self._gc.stop()
         return FlightResult(ok, reason, self.summary(ok, reason), 0 if ok else exit_code)
 
+    def degraded(self, loop: dict[str, Any]) -> str | None:
+        """Why the loop fell behind from take-off to the end of the hold, or None: it acted on
+        fewer than MIN_ACTED_SHARE of the control periods, or its latency p99 is longer than a
+        control period (on the wall clock: the autopilot's period over its clock's rate)."""
+        st = self.stats
+        if st.flight_t0_s is None or st.flight_t1_s is None:
+            return None
+        rate = self.telemetry_rate_hz
+        span_s = st.flight_t1_s - st.flight_t0_s
+        periods = int(round(span_s * rate)) + 1
+        if periods < 10:
+            return None
+        reasons = []
+        if st.flight_acted < MIN_ACTED_SHARE * periods:
+            why = (f"; the estimate itself came for {st.flight_estimates} of them"
+                   if st.flight_estimates < MIN_ACTED_SHARE * periods else
+                   f"; {st.flight_estimates - st.flight_acted} estimates were skipped")
+            reasons.append(f"the app acted on {st.flight_acted} of {periods} control periods "
+                           f"at {rate:g} Hz ({100.0 * st.flight_acted / periods:.0f} %){why}")
+        wall_s = st.flight_wall1_s - st.flight_wall0_s
+        p99 = loop.get("latency_us_p99")
+        if p99 is not None and math.isfinite(wall_s) and wall_s > 0.0:
+            period_us = 1e6 / rate * wall_s / span_s  # a control period on the wall clock
+            if p99 > period_us:
+                reasons.append(f"latency p99 {p99:.0f} us exceeds the control period "
+                               f"({period_us:.0f} us on the wall clock)")
+        return "; ".join(reasons) or None
+
     def hover_estimate(self) -> float | None:
         h = self.hover.estimate
         return None if h is None else round(h, 4)
+
+    def _loop_summary(self) -> dict[str, Any]:
+        st = self.stats
+        loop = {**latency_summary(self.log.record.latency_us, self.telemetry_rate_hz,
+                                  st.missed, st.stale_skipped),
+                "flight_estimates": st.flight_estimates, "flight_acted": st.flight_acted,
+                "gc_pauses": self._gc.count,
+                "gc_longest_pause_ms": round(self._gc.longest_ms, 3),
+                "gc_frozen_objects": gc.get_freeze_count()}
+        loop["degraded"] = self.degraded(loop)
+        return loop
 
     def summary(self, ok: bool, reason: str) -> dict[str, Any]:
         s = self.link.state
@@ -891,11 +1080,9 @@ class Flight:
             "hover_thrust_estimated": self.hover_estimate(),
             "signing": (self.ep.signing.counters.as_dict() if self.ep.signing is not None
                         else None),
-            "loop": {**latency_summary(self.log.record.latency_us, self.telemetry_rate_hz,
-                                       self.stats.missed, self.stats.stale_skipped),
-                     "gc_pauses": self._gc.count,
-                     "gc_longest_pause_ms": round(self._gc.longest_ms, 3),
-                     "gc_frozen_objects": gc.get_freeze_count()},
+            "foreign_messages": self.link.foreign_messages,
+            "foreign_senders": self.link.foreign_senders,
+            "loop": self._loop_summary(),
             "config": {"trajectory": self.config.trajectory.name,
                        "setpoint": self.config.setpoint, "schedule": self.config.schedule,
                        "integral": self.config.integral,

@@ -4,13 +4,18 @@ Owns the conversation rules: learn the autopilot's sysid/compid from its HEARTBE
 ArduPilot), send our own HEARTBEAT as an onboard controller, COMMAND_LONG with COMMAND_ACK
 matching and retries (TEMPORARILY_REJECTED retried with backoff; DENIED, FAILED and
 UNSUPPORTED fail with the autopilot's last STATUSTEXT), PARAM_REQUEST_READ, and tracking of
-armed state, PX4 mode and landed state. Messages from other systems are ignored.
+armed state, PX4 mode and landed state. Messages from other systems are ignored, and so is
+everything from another address than the autopilot's (the address the link was opened to, or
+the one its first HEARTBEAT came from): on an unsigned UDP link anyone can send a HEARTBEAT
+with the autopilot's ids, and a spoofed disarmed one must not end a flight. What is ignored
+that way is counted (``foreign_messages``, ``foreign_senders``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import math
 import statistics
 import time
@@ -29,6 +34,8 @@ OUR_SYSID, OUR_COMPID = 1, mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 COMMAND_SENDS = 5
 #: TIMESYNC round trips kept for the median.
 TIMESYNC_WINDOW = 15
+#: Distinct foreign addresses remembered for the count (a flood of senders must not grow it).
+FOREIGN_SENDERS_MAX = 64
 RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
                 4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 
@@ -59,6 +66,19 @@ class AutopilotState:
         return self.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
 
 
+def _connected_address(ep: Endpoint) -> tuple[str, int] | None:
+    """The address a udpout link sends to, when it is an IP address (a name is resolved by the
+    OS: the autopilot's first HEARTBEAT gives its address then)."""
+    url = ep.url
+    if url.kind != "udpout":
+        return None
+    try:
+        ipaddress.ip_address(url.host)
+    except ValueError:
+        return None
+    return (url.host, url.port)
+
+
 class AutopilotLink:
     """Commands and state over one Endpoint; feed() every received message to it."""
 
@@ -74,15 +94,41 @@ class AutopilotLink:
         self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_WINDOW)
         self._round_trips_ns: deque[int] = deque(maxlen=TIMESYNC_WINDOW)
         self._round_trip_s: float | None = None  #: their median, kept as they come
+        #: where the autopilot's datagrams come from: the address a udpout link was opened to
+        #: (when it names an IP), else the sender of the autopilot's first HEARTBEAT; None on a
+        #: stream link (serial, TCP), which has one peer
+        self.autopilot_addr: tuple[str, int] | None = _connected_address(endpoint)
+        self.foreign_messages = 0  #: datagrams' messages from another address, ignored
+        self._foreign_senders: set[tuple[str, int]] = set()
 
     # -- incoming -----------------------------------------------------------------------------
 
+    @property
+    def foreign_senders(self) -> int:
+        """How many other addresses were heard (counted up to FOREIGN_SENDERS_MAX)."""
+        return len(self._foreign_senders)
+
+    def _from_autopilot_addr(self, msg: Any) -> bool:
+        """The message came from the autopilot's address (always, on a stream link)."""
+        addr = getattr(msg, "source_addr", None)
+        if addr is None or self.autopilot_addr is None or addr == self.autopilot_addr:
+            return True
+        self.foreign_messages += 1
+        if len(self._foreign_senders) < FOREIGN_SENDERS_MAX:
+            self._foreign_senders.add(addr)
+        return False
+
     def is_from_autopilot(self, msg: Any) -> bool:
+        """From the autopilot's system, component and address (call after feed())."""
         return (self.state.sysid != 0 and msg.get_srcSystem() == self.state.sysid
-                and msg.get_srcComponent() == self.state.compid)
+                and msg.get_srcComponent() == self.state.compid
+                and (self.autopilot_addr is None
+                     or getattr(msg, "source_addr", None) in (None, self.autopilot_addr)))
 
     def feed(self, msg: Any) -> None:
         """Update the state from one message (anything not from the autopilot is ignored)."""
+        if not self._from_autopilot_addr(msg):
+            return
         kind = msg.get_type()
         if kind == "HEARTBEAT" and self.state.sysid == 0:
             if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID or msg.get_srcComponent() != 1:
@@ -91,7 +137,10 @@ class AutopilotLink:
                 return
             self.state.sysid, self.state.compid = msg.get_srcSystem(), msg.get_srcComponent()
             self.state.autopilot = msg.autopilot
-            self.ep.pin_peer(getattr(msg, "source_addr", None))  # no stray sender takes over
+            addr = getattr(msg, "source_addr", None)
+            if addr is not None:
+                self.autopilot_addr = addr  # from here on, the autopilot's address only
+            self.ep.pin_peer(addr)  # no stray sender takes over
         if not self.is_from_autopilot(msg):
             return
         if kind == "HEARTBEAT":

@@ -1,0 +1,266 @@
+"""The supervisor's phase table (offboard.app.PHASES) against the in-process mock: a disarm, a
+mode the app did not ask for and an arming by someone else, in each phase they can happen in;
+a landing judged on the ground, never on the land detector's word after the disarm; a spoofed
+HEARTBEAT from another address; a loop that falls behind said in ``loop.degraded``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import common as M
+from test_field_safety import FORCE_DISARM, command, second_client
+from test_offboard_app import Harness, mode_requests
+
+from mavio import Endpoint, Px4Mode, open_endpoint
+from mavio.endpoint import parse_url
+from offboard.app import PHASES, Flight, FlightConfig
+from offboard.flightlog import FlightLog
+from quadmodel import default_vehicle
+from trajectories import Helix, Hover
+
+
+def set_mode(ep: Any, mode: Px4Mode) -> None:
+    command(ep, M.MAV_CMD_DO_SET_MODE, float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+            float(mode.main), float(mode.sub))
+
+
+def height_m(h: Harness) -> float:
+    last = h.flight.tracker.last
+    return float(last.xs[2] - h.flight.origin_enu_m[2]) if last is not None else 0.0
+
+
+def test_every_phase_has_a_rule_and_every_rule_a_phase() -> None:
+    """The table is the supervisor's whole vocabulary: a phase it enters without a row would
+    be judged by the fallback; each phase the supervisor enters is in it."""
+    import inspect
+
+    from offboard import app
+    source = inspect.getsource(app.Flight)
+    entered = set(__import__("re").findall(r'_enter_phase\("(\w+)"\)', source))
+    assert entered == set(PHASES), entered ^ set(PHASES)
+    for name in ("takeoff", "track", "hold"):
+        assert PHASES[name].disarm == "fail" and PHASES[name].foreign_mode == "fail"
+    assert PHASES["land"].disarm == "landing" and PHASES["land"].foreign_mode == "fail"
+    assert PHASES["arm"].foreign_mode == "fail"
+
+
+# -- a disarm: in the air it is a failure in every phase, at the end of LAND it must be a landing
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("phase", ["takeoff", "hold"])
+async def test_a_disarm_in_the_air_fails_in_every_flight_phase(tmp_path: Path,
+                                                               phase: str) -> None:
+    """test_field_safety covers the track phase; the take-off and the hold are judged alike."""
+    async with Harness(tmp_path, takeoff_alt_m=3.0, hold_s=8.0) as h:
+        await h.until(lambda: h.flight.phase == phase and height_m(h) > 1.0)
+        gcs = await second_client(h)
+        command(gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM)
+        result = await h.result()
+        gcs.close()
+    assert not result.ok and result.exit_code == 1
+    assert f"disarmed in flight at t" in result.reason and f"({phase})" in result.reason, \
+        result.reason
+    assert not result.summary["landed"]
+    assert Px4Mode.LAND not in mode_requests(h.tlog)
+
+
+@pytest.mark.asyncio
+async def test_a_force_disarm_high_during_land_is_a_failure_not_a_landing(
+        tmp_path: Path) -> None:
+    """The land detector says ON_GROUND once disarmed (PX4's does too): a disarm 5 m up while
+    LAND descends is not a landing, whatever the link says after it."""
+    async with Harness(tmp_path, trajectory=Hover((0.0, 0.0, 1.5)), takeoff_alt_m=9.0,
+                       duration_s=4.0) as h:
+        await h.until(lambda: h.flight.phase == "land"
+                      and h.mock.vehicle.nav_state == Px4Mode.LAND, timeout_s=90.0)
+        assert height_m(h) > 5.0
+        gcs = await second_client(h)
+        command(gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM)
+        result = await h.result()
+        gcs.close()
+    assert not result.ok and result.exit_code == 1, result.reason
+    assert not result.summary["landed"]
+    assert "disarmed during LAND" in result.reason and "before it was seen on the ground" \
+        in result.reason, result.reason
+    assert mode_requests(h.tlog) == [Px4Mode.OFFBOARD, Px4Mode.LAND]  # nothing after it
+
+
+@pytest.mark.asyncio
+async def test_a_landing_is_seen_on_the_ground(tmp_path: Path) -> None:
+    async with Harness(tmp_path, duration_s=2.0) as h:
+        result = await h.result()
+    assert result.ok and result.summary["landed"], result.reason
+    assert result.reason == "flight complete"
+
+
+# -- someone else's mode: before arming, during LAND --------------------------------------------
+
+
+@pytest.mark.asyncio
+async def test_a_mode_change_between_offboard_and_arm_ends_the_flight(tmp_path: Path) -> None:
+    """Another client switches to POSCTL after the app's OFFBOARD is confirmed and just before
+    its ARM is handled: the app must not go on as if it flew (it stays on the ground)."""
+    async with Harness(tmp_path, duration_s=2.0) as h:
+        handlers = h.mock.handlers
+        assert handlers is not None
+        original = handlers.handle
+
+        def handle(msg: Any) -> Any:
+            if (msg.get_type() == "COMMAND_LONG"
+                    and msg.command == M.MAV_CMD_COMPONENT_ARM_DISARM and msg.param1 == 1.0):
+                h.mock.vehicle.set_mode(Px4Mode.POSCTL)  # the other client's, just before
+            return original(msg)
+
+        handlers.handle = handle  # type: ignore[method-assign]
+        result = await h.result()
+    assert not result.ok and result.exit_code == 1, result.reason
+    assert "POSCTL" in result.reason and "(arm" in result.reason, result.reason
+    assert result.summary["setpoints_sent"] > 0
+    assert mode_requests(h.tlog) == [Px4Mode.OFFBOARD]  # never fought: no HOLD, no LAND
+
+
+@pytest.mark.asyncio
+async def test_the_pilot_taking_over_during_land_is_never_fought(tmp_path: Path) -> None:
+    async with Harness(tmp_path, takeoff_alt_m=4.0, duration_s=2.0) as h:
+        await h.until(lambda: h.flight.phase == "land"
+                      and h.mock.vehicle.nav_state == Px4Mode.LAND, timeout_s=90.0)
+        gcs = await second_client(h)
+        set_mode(gcs, Px4Mode.POSCTL)
+        result = await h.result()
+        gcs.close()
+    assert not result.ok and result.exit_code == 1, result.reason
+    assert "(land; now POSCTL)" in result.reason, result.reason
+    assert mode_requests(h.tlog) == [Px4Mode.OFFBOARD, Px4Mode.LAND]
+
+
+@pytest.mark.asyncio
+async def test_an_arming_by_someone_else_before_the_app_arms_ends_it(tmp_path: Path) -> None:
+    async with Harness(tmp_path, duration_s=2.0) as h:
+        handlers = h.mock.handlers
+        assert handlers is not None
+        original = handlers.handle
+
+        def handle(msg: Any) -> Any:  # armed by another client as OFFBOARD is asked for
+            if (msg.get_type() == "COMMAND_LONG" and msg.command == M.MAV_CMD_DO_SET_MODE
+                    and not h.mock.vehicle.armed):
+                out = original(msg)
+                h.mock.vehicle.arm(True)
+                return out
+            return original(msg)
+
+        handlers.handle = handle  # type: ignore[method-assign]
+        result = await h.result()
+    assert not result.ok and "armed by someone else" in result.reason, result.reason
+    assert mode_requests(h.tlog) == [Px4Mode.OFFBOARD]
+
+
+# -- a spoofed HEARTBEAT from another address -----------------------------------------------------
+
+
+@pytest.mark.asyncio
+async def test_a_spoofed_disarmed_heartbeat_from_another_address_is_ignored(
+        tmp_path: Path) -> None:
+    async with Harness(tmp_path, duration_s=6.0) as h:
+        await h.until(lambda: h.flight.phase == "track")
+        port = h.ep.local_address[1]
+        spoof = await open_endpoint(f"udpout:127.0.0.1:{port}", source_system=1,
+                                    source_component=1)  # the autopilot's ids
+        for _ in range(5):
+            spoof.send(M.MAVLink_heartbeat_message(
+                M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                Px4Mode.POSCTL.main << 16, M.MAV_STATE_STANDBY, 3))
+        await h.until(lambda: h.flight.link.foreign_messages >= 5)
+        result = await h.result()
+        spoof.close()
+    assert result.ok, result.reason
+    assert result.summary["foreign_messages"] >= 5 and result.summary["foreign_senders"] == 1
+
+
+def test_a_udpout_link_believes_only_the_address_it_was_opened_to() -> None:
+    from offboard.link import AutopilotLink
+    ep = Endpoint(parse_url("udpout:127.0.0.1:14580"), source_system=1, source_component=191)
+    link = AutopilotLink(ep)
+    beat = M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 0, 3)
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    msg = mav.parse_char(beat.pack(mav))
+    msg.source_addr = ("127.0.0.1", 40000)  # not the autopilot's port
+    link.feed(msg)
+    assert link.state.sysid == 0 and link.foreign_messages == 1
+    msg.source_addr = ("127.0.0.1", 14580)
+    link.feed(msg)
+    assert link.state.sysid == 1 and link.is_from_autopilot(msg)
+
+
+# -- a loop that falls behind ---------------------------------------------------------------------
+
+
+def flight_without_link() -> Flight:
+    ep = Endpoint(parse_url("udpin:127.0.0.1:0"), source_system=1, source_component=191)
+    return Flight(ep, FlightConfig(trajectory=Helix(), vehicle=default_vehicle()),
+                  FlightLog(None))
+
+
+def test_degraded_names_the_share_of_periods_acted_on() -> None:
+    f = flight_without_link()
+    st = f.stats
+    st.flight_t0_s, st.flight_t1_s = 10.0, 39.99  # 3000 periods at 100 Hz
+    st.flight_wall0_s, st.flight_wall1_s = 0.0, 3.0  # a mock at 10x
+    st.flight_estimates, st.flight_acted = 3000, 690
+    reason = f.degraded({"latency_us_p99": 300.0})
+    assert reason is not None and "acted on 690 of 3000 control periods" in reason, reason
+    assert "2310 estimates were skipped" in reason
+    st.flight_acted = 2900  # 96.7 %: fine, but a p99 longer than the 1 ms wall period is not
+    assert f.degraded({"latency_us_p99": 300.0}) is None
+    reason = f.degraded({"latency_us_p99": 1200.0})
+    assert reason is not None and "latency p99 1200 us exceeds the control period" in reason
+    st.flight_estimates = st.flight_acted = 2800  # 93 %: the estimate itself was missing
+    reason = f.degraded({"latency_us_p99": 300.0})
+    assert reason is not None and "the estimate itself came for 2800" in reason, reason
+
+
+@pytest.mark.asyncio
+async def test_a_loop_that_acts_on_a_quarter_of_the_periods_says_so(tmp_path: Path) -> None:
+    """Estimates handed over four at a time (a stalling companion computer): the app acts on
+    the newest of each burst, and the summary says the loop was degraded, with the share."""
+    async with Harness(tmp_path, duration_s=4.0) as h:
+        held: list[tuple[bytes, Any]] = []
+        parser = M.MAVLink(None)
+        deliver = h.ep._datagram
+        count = [0]
+
+        def hold(data: bytes, addr: Any) -> None:
+            held.append((data, addr))
+            count[0] += sum(m.get_type() == "ODOMETRY" for m in parser.parse_buffer(data) or [])
+            if count[0] >= 4 or h.flight.phase not in ("takeoff", "track", "hold"):
+                count[0] = 0
+                for d, a in held:
+                    deliver(d, a)
+                held.clear()
+
+        h.ep._datagram = hold  # type: ignore[method-assign]
+        result = await h.result()
+    degraded = result.summary["loop"]["degraded"]
+    assert degraded is not None and "the app acted on" in degraded, result.summary["loop"]
+    loop = result.summary["loop"]
+    assert loop["flight_acted"] < 0.3 * loop["flight_estimates"] + 2, loop
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("side", ["low", "high"])
+def test_the_geofence_holds_each_bound(axis: int, side: str) -> None:
+    """Each of the six faces of the box ends the flight (the state just outside it)."""
+    f = flight_without_link()
+    lo, hi = f.config.geofence_min_enu_m, f.config.geofence_max_enu_m
+    x = [0.0] * 12
+    x[axis] = (lo[axis] - 0.01) if side == "low" else (hi[axis] + 0.01)
+    f._check_safety(x, x)  # no tracking error: only the fence is broken
+    assert f._abort is not None and f._abort.startswith("geofence"), f._abort
+    inside = [0.0] * 12
+    inside[axis] = (lo[axis] + 0.01) if side == "low" else (hi[axis] - 0.01)
+    g = flight_without_link()
+    g._check_safety(inside, inside)
+    assert g._abort is None
