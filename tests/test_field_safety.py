@@ -438,12 +438,30 @@ async def test_a_signed_app_flies_a_signed_mock(tmp_path: Path) -> None:
     async with Harness(tmp_path, mock={"signing_key": key, "app_signing_key": key},
                        duration_s=2.0) as h:
         result = await h.result()
+        assert h.mock.endpoint is not None and h.ep.signing is not None
+        # what each side sent, then awaited on the other: loopback loses nothing, so every frame
+        # sent arrives, signed and accepted, however fast the machine let the flight run
+        app_sent, mock_sent = h.ep.stats.sent, h.mock.endpoint.stats.sent
+        await h.until(lambda: h.mock.endpoint.stats.received >= app_sent
+                      and h.ep.stats.received >= mock_sent)
+        app_counts = h.ep.signing.counters.as_dict()
+        app_received = h.ep.stats.received
         mock_counts = h.mock.counters()["signing"]
-    print(f"signing: app {result.summary['signing']}, mock {mock_counts}")
+        mock_received = h.mock.endpoint.stats.received
+    print(f"signing: app sent {app_sent} received {app_received} {app_counts}; "
+          f"mock sent {mock_sent} received {mock_received} {mock_counts}")
     assert result.ok, result.reason
-    app_counts = result.summary["signing"]
-    assert app_counts["signed_accepted"] > 500 and app_counts["bad_signature"] == 0
-    assert mock_counts["signed_accepted"] > 500 and mock_counts["unsigned_rejected"] == 0
+    assert app_sent > 0 and mock_sent > 0
+    # every frame each side decoded was signed with the key and accepted; nothing was refused
+    for counts, received, sent in ((app_counts, app_received, mock_sent),
+                                   (mock_counts, mock_received, app_sent)):
+        assert counts["signed_accepted"] == received >= sent, counts
+        assert counts["unsigned_accepted"] == counts["unsigned_rejected"] == 0, counts
+        assert counts["bad_signature"] == counts["replay"] == 0, counts
+    # the flight's own summary counted signed frames only, up to its end
+    summary = result.summary["signing"]
+    assert 0 < summary["signed_accepted"] <= app_counts["signed_accepted"]
+    assert summary["bad_signature"] == summary["unsigned_rejected"] == 0
 
 
 @pytest.mark.asyncio
