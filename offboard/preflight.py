@@ -18,7 +18,7 @@ autopilot allow:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -26,6 +26,7 @@ import numpy as np
 from quadmodel.frames import wrap_pi
 from trajectories import Shifted, SmoothStart, SmoothStop, Sysid, Trajectory, Transfer
 from trajectories.base import RefPoint, RefSample
+from trajectories.shaping import base_clock
 
 CHECK_RATE_HZ = 100.0  #: samples per second of the reference in the check
 TAKEOFF_SETTLE_S = 1.0  #: rest at the trajectory's start between take-off and tracking
@@ -128,6 +129,7 @@ class CheckRow:
     t_s: float  #: when the value peaks, from the take-off's start
     source: str  #: where the limit comes from
     low: bool = False  #: the limit is a floor (value must stay above it)
+    where: str = ""  #: t_s on the trajectory's own clock, if it tells (a CSV's t and line)
 
     @property
     def ok(self) -> bool:
@@ -208,7 +210,18 @@ def check_plan(plan: FlightPlan, env: Envelope, *, mass_kg: float, gravity_m_s2:
         rows += excitation_rows(excitation, rel[after_takeoff], env, tilt_limit, hover_thrust, g)
     if not np.all(np.isfinite(ref.pos_enu_m)):
         rows.append(CheckRow("finite reference", 0.0, 1.0, "", 0.0, "the trajectory", True))
-    return rows
+    return [replace(r, where=trajectory_time(plan, plan.t0_s + r.t_s)) for r in rows]
+
+
+def trajectory_time(plan: FlightPlan, t_s: float) -> str:
+    """Time ``t_s`` of the plan in the trajectory's own words (its ``describe_time`` at its own
+    time, through the plan's shift, smooth start and stop); "" during the take-off or when the
+    trajectory has no such words."""
+    if t_s < plan.track_start_s:
+        return ""
+    base, s = base_clock(plan.track, t_s)
+    words = getattr(base, "describe_time", None)
+    return str(words(s)) if callable(words) else ""
 
 
 def excitation_rows(sysid: Sysid, rel_enu_m: np.ndarray, env: Envelope, tilt_limit_rad: float,
@@ -239,10 +252,13 @@ def violations(rows: list[CheckRow]) -> list[CheckRow]:
 
 
 def describe(row: CheckRow) -> str:
-    """One violation as a sentence: the limit, the value and the time."""
+    """One violation as a sentence: the limit, the value and the time (and the trajectory's own
+    time, e.g. a CSV's t and line, when it tells)."""
     rel = "below" if row.low else "above"
-    return (f"pre-flight check: {row.name} {row.value:.3g} {row.unit} at t = {row.t_s:.2f} s "
-            f"is {rel} the limit {row.limit:.3g} {row.unit} ({row.source})").replace("  ", " ")
+    where = f" of the flight ({row.where})" if row.where else ""
+    return (f"pre-flight check: {row.name} {row.value:.3g} {row.unit} at t = {row.t_s:.2f} s"
+            f"{where} is {rel} the limit {row.limit:.3g} {row.unit} ({row.source})"
+            ).replace("  ", " ")
 
 
 def table(rows: list[CheckRow]) -> str:

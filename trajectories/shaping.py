@@ -4,7 +4,8 @@
 to 1 over ``ramp_s`` seconds (smootherstep) and is 1 afterwards, so the reference
 leaves its start point at rest with zero acceleration and then runs exactly as ``base``, delayed
 by ramp_s / 2. ``SmoothStop`` is its mirror. Derivatives follow by the chain rule (jerk needs
-only the base's jerk).
+only the base's jerk). ``base_time`` of each wrapper, and :func:`base_clock` through a stack of
+them, give the base's own time at a time of the shaped reference.
 """
 
 from __future__ import annotations
@@ -16,6 +17,16 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from trajectories.base import RefPoint, RefSample, Trajectory, as_time, check_time
+
+
+def base_clock(trajectory: Trajectory, t_s: float) -> tuple[Trajectory, float]:
+    """The innermost trajectory under a stack of shaping wrappers (each with ``base`` and
+    ``base_time``) and its own time at ``t_s`` of the outermost: s = c_1(c_2(...c_n(t)))."""
+    t = float(t_s)
+    while callable(clock := getattr(trajectory, "base_time", None)):
+        t = clock(t)
+        trajectory = trajectory.base  # type: ignore[attr-defined]
+    return trajectory, t
 
 
 def _smootherstep(tau: Any, T: float) -> tuple[Any, ...]:
@@ -109,6 +120,10 @@ class SmoothStart:
             return self.base.point(t - self.ramp_s / 2.0)._replace(t_s=t)
         return _warped_point(self.base, t, *_ramp_clock_point(t, self.ramp_s))
 
+    def base_time(self, t_s: float) -> float:
+        """The base's time s(t) at ``t_s``: 0 before the ramp, t - ramp_s / 2 after it."""
+        return _ramp_clock_point(check_time(t_s), self.ramp_s)[0]
+
 
 @dataclass(frozen=True, slots=True)
 class SmoothStop:
@@ -147,6 +162,12 @@ class SmoothStop:
             return self.base.point(t)
         u, u1, u2, u3 = _ramp_clock_point(max(t - self.stop_s, 0.0), self.ramp_s)
         return _warped_point(self.base, t, t - u, 1.0 - u1, -u2, -u3)
+
+    def base_time(self, t_s: float) -> float:
+        """The base's time at ``t_s``: t until stop_s, then t - u(t - stop_s) (u the ramp
+        clock), which stays at stop_s + ramp_s / 2 from rest_s on."""
+        t = check_time(t_s)
+        return t if t <= self.stop_s else t - _ramp_clock_point(t - self.stop_s, self.ramp_s)[0]
 
 
 def _septic_poly(tau: Any, duration_s: float) -> tuple[Any, ...]:
@@ -248,3 +269,7 @@ class Shifted:
         (px, py, pz), (ox, oy, oz) = b.pos_enu_m, self.offset_enu_m
         return RefPoint(t, (px + ox, py + oy, pz + oz), b.vel_enu_m_s, b.acc_enu_m_s2,
                         b.jerk_enu_m_s3, b.yaw_rad + self.yaw_offset_rad, b.yaw_rate_rad_s)
+
+    def base_time(self, t_s: float) -> float:
+        """The base's time at ``t_s``: t - t0_s."""
+        return check_time(t_s) - self.t0_s
