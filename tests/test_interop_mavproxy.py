@@ -15,6 +15,7 @@ import os
 import signal
 import socket
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -34,12 +35,35 @@ def _free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: Each step's wait: a bound on a hang, never on speed (it was one 60 s bound on a whole test).
+#: A whole test took 3-6 s here (2 cores, shared), most of it MAVProxy's start-up (its imports)
+#: and the parameter list; with the test and MAVProxy on one core beside a busy process, 5-11 s.
+#: A step that has not happened in this long is not going to.
+STEP_TIMEOUT_S = 120.0
+
+
 async def _line_with(stream: asyncio.StreamReader, text: str, seen: list[str]) -> str:
-    while line := (await stream.readline()).decode(errors="replace"):
-        seen.append(line)
-        if text in line:
-            return line
+    try:
+        async with asyncio.timeout(STEP_TIMEOUT_S):
+            while line := (await stream.readline()).decode(errors="replace"):
+                seen.append(line)
+                if text in line:
+                    return line
+    except TimeoutError:
+        raise AssertionError(f"MAVProxy did not print {text!r} in {STEP_TIMEOUT_S:.0f} s: "
+                             f"{''.join(seen)}") from None
     raise AssertionError(f"MAVProxy exited before printing {text!r}: {''.join(seen)}")
+
+
+async def _until(predicate: Callable[[], bool], what: str, seen: list[str]) -> None:
+    """Poll the mock's state until it shows what MAVProxy was told to do."""
+    try:
+        async with asyncio.timeout(STEP_TIMEOUT_S):
+            while not predicate():
+                await asyncio.sleep(0.05)  # the mock's handlers run in this loop
+    except TimeoutError:
+        raise AssertionError(f"the mock did not see {what} in {STEP_TIMEOUT_S:.0f} s; MAVProxy "
+                             f"printed: {''.join(seen)}") from None
 
 
 async def _stop(proc: asyncio.subprocess.Process) -> None:
@@ -67,10 +91,9 @@ async def test_mavproxy_connects_and_lists_the_parameters(tmp_path: Path) -> Non
     try:
         assert proc.stdout is not None
         await mock.start()
-        async with asyncio.timeout(60):
-            await _line_with(proc.stdout, "Detected vehicle 1:1", seen)
-            line = await _line_with(proc.stdout, "Received", seen)
-            await _line_with(proc.stdout, "Saved", seen)
+        await _line_with(proc.stdout, "Detected vehicle 1:1", seen)
+        line = await _line_with(proc.stdout, "Received", seen)
+        await _line_with(proc.stdout, "Saved", seen)
         assert f"Received {len(PARAMS)} parameters" in line, line
     finally:
         await mock.stop()
@@ -114,39 +137,37 @@ async def test_mavproxy_missions_fences_parameters_and_modes(tmp_path: Path) -> 
             assert proc.stdin is not None
             proc.stdin.write(command)
             await proc.stdin.drain()
-        async with asyncio.timeout(60):
-            await _line_with(proc.stdout, "Detected vehicle 1:1", seen)
-            await _line_with(proc.stdout, "Received", seen)  # its parameter list, to set one
-            await say(f"wp load {tmp_path / 'm.txt'}\n".encode())
-            await _line_with(proc.stdout, "Loaded 4 waypoints", seen)
-            while len(store.mission) < 4:  # the upload ends on the mock's MISSION_ACK
-                await asyncio.sleep(0.05)
-            await say(b"wp list\n")
-            await _line_with(proc.stdout, "Saved 4 waypoints", seen)
-            # the fence: uploaded, enforced, and listed back
-            await say(f"fence load {tmp_path / 'f.txt'}\n".encode())
-            await _line_with(proc.stdout, "Loaded 1 fence items", seen)
-            while len(mock.vehicle.geofence.zones) < 1:
-                await asyncio.sleep(0.05)  # the upload ends on the mock's MISSION_ACK
-            assert mock.vehicle.geofence.zones[0].radius_m == pytest.approx(30.0)
-            await say(b"fence list\n")
-            await _line_with(proc.stdout, "Saved fence items", seen)
-            # a parameter set, then fetched back
-            await say(b"param set MPC_XY_CRUISE 7.5\n")
-            while mock.params.get("MPC_XY_CRUISE") != pytest.approx(7.5):
-                await asyncio.sleep(0.05)  # PARAM_SET reaching the mock
-            await say(b"param fetch MPC_XY_CRUISE\n")
-            fetched = await _line_with(proc.stdout, "MPC_XY_CRUISE = ", seen)
-            # mode changes while disarmed, as PX4 allows them. MAVProxy 1.8's `mode NAME` cannot
-            # change a PX4 vehicle's mode (it hands pymavlink's (base, main, sub) tuple to
-            # set_mode: "required argument is not a float"), so they go as MAVProxy's users
-            # send them then: DO_SET_MODE and NAV_RETURN_TO_LAUNCH with its `long` command
-            for line, mode in (("long DO_SET_MODE 1 4 4", Px4Mode.MISSION),
-                               ("long NAV_RETURN_TO_LAUNCH", Px4Mode.RTL),
-                               ("long DO_SET_MODE 1 4 3", Px4Mode.HOLD)):
-                await say(f"{line}\n".encode())
-                while mock.vehicle.user_mode != mode:
-                    await asyncio.sleep(0.05)  # the mode command reaching the mock
+        await _line_with(proc.stdout, "Detected vehicle 1:1", seen)
+        await _line_with(proc.stdout, "Received", seen)  # its parameter list, to set one
+        await say(f"wp load {tmp_path / 'm.txt'}\n".encode())
+        await _line_with(proc.stdout, "Loaded 4 waypoints", seen)
+        # the upload ends on the mock's MISSION_ACK
+        await _until(lambda: len(store.mission) >= 4, "4 waypoints", seen)
+        await say(b"wp list\n")
+        await _line_with(proc.stdout, "Saved 4 waypoints", seen)
+        # the fence: uploaded, enforced, and listed back
+        await say(f"fence load {tmp_path / 'f.txt'}\n".encode())
+        await _line_with(proc.stdout, "Loaded 1 fence items", seen)
+        await _until(lambda: len(mock.vehicle.geofence.zones) >= 1, "the fence", seen)
+        assert mock.vehicle.geofence.zones[0].radius_m == pytest.approx(30.0)
+        await say(b"fence list\n")
+        await _line_with(proc.stdout, "Saved fence items", seen)
+        # a parameter set, then fetched back
+        await say(b"param set MPC_XY_CRUISE 7.5\n")
+        await _until(lambda: mock.params.get("MPC_XY_CRUISE") == pytest.approx(7.5),
+                     "PARAM_SET MPC_XY_CRUISE 7.5", seen)
+        await say(b"param fetch MPC_XY_CRUISE\n")
+        fetched = await _line_with(proc.stdout, "MPC_XY_CRUISE = ", seen)
+        # mode changes while disarmed, as PX4 allows them. MAVProxy 1.8's `mode NAME` cannot
+        # change a PX4 vehicle's mode (it hands pymavlink's (base, main, sub) tuple to
+        # set_mode: "required argument is not a float"), so they go as MAVProxy's users
+        # send them then: DO_SET_MODE and NAV_RETURN_TO_LAUNCH with its `long` command
+        for line, mode in (("long DO_SET_MODE 1 4 4", Px4Mode.MISSION),
+                           ("long NAV_RETURN_TO_LAUNCH", Px4Mode.RTL),
+                           ("long DO_SET_MODE 1 4 3", Px4Mode.HOLD)):
+            await say(f"{line}\n".encode())
+            await _until(lambda mode=mode: mock.vehicle.user_mode == mode, f"mode {mode.name}",
+                         seen)
     finally:
         await mock.stop()
         await _stop(proc)
