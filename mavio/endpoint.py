@@ -8,6 +8,12 @@ Transports, named by pymavlink-style URLs (also accepted with ``://``):
 - ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral port (or ``local_port``). With
   ``lock_peer=True`` the first peer that answers becomes the destination, as PX4 SITL does
   (with ``multi_peer``, the peers that follow are added to it);
+
+UDP peers: the table (``peers``) keeps the PEERS_MAX senders heard most recently, the one heard
+least recently dropped for a new one. Without signing any sender is a peer. With signing
+(enable_signing, before open() for a link that must not hear an unsigned sender first) a peer is
+learned, followed or locked only from a frame whose signature checked: an unsigned frame, even
+one on the allow-list, authenticates nobody, and such senders are never sent anything.
 - ``tcp:HOST:PORT`` connects; ``tcpin:HOST:PORT`` listens and serves the first client;
 - ``serial:DEVICE[:BAUD]`` or a ``/dev/...`` path: a serial port in raw mode (termios).
 
@@ -43,8 +49,12 @@ from mavio.tlog import TlogWriter
 
 Kind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
 _QUEUE_MAX = 20000
-_SERIAL_BUFFER_MAX = 65536
-_UDP_READS_PER_WAKE = 512  #: datagrams read per readiness callback before yielding  #: bytes queued for a serial port before new frames are dropped
+_SERIAL_BUFFER_MAX = 65536  #: bytes queued for a serial port before new frames are dropped
+_UDP_READS_PER_WAKE = 512  #: datagrams read per readiness callback before yielding
+#: UDP peers kept per link. The MAVLink C library that PX4 builds on keeps a fixed table of 16
+#: signing streams (MAVLINK_MAX_SIGNING_STREAMS in mavlink_types.h) and PX4 serves one partner
+#: per UDP link; 16 covers a GCS, an app and their helpers, and bounds what each send costs.
+PEERS_MAX = 16
 
 
 class LinkError(ValueError):
@@ -124,7 +134,8 @@ class Endpoint:
         self.local_port = local_port
         #: UDP: send to every peer heard (a GCS and an app on one link), not only the last
         self.multi_peer = multi_peer
-        #: UDP peers heard, address -> the system id they last sent as
+        #: UDP peers heard, address -> the system id they last sent as, the most recently heard
+        #: last (at most PEERS_MAX; with signing, only senders of good signatures)
         self.peers: dict[tuple[str, int], int] = {}
         self.mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
@@ -163,10 +174,13 @@ class Endpoint:
                 self.stats.consumer_errors += 1
 
     def enable_signing(self, key: bytes, *, link_id: int = 0, timestamp_file: Any = None,
-                       unsigned_allowed: Any = PX4_UNSIGNED_ALLOWED) -> Signing:
-        """Sign every frame sent and accept only good signatures (and ``unsigned_allowed``)."""
+                       unsigned_allowed: Any = PX4_UNSIGNED_ALLOWED,
+                       initial_timestamp: int = 0) -> Signing:
+        """Sign every frame sent and accept only good signatures (and ``unsigned_allowed``);
+        from now on only good signatures make UDP peers (SigningError: see Signing)."""
         self.signing = Signing(self.mav, key, link_id=link_id, timestamp_file=timestamp_file,
-                               unsigned_allowed=unsigned_allowed)
+                               unsigned_allowed=unsigned_allowed,
+                               initial_timestamp=initial_timestamp)
         return self.signing
 
     def encode(self, msg: Any) -> bytes:
@@ -323,8 +337,8 @@ class Endpoint:
             self.stats.received += 1
             msg.arrival_ns = arrival_ns  # for latency measurements
             msg.source_addr = source  # the datagram's sender (UDP), else None
-            if source is not None:
-                self.peers[source] = msg.get_srcSystem()
+            if source is not None and (self.signing is None or msg.get_signed()):
+                self._heard(source, msg.get_srcSystem())
             name = msg.get_type()
             self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
             if self.tlog is not None:
@@ -345,11 +359,26 @@ class Endpoint:
         self.mav.buf_index = 0
         self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
-    def _datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+    def _heard(self, source: tuple[str, int], sysid: int) -> None:
+        """A message from source that may make it a peer (any, or a good signature)."""
+        peers = self.peers
+        if peers.pop(source, None) is None and len(peers) >= PEERS_MAX:
+            del peers[next(iter(peers))]  # the one heard least recently
+        peers[source] = sysid  # last: the most recently heard
+        if self.signing is not None:
+            self._learn(source)
+
+    def _learn(self, source: tuple[str, int]) -> None:
+        """Follow (udpin) or lock onto (lock_peer) source, unless pinned or locked."""
         if not self._peer_locked and (self.url.kind == "udpin" or self.lock_peer):
-            self.peer = addr[:2]
+            self.peer = source
             self._peer_locked = self.lock_peer
-        self._feed(data, datagram=True, source=addr[:2])
+
+    def _datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        source = addr[:2]
+        if self.signing is None:  # unsigned: any sender, even of garbage (with signing: _heard)
+            self._learn(source)
+        self._feed(data, datagram=True, source=source)
 
     def _udp_readable(self) -> None:
         """Read every datagram waiting (up to a bound), not one per loop turn: a busy loop must

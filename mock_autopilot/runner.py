@@ -4,7 +4,8 @@ Simulated time drives everything. The loop runs physics steps (1 ms of sim time 
 paced to wall time x speed factor, drains and handles incoming messages between batches, and sends
 each telemetry message at the sim time it is due (so its timestamp is exact). If the machine
 cannot keep up, the clock slips (the deficit is dropped, not caught up in a burst) and the
-achieved speed factor shows it. Each link has its own streams and peers; what is not for the
+achieved speed factor shows it. Each link has its own streams and peers (with a signing key,
+only senders of good signatures, from the first datagram on); what is not for the
 mock alone is forwarded between links, as PX4's ``mavlink start -f`` does. ``MockAutopilot`` is the in-process API (tests, embedded mock);
 mock_autopilot.cli wraps it.
 """
@@ -23,9 +24,10 @@ from typing import Any
 import numpy as np
 
 import quadmodel
-from mavio import Endpoint, TlogWriter, open_endpoint, parse_url
+from mavio import Endpoint, TlogWriter, parse_url
 from mavio.impair import ImpairedLink
 from mavio.px4 import PX4_LINK_RATES_HZ
+from mavio.signing import SigningError
 from mock_autopilot import flight
 from mock_autopilot.handlers import Handlers
 from mock_autopilot.params import ParamStore
@@ -194,33 +196,39 @@ class MockAutopilot:
             stamp = time.strftime("%Y%m%d-%H%M%S")
             self.tlog_path = Path(cfg.log_dir) / f"mock-autopilot-{stamp}.tlog"
             tlog = TlogWriter(self.tlog_path)
-        self.endpoint = await open_endpoint(cfg.link, source_system=self.sysid,
-                                            source_component=self.compid,
-                                            lock_peer=cfg.lock_peer, tlog=tlog,
-                                            local_port=cfg.link_local_port, multi_peer=True)
-        self.links = [_Link(self.endpoint, self.telemetry.primary, "onboard")]
+        self.links = []
         try:
+            self.endpoint = await self._open_link(cfg.link, cfg.lock_peer, cfg.link_local_port,
+                                                  tlog)
+            self.links.append(_Link(self.endpoint, self.telemetry.primary, "onboard"))
             for k, spec in enumerate(cfg.extra_links):
-                ep = await open_endpoint(spec.url, source_system=self.sysid,
-                                         source_component=self.compid,
-                                         lock_peer=spec.lock_peer, local_port=spec.local_port,
-                                         multi_peer=True)
+                ep = await self._open_link(spec.url, spec.lock_peer, spec.local_port)
                 self.links.append(_Link(ep, Streams(self.telemetry,
                                                     PX4_LINK_RATES_HZ[spec.mode]),
                                         f"{spec.mode}{k + 1}"))
-        except Exception:
+        except BaseException:
             for link in self.links:
                 link.endpoint.close()
+            if not self.links and tlog is not None:
+                tlog.close()
             raise
-        if cfg.signing_key is not None:
-            for link in self.links:
-                link.endpoint.enable_signing(cfg.signing_key,
-                                             timestamp_file=cfg.signing_timestamp_file)
         self.handlers = Handlers(self.vehicle, self.params, self.telemetry, cfg.home,
                                  sysid=self.sysid, compid=self.compid, send=self._send,
                                  setup_signing=self._setup_signing, lint=cfg.lint)
         self._task = asyncio.create_task(self._run(), name="mock-autopilot")
         return self
+
+    async def _open_link(self, url: str, lock_peer: bool, local_port: int,
+                         tlog: TlogWriter | None = None) -> Endpoint:
+        """One link, every peer heard on it served; with a key, signing is on before the first
+        datagram is read, so an unsigned sender never becomes a peer (SigningError: a stored
+        timestamp no signature can carry)."""
+        cfg = self.config
+        ep = Endpoint(parse_url(url), source_system=self.sysid, source_component=self.compid,
+                      lock_peer=lock_peer, tlog=tlog, local_port=local_port, multi_peer=True)
+        if cfg.signing_key is not None:
+            ep.enable_signing(cfg.signing_key, timestamp_file=cfg.signing_timestamp_file)
+        return await ep.open()
 
     async def stop(self) -> None:
         """Stop the loop and close the link; re-raises a failure of the loop."""
@@ -287,10 +295,11 @@ class MockAutopilot:
         if not self.links or any(link.endpoint.signing is not None for link in self.links) \
                 or not any(key):
             return False
-        for link in self.links:
-            ep = link.endpoint
-            ep.enable_signing(key)
-            ep.mav.signing.timestamp = max(ep.mav.signing.timestamp, int(initial_timestamp))
+        try:  # the same checks on every link: the first refuses, or none does
+            for link in self.links:
+                link.endpoint.enable_signing(key, initial_timestamp=int(initial_timestamp))
+        except SigningError:  # a timestamp beyond the 48 bits a signature carries
+            return False
         return True
 
     def counters(self) -> dict[str, Any]:
