@@ -83,7 +83,7 @@ def load_key(path: Path) -> bytes:
         raise SigningError(f"signing key {path}: cannot read ({exc.strerror})") from None
     if stat.S_ISREG(mode) and mode & 0o077:
         _warn(f"signing key {path}: permissions {stat.S_IMODE(mode):04o} let group or others "
-              f"read it; chmod 600 {path}")
+              f"read or change it; chmod 600 {path}")
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
