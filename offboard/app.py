@@ -227,6 +227,9 @@ class Flight:
         #: any other mode is someone else's (the pilot, another client, a failsafe)
         self._modes_requested: set[Px4Mode] = set()
         self._mode_watch = False
+        self._mode_last: Px4Mode | None = None  #: the last of the app's modes the beat showed
+        #: the STATUSTEXT count at the last three heartbeats (a reason quotes only a fresh text)
+        self._text_marks: deque[int] = deque([0], maxlen=3)
         self._armed_by_app = False  #: the app's arm command went out
         self._hands_off = False  #: someone else has the vehicle: no more mode commands
         self._armed_seen = False  #: the autopilot's heartbeat showed it armed
@@ -399,8 +402,12 @@ class Flight:
         self._armed_seen = self._armed_seen or s.armed
         if s.mode == Px4Mode.OFFBOARD and Px4Mode.OFFBOARD in self._modes_requested:
             self._mode_watch = True
-        said = (f"; autopilot said: {self.link.statustext[-1]!r}" if self.link.statustext
-                else "")
+        # what the autopilot said since the heartbeat before this one (an older text is
+        # about something else)
+        marks = self._text_marks
+        marks.append(self.link.statustext_count)
+        said = (f"; autopilot said: {self.link.statustext[-1]!r}"
+                if self.link.statustext and marks[-1] != marks[0] else "")
         if s.armed and not self._armed_by_app and rule.armed_by_other == "fail":
             self._release(f"the vehicle was armed by someone else at t {self._t():.2f} s "
                           f"({self.phase}), before the app armed it; the app stopped")
@@ -416,10 +423,12 @@ class Flight:
         if (rule.foreign_mode == "fail" and self._mode_watch and not self._landed_seen
                 and s.mode not in self._modes_requested):
             name = s.mode.name if s.mode else f"custom_mode {s.custom_mode}"
-            self._release(f"the autopilot left the app's modes at t {self._t():.2f} s "
-                          f"({self.phase}; now {name}): the pilot, another client or a "
-                          "failsafe took over; the app stopped commanding" + said)
+            left = self._mode_last.name if self._mode_last else "OFFBOARD"
+            self._release(f"the autopilot left {left} (now {name}) at t {self._t():.2f} s "
+                          f"({self.phase}): the pilot, another client or a failsafe took "
+                          "over; the app stopped commanding" + said)
             return
+        self._mode_last = s.mode if self._mode_watch else self._mode_last
         if s.armed and self.phase == "land" and self.tracker.last is not None:
             self._ground_window = self._on_ground(self.tracker.last)  # a new window
 

@@ -87,6 +87,7 @@ class AutopilotLink:
         self.state = AutopilotState()
         self._target_sysid = target_sysid
         self.statustext: deque[str] = deque(maxlen=20)
+        self.statustext_count = 0  #: STATUSTEXTs received in all
         self._acks: dict[int, asyncio.Future[Any]] = {}
         self._params: dict[str, asyncio.Future[float]] = {}
         self._intervals: dict[int, asyncio.Future[int]] = {}
@@ -154,6 +155,7 @@ class AutopilotLink:
             self.state.landed_state = msg.landed_state
         elif kind == "STATUSTEXT":
             self.statustext.append(str(msg.text).rstrip("\x00"))
+            self.statustext_count += 1
         elif kind == "COMMAND_ACK":
             fut = self._acks.get(msg.command)
             if fut is not None and not fut.done() and self._for_us(msg):

@@ -118,7 +118,8 @@ async def test_a_mode_change_between_offboard_and_arm_ends_the_flight(tmp_path: 
         handlers.handle = handle  # type: ignore[method-assign]
         result = await h.result()
     assert not result.ok and result.exit_code == 1, result.reason
-    assert "POSCTL" in result.reason and "(arm" in result.reason, result.reason
+    assert "left OFFBOARD (now POSCTL)" in result.reason and "(arm)" in result.reason, \
+        result.reason
     assert result.summary["setpoints_sent"] > 0
     assert mode_requests(h.tlog) == [Px4Mode.OFFBOARD]  # never fought: no HOLD, no LAND
 
@@ -133,7 +134,8 @@ async def test_the_pilot_taking_over_during_land_is_never_fought(tmp_path: Path)
         result = await h.result()
         gcs.close()
     assert not result.ok and result.exit_code == 1, result.reason
-    assert "(land; now POSCTL)" in result.reason, result.reason
+    assert "(now POSCTL)" in result.reason and "(land)" in result.reason, result.reason
+    assert "Armed by external command" not in result.reason  # no stale text as its cause
     assert mode_requests(h.tlog) == [Px4Mode.OFFBOARD, Px4Mode.LAND]
 
 
@@ -264,3 +266,23 @@ def test_the_geofence_holds_each_bound(axis: int, side: str) -> None:
     g = flight_without_link()
     g._check_safety(inside, inside)
     assert g._abort is None
+
+
+def test_docs_field_md_states_the_phase_table_as_the_code_has_it() -> None:
+    """docs/field.md's table of phases is the code's PHASES, cell by cell."""
+    import re
+    text = (Path(__file__).resolve().parents[1] / "docs" / "field.md").read_text("utf-8")
+    rows: dict[str, list[str]] = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and re.fullmatch(r"[a-z, ]+", cells[0]) and cells[0] != "phase":
+            for name in cells[0].split(", "):
+                rows[name] = cells[1:]
+    assert set(rows) == set(PHASES), set(rows) ^ set(PHASES)
+    word = {"-": "-", "fail": "fails"}
+    for name, rule in PHASES.items():
+        ends, disarm, mode, armed = rows[name]
+        assert ends in (rule.ends_when, "the phase's end on the autopilot's clock"), name
+        assert (disarm.startswith("a landing") if rule.disarm == "landing"
+                else disarm == word[rule.disarm]), name
+        assert mode == word[rule.foreign_mode] and armed == word[rule.armed_by_other], name
