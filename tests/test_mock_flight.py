@@ -272,12 +272,12 @@ def test_hover_thrust_with_a_level_target_holds_altitude(name: str) -> None:
     hover = AttitudeTarget(LEVEL, np.zeros(3), core.hover_thrust_norm)
     states = run(core, hover, 5.0)
     z = np.array([s.pos_ned_m[2] for s in states])
-    assert np.abs(z + 2.0).max() < 0.1
+    assert np.abs(z + 2.0).max() < 0.01  # measured 0.0 on both vehicles: the exact hover thrust
     assert not any(s.landed for s in states)
     np.testing.assert_allclose(states[-1].motor_cmd, core.hover_thrust_norm, atol=1e-6)
     g = core.vehicle.gravity_m_s2
     np.testing.assert_allclose(states[-1].specific_force_frd_m_s2, (0.0, 0.0, -g), atol=1e-3)
-    # 5 % more thrust climbs well beyond that band: the band is a real test
+    # 5 % more thrust climbs well beyond that band (1.9 m and 6.1 m): the band is a real test
     core.set_pose((0.0, 0.0, -2.0))
     more = AttitudeTarget(LEVEL, np.zeros(3), core.hover_thrust_norm * 1.05)
     assert run(core, more, 5.0)[-1].pos_ned_m[2] < -2.5
@@ -288,7 +288,7 @@ def test_hover_after_takeoff_holds_altitude() -> None:
     take_off(core)
     z0 = core.state.pos_ned_m[2]
     states = run(core, AttitudeTarget(LEVEL, np.zeros(3), core.hover_thrust_norm), 5.0)
-    assert max(abs(s.pos_ned_m[2] - z0) for s in states) < 0.1
+    assert max(abs(s.pos_ned_m[2] - z0) for s in states) < 0.025  # measured 0.0085 m
 
 
 @pytest.mark.parametrize("name", ["default", "sih_1kg"])
@@ -400,9 +400,11 @@ def test_takeoff_reaches_mis_takeoff_alt_and_holds(name: str, mass_scale: float,
     assert not states[-1].landed
     assert -vz.min() <= core.gains.mpc_tko_speed_m_s * 1.1  # climbs at MPC_TKO_SPEED
     assert -vz.min() >= core.gains.mpc_tko_speed_m_s * climb_fraction
-    assert z.max() >= -MIS_TAKEOFF_ALT_M - 0.15  # little overshoot
-    assert np.abs(z[t >= 8.0] + MIS_TAKEOFF_ALT_M).max() < 0.1
-    assert max(np.hypot(*s.pos_ned_m[:2]) for s in states) < 0.05
+    # measured (deterministic): overshoot 0.035 m at most, within 0.0008-0.012 m of the
+    # altitude from 8 s, and no lateral motion (1e-16 m) in calm air
+    assert z.max() >= -MIS_TAKEOFF_ALT_M - 0.1  # little overshoot
+    assert np.abs(z[t >= 8.0] + MIS_TAKEOFF_ALT_M).max() < 0.03
+    assert max(np.hypot(*s.pos_ned_m[:2]) for s in states) < 0.01
 
 
 def test_hold_keeps_position_in_wind() -> None:
@@ -412,14 +414,14 @@ def test_hold_keeps_position_in_wind() -> None:
     p0 = core.state.pos_ned_m.copy()
     states = run(core, hold_target(core.state, core.gains), 10.0)
     dev = max(np.linalg.norm(s.pos_ned_m - p0) for s in states)
-    assert dev < 0.3
+    assert dev < 0.003  # measured 0.0011 m (deterministic)
     roll = euler_ned(states[-1].q_ned_frd)[0]
     # leaning into the wind: drag k v / (m g) with SIH_KDV = 1 N s/m
     v = core.vehicle
     assert roll == pytest.approx(-math.atan(3.0 / (v.mass_kg * v.gravity_m_s2)), abs=0.02)
     core.reset_integrators()
     drift = run(core, hold_target(core.state, core.gains), 2.0)[-1].pos_ned_m
-    assert drift[1] - p0[1] > 0.3  # without its integrator the wind pushes it east
+    assert drift[1] - p0[1] > 0.3  # without its integrator the wind pushes it east (1.0 m)
 
 
 def test_hold_entered_while_moving_stops_smoothly() -> None:
@@ -431,7 +433,8 @@ def test_hold_entered_while_moving_stops_smoothly() -> None:
     stop = hold.pos_ned_m[0]
     assert stop == pytest.approx(2.0 / core.gains.mpc_xy_p)  # where the P loop comes to rest
     assert x.max() <= stop + 0.3  # it brakes to about there ...
-    assert abs(x[-1] - stop) < 0.1 and abs(states[-1].vel_ned_m_s[0]) < 0.05  # ... and holds
+    # ... and holds: measured 0.15 m past the stop, 0.053 m from it and 0.011 m/s at the end
+    assert abs(x[-1] - stop) < 0.1 and abs(states[-1].vel_ned_m_s[0]) < 0.03
 
 
 @pytest.mark.parametrize("name, mass_scale", [("default", 1.0), ("sih_1kg", 1.15)])
@@ -453,7 +456,7 @@ def test_land_reaches_the_ground_and_detects_landing(name: str, mass_scale: floa
     after = [s for s in states if s.t_s >= landed_at]
     assert all(s.landed and s.pos_ned_m[2] == 0.0 for s in after)
     assert after[-1].thrust_norm == 0.0  # idle once landed
-    assert np.linalg.norm(states[-1].pos_ned_m[:2] - xy0) < 0.3
+    assert np.linalg.norm(states[-1].pos_ned_m[:2] - xy0) < 0.01  # measured 0 m in calm air
     assert t[-1] == pytest.approx(core.t_s)
 
 

@@ -77,8 +77,9 @@ def test_results_are_plausible(study_out: tuple[Path, int]) -> None:
         d = cases[f"helix_{law}_discrete"]["chattering"]["mean"]
         c = cases[f"helix_{law}_continuous"]["chattering"]["mean"]
         assert c < d, law
-    for traj in ("helix", "lissajous"):
-        assert cases[f"{traj}_lqi_continuous"]["rmse"]["z"] < 1.0
+    # the 8 s runs' z RMSE (deterministic): helix 0.0203 m, Lissajous 0.0011 m
+    for traj, bound in (("helix", 0.05), ("lissajous", 0.003)):
+        assert cases[f"{traj}_lqi_continuous"]["rmse"]["z"] < bound, traj
 
 
 def test_results_markdown(study_out: tuple[Path, int]) -> None:
