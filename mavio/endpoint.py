@@ -44,7 +44,7 @@ from typing import Any, Literal
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavio.signing import PX4_UNSIGNED_ALLOWED, Signing
+from mavio.signing import PX4_UNSIGNED_ALLOWED, Signing, SigningError
 from mavio.tlog import TlogWriter
 
 Kind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
@@ -59,6 +59,11 @@ PEERS_MAX = 16
 
 class LinkError(ValueError):
     """A link URL is malformed or its transport cannot be opened."""
+
+
+class SigningSetupError(LinkError, SigningError):
+    """Signing cannot start on a link (its key, link id or timestamp file); the message names
+    what. Both a LinkError and a SigningError: a caller that reports either reports it."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,10 +182,15 @@ class Endpoint:
                        unsigned_allowed: Any = PX4_UNSIGNED_ALLOWED,
                        initial_timestamp: int = 0) -> Signing:
         """Sign every frame sent and accept only good signatures (and ``unsigned_allowed``);
-        from now on only good signatures make UDP peers (SigningError: see Signing)."""
-        self.signing = Signing(self.mav, key, link_id=link_id, timestamp_file=timestamp_file,
-                               unsigned_allowed=unsigned_allowed,
-                               initial_timestamp=initial_timestamp)
+        from now on only good signatures make UDP peers. SigningSetupError if it cannot start
+        (the link stays as it was)."""
+        try:
+            self.signing = Signing(self.mav, key, link_id=link_id,
+                                   timestamp_file=timestamp_file,
+                                   unsigned_allowed=unsigned_allowed,
+                                   initial_timestamp=initial_timestamp)
+        except SigningError as exc:
+            raise SigningSetupError(str(exc)) from None
         return self.signing
 
     def encode(self, msg: Any) -> bytes:

@@ -20,8 +20,9 @@ import pytest_asyncio
 from pymavlink.dialects.v20 import common as M
 
 from mavio import Endpoint, open_endpoint, parse_url
-from mavio.endpoint import PEERS_MAX
-from mavio.signing import (NEW_STREAM_WINDOW, STORED_MARGIN, TIMESTAMP_LIMIT, Signing,
+from mavio.endpoint import PEERS_MAX, LinkError
+from mavio.signing import (CLIENT_UNSIGNED_ALLOWED, NEW_STREAM_WINDOW, STORED_MARGIN,
+                           TIMESTAMP_LIMIT, Signing,
                            SigningError, load_key, now_timestamp)
 from mock_autopilot.runner import MockAutopilot, MockConfig
 
@@ -263,6 +264,15 @@ def test_an_impossible_stored_timestamp_is_refused_naming_the_file(tmp_path: Pat
     assert stamp_file.read_text() == f"{stored}\n"  # left for the user to look at
 
 
+def test_a_link_with_an_impossible_timestamp_file_does_not_open(tmp_path: Path) -> None:
+    stamp_file = tmp_path / "key.timestamp"
+    stamp_file.write_text(f"{TIMESTAMP_LIMIT}\n")
+    ep = Endpoint(parse_url("udpin:127.0.0.1:0"), source_system=1, source_component=191)
+    with pytest.raises(LinkError, match="48-bit") as exc:  # what the programs report
+        ep.enable_signing(KEY, timestamp_file=stamp_file)
+    assert isinstance(exc.value, SigningError) and ep.signing is None
+
+
 def test_the_largest_usable_stored_timestamp_is_taken(tmp_path: Path) -> None:
     stamp_file = tmp_path / "key.timestamp"
     stored = TIMESTAMP_LIMIT - STORED_MARGIN - 2
@@ -293,9 +303,10 @@ async def test_setup_signing_with_an_impossible_timestamp_is_refused() -> None:
             assert mock.endpoint is not None and mock.endpoint.signing is None
             gcs.send(M.MAVLink_setup_signing_message(1, 1, list(KEY), now_timestamp()))
             await until(lambda: mock.endpoint.signing is not None)
-            gcs.enable_signing(KEY)
+            gcs.enable_signing(KEY, unsigned_allowed=CLIENT_UNSIGNED_ALLOWED)
+            gcs.drain_nowait()  # what came unsigned, before
             gcs.send(heartbeat())
-            assert (await mavlink_from(gcs, "HEARTBEAT")).get_signed()
+            await signed_mock_heartbeat(gcs)
         finally:
             gcs.close()
 
