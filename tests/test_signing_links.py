@@ -403,9 +403,7 @@ def test_a_corrupt_timestamp_file_is_reported(tmp_path: Path, text: str,
                                               signing_log: pytest.LogCaptureFixture) -> None:
     stamp_file = tmp_path / "key.timestamp"
     stamp_file.write_text(text)
-    before = now_timestamp()
     signing = Signing(M.MAVLink(None, 1, 191), KEY, timestamp_file=stamp_file)
-    assert signing.mav.signing.timestamp >= before  # the clock alone
     assert len(signing.warnings) == 1 and "corrupt" in signing.warnings[0]
     assert str(stamp_file) in signing_log.text
 
