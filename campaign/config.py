@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 
 from campaign.inprocess import CONTROLLER_KINDS
+from quadmodel.tomlcheck import Kind, check_keys, check_table, is_finite
+from quadmodel.tomlcheck import table as toml_table
 
 TRAJECTORIES = ("helix", "lissajous", "hover", "line")
 #: dispersed parameter -> (what it is, the range a value must lie in)
@@ -125,13 +127,15 @@ NOMINAL: dict[str, float] = {
 }
 
 
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+#: [campaign] keys and their kinds (quadmodel.tomlcheck); controllers: a list of names
+CAMPAIGN_KEYS: dict[str, Kind] = {
+    "controllers": "any", "trajectory": "string", "duration_s": "number", "n": "integer",
+    "seed": "integer", "control_rate_hz": "number", "chunk": "integer"}
 
 
 def _dispersion(name: str, v: Any, where: str) -> Dispersion:
     lo_ok, hi_ok = DISPERSIONS[name][1]
-    if _number(v):
+    if is_finite(v):
         if not lo_ok <= v <= hi_ok:
             raise CampaignError(f"{where} [dispersion] {name} = {v!r} is outside "
                                 f"[{lo_ok:g}, {hi_ok:g}]")
@@ -146,7 +150,7 @@ def _dispersion(name: str, v: Any, where: str) -> Dispersion:
         raise CampaignError(f"{where} [dispersion] {name}.dist must be one of "
                             f"{', '.join(DISTRIBUTIONS)}, got {dist!r}")
     for key in ("low", "high") + (("mean", "std") if dist == "normal" else ()):
-        if not _number(v.get(key)):
+        if not is_finite(v.get(key)):
             raise CampaignError(f"{where} [dispersion] {name}.{key} must be a number, got "
                                 f"{v.get(key)!r}")
     low, high = float(v["low"]), float(v["high"])
@@ -163,19 +167,14 @@ def _dispersion(name: str, v: Any, where: str) -> Dispersion:
 
 
 def parse_campaign(data: dict[str, Any], where: str) -> CampaignConfig:
-    if unknown := sorted(set(data) - {"campaign", "dispersion"}):
-        raise CampaignError(f"{where}: unknown table(s) {', '.join(unknown)}; known: campaign, "
-                            "dispersion")
-    c = data.get("campaign")
-    if not isinstance(c, dict):
+    check_keys(data, ("campaign", "dispersion"), where, CampaignError, noun="table")
+    if "campaign" not in data:
         raise CampaignError(f"{where}: needs a [campaign] table")
-    known = {"controllers", "trajectory", "duration_s", "n", "seed", "control_rate_hz",
-             "chunk"}
-    if unknown := sorted(set(c) - known):
-        raise CampaignError(f"{where} [campaign]: unknown key(s) {', '.join(unknown)}")
+    c = toml_table(data, "campaign", where, CampaignError)
+    check_table(c, CAMPAIGN_KEYS, f"{where} [campaign]", CampaignError)
     ctl = c.get("controllers", ["lqi", "position"])
-    if (not isinstance(ctl, list) or not ctl or len(set(ctl)) != len(ctl)
-            or any(x not in CONTROLLER_KINDS for x in ctl)):
+    if (not isinstance(ctl, list) or not ctl or not all(isinstance(x, str) for x in ctl)
+            or len(set(ctl)) != len(ctl) or any(x not in CONTROLLER_KINDS for x in ctl)):
         raise CampaignError(f"{where} [campaign] controllers must be a list of distinct names "
                             f"from {', '.join(CONTROLLER_KINDS)}, got {ctl!r}")
     traj = c.get("trajectory", "helix")
@@ -183,7 +182,7 @@ def parse_campaign(data: dict[str, Any], where: str) -> CampaignConfig:
         raise CampaignError(f"{where} [campaign] trajectory must be one of "
                             f"{', '.join(TRAJECTORIES)}, got {traj!r}")
     duration = c.get("duration_s", 60.0)
-    if not (_number(duration) and 0.0 < duration <= 3600.0):
+    if not (is_finite(duration) and 0.0 < duration <= 3600.0):
         raise CampaignError(f"{where} [campaign] duration_s must be in (0, 3600], got "
                             f"{duration!r}")
     n, seed = c.get("n", 100), c.get("seed", 0)
@@ -192,19 +191,15 @@ def parse_campaign(data: dict[str, Any], where: str) -> CampaignConfig:
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 63:
         raise CampaignError(f"{where} [campaign] seed must be an integer >= 0, got {seed!r}")
     rate = c.get("control_rate_hz", 100.0)
-    if not (_number(rate) and 10.0 <= rate <= 500.0):
+    if not (is_finite(rate) and 10.0 <= rate <= 500.0):
         raise CampaignError(f"{where} [campaign] control_rate_hz must be in [10, 500], got "
                             f"{rate!r}")
     chunk = c.get("chunk", 1000)
     if isinstance(chunk, bool) or not isinstance(chunk, int) or not 1 <= chunk <= 100_000:
         raise CampaignError(f"{where} [campaign] chunk must be an integer in 1-100000, got "
                             f"{chunk!r}")
-    disp = data.get("dispersion", {})
-    if not isinstance(disp, dict):
-        raise CampaignError(f"{where}: [dispersion] must be a table")
-    if unknown := sorted(set(disp) - set(DISPERSIONS)):
-        raise CampaignError(f"{where} [dispersion]: unknown parameter(s) {', '.join(unknown)}; "
-                            f"known: {', '.join(DISPERSIONS)}")
+    disp = toml_table(data, "dispersion", where, CampaignError)
+    check_keys(disp, DISPERSIONS, f"{where} [dispersion]", CampaignError, noun="parameter")
     return CampaignConfig(tuple(ctl), traj, float(duration), n, seed,
                           {k: _dispersion(k, v, where) for k, v in disp.items()}, float(rate),
                           where, chunk)

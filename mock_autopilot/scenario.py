@@ -15,12 +15,17 @@ A scenario is what a test engineer writes to say how hard the world is (docs/moc
                  outages = [[start_s, end_s], ...] for both directions; [link.up] (to the
                  vehicle) and [link.down] (from it) override per direction  (mavio.impair)
 
-Every error names the file, the table and the key. Times are simulated seconds since the mock
-started. Shipped scenarios live in mock_autopilot/scenarios/ and are named by their file stem.
+Every error names the file, the table and the key: an unknown key, a value of the wrong type or
+out of its range. A wind speed (the mean, a gust's amplitude, the turbulence sigma, the minimum
+airspeed) may not exceed MAX_WIND_M_S, 50 m/s: hurricane force begins at 32.7 m/s (Beaufort 12)
+and multicopters fly in a third of it, so more is a slip of the keyboard. Times are simulated
+seconds since the mock started. Shipped scenarios live in mock_autopilot/scenarios/ and are
+named by their file stem.
 """
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -31,10 +36,14 @@ from mavio.impair import ImpairmentParams
 from mock_autopilot.estimator import PRESETS, EstimatorEvent, EstimatorParams
 from quadmodel.params import AeroParams, ParamsError, load_aero
 from quadmodel.power import PowerParams
+from quadmodel.tomlcheck import check_keys, check_value
+from quadmodel.tomlcheck import table as toml_table
 from quadmodel.wind import WindParams
 from quadmodel.world import WorldParams
 
 TABLES = ("description", "wind", "aero", "estimator", "power", "link")
+#: m/s: the strongest wind speed a scenario (or --wind) may give (module docstring)
+MAX_WIND_M_S = 50.0
 
 
 class ScenarioError(ValueError):
@@ -94,14 +103,11 @@ def parse_scenario(text: str, where: str, name: str) -> Scenario:
 
 def scenario_from_tables(data: dict[str, Any], where: str, name: str) -> Scenario:
     """A scenario from parsed TOML tables (a scenario file, or a --params file's world tables)."""
-    if unknown := sorted(set(data) - set(TABLES)):
-        raise ScenarioError(f"{where}: unknown table(s) {', '.join(unknown)}; known: "
-                            f"{', '.join(TABLES)}")
+    check_keys(data, TABLES, where, ScenarioError, noun="table")
     try:
-        description = data.get("description", "")
-        if not isinstance(description, str):
-            raise ValueError(f"{where}: description must be a string")
+        check_value(data.get("description", ""), "string", f"{where}: description")
         wind = WindParams.from_table(_table(data, "wind", where), f"{where} [wind]")
+        check_wind(wind, f"{where} [wind]")
         aero = (load_aero(_table(data, "aero", where), f"{where} [aero]")
                 if "aero" in data else None)
         power = PowerParams.from_table(_table(data, "power", where), f"{where} [power]")
@@ -110,22 +116,40 @@ def scenario_from_tables(data: dict[str, Any], where: str, name: str) -> Scenari
         up, down = _link(_table(data, "link", where), f"{where} [link]")
     except (ValueError, ParamsError) as exc:
         raise ScenarioError(str(exc)) from None
-    return Scenario(name, description, WorldParams(wind, power), aero, preset, estimator,
-                    events, up, down, where)
+    return Scenario(name, data.get("description", ""), WorldParams(wind, power), aero, preset,
+                    estimator, events, up, down, where)
+
+
+def wind_speed_problem(vector_enu_m_s: tuple[float, ...], what: str) -> str | None:
+    """What is wrong with a wind vector above MAX_WIND_M_S (None: nothing)."""
+    speed = math.hypot(*vector_enu_m_s)
+    if speed <= MAX_WIND_M_S:
+        return None
+    return (f"{what}: {speed:.4g} m/s is above the {MAX_WIND_M_S:g} m/s a wind may have "
+            "(hurricane force is 32.7 m/s)")
+
+
+def check_wind(wind: WindParams, where: str) -> None:
+    """Every speed of ``wind`` within MAX_WIND_M_S; the error names the key."""
+    vectors = {"mean_enu_m_s": wind.mean_enu_m_s} | {
+        f"gusts[{i}].amplitude_enu_m_s": g.amplitude_enu_m_s for i, g in enumerate(wind.gusts)}
+    speeds = {"min_airspeed_m_s": (wind.min_airspeed_m_s,)}
+    if not isinstance(wind.turbulence, str):
+        speeds["turbulence"] = (float(wind.turbulence),)
+    for key, v in (vectors | speeds).items():
+        if (text := wind_speed_problem(v, f"{where} {key}")) is not None:
+            raise ScenarioError(text)
 
 
 def _table(data: dict[str, Any], key: str, where: str) -> dict[str, Any]:
-    value = data.get(key, {})
-    if not isinstance(value, dict):
-        raise ValueError(f"{where}: [{key}] must be a table")
-    return value
+    return toml_table(data, key, where, ScenarioError)
 
 
 def _estimator(table: dict[str, Any], where: str
                ) -> tuple[str, EstimatorParams, tuple[EstimatorEvent, ...]]:
     table = dict(table)
     preset = table.pop("preset", "truth")
-    if preset not in PRESETS:
+    if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"{where}: preset must be one of {', '.join(PRESETS)}, got {preset!r}")
     events = table.pop("events", [])
     if not isinstance(events, list):
@@ -140,9 +164,7 @@ def _link(table: dict[str, Any], where: str) -> tuple[ImpairmentParams, Impairme
     common = {k: v for k, v in table.items() if k not in ("up", "down")}
     out = []
     for direction in ("up", "down"):
-        own = table.get(direction, {})
-        if not isinstance(own, dict):
-            raise ValueError(f"{where}: {direction} must be a table")
+        own = toml_table(table, direction, where)
         out.append(ImpairmentParams.from_table({**common, **own},
                                                f"{where}" if not own else f"{where}.{direction}"))
     return out[0], out[1]

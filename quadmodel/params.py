@@ -15,6 +15,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from quadmodel.tomlcheck import check_keys, check_value, dataclass_kinds, describe, problem
+from quadmodel.tomlcheck import table as toml_table
+
 Vec3 = tuple[float, float, float]
 
 
@@ -56,6 +59,9 @@ class VehicleParams:
         for f in fields(self):
             value = getattr(self, f.name)
             values = value if isinstance(value, tuple) else (value,)
+            if (f.type == "Vec3") != isinstance(value, tuple):
+                kind = "3 numbers" if f.type == "Vec3" else "a number"
+                raise ParamsError(f"{f.name} must be {kind}, got {value!r}")
             if isinstance(value, tuple) and len(value) != 3:
                 raise ParamsError(f"{f.name} must have 3 entries, got {len(value)}")
             for v in values:
@@ -141,22 +147,29 @@ class InnerLoopParams:
 def dataclass_from_table(cls: type, table: Any, where: str,
                          required: set[str] | None = None) -> Any:
     """A frozen dataclass from a TOML table: unknown and missing keys (``required``; None: every
-    field) are errors naming ``where``, lists become tuples, the class validates the values."""
+    field) and values of the wrong type (quadmodel.tomlcheck, from the field annotations) are
+    errors naming ``where`` and the key; lists become tuples; the class validates the values."""
     if not isinstance(table, dict):
-        raise ParamsError(f"{where}: must be a table")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ParamsError(f"{where}: unknown field(s) {', '.join(unknown)}; "
-                          f"known: {', '.join(sorted(known))}")
-    missing = sorted((known if required is None else required) - set(table))
+        raise ParamsError(f"{where}: must be a table, got {describe(table)}")
+    kinds = dataclass_kinds(cls)
+    check_keys(table, kinds, where, ParamsError, noun="field")
+    missing = sorted((set(kinds) if required is None else required) - set(table))
     if missing:
         raise ParamsError(f"{where}: missing field(s) {', '.join(missing)}")
+    wrong = next((text for key, value in table.items()
+                  if (text := problem(value, kinds[key], f"{where}: {key}")) is not None), None)
     kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
-    try:
-        return cls(**kwargs)
+    try:  # the class's own message first: it knows the field's unit and range
+        obj = cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ParamsError(f"{where}: {exc}") from None
+    except Exception:
+        if wrong is None:
+            raise
+        raise ParamsError(wrong) from None
+    if wrong is not None:  # a type the class lets through (true for a number, 5 for 3 numbers)
+        raise ParamsError(wrong)
+    return obj
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,6 +218,10 @@ class VehicleFile:
                                           self.aero.angular_damping_n_m_s))
 
 
+#: a vehicle file's tables, and ``source``, a string saying where its values come from
+VEHICLE_FILE_KEYS = frozenset({"vehicle", "inner_loop", "aero", "thrust", "source"})
+
+
 def load_vehicle(path: str | Path | None = None) -> VehicleFile:
     """Load and validate a vehicle TOML file; ``None`` loads the shipped default set."""
     if path is None:
@@ -216,20 +233,21 @@ def load_vehicle(path: str | Path | None = None) -> VehicleFile:
             text = Path(path).read_text("utf-8")
         except OSError as exc:
             raise ParamsError(f"{where}: cannot read vehicle file ({exc.strerror})") from None
+        except UnicodeDecodeError as exc:
+            raise ParamsError(f"{where}: not valid TOML ({exc})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ParamsError(f"{where}: not valid TOML ({exc})") from None
-    unknown = sorted(set(data) - {"vehicle", "inner_loop", "aero", "thrust", "source"})
-    if unknown:
-        raise ParamsError(f"{where}: unknown table(s) {', '.join(unknown)}")
-    vehicle = dataclass_from_table(VehicleParams, data.get("vehicle", {}), f"{where} [vehicle]")
-    inner = dataclass_from_table(InnerLoopParams, data.get("inner_loop", {}),
-                                 f"{where} [inner_loop]")
-    aero = load_aero(data.get("aero", {}), f"{where} [aero]")
-    thrust = (dataclass_from_table(ThrustParams, data["thrust"], f"{where} [thrust]")
+    check_keys(data, VEHICLE_FILE_KEYS, where, ParamsError, noun="table")
+    check_value(data.get("source", where), "string", f"{where}: source", ParamsError)
+    tables = {k: toml_table(data, k, where, ParamsError) for k in VEHICLE_FILE_KEYS - {"source"}}
+    vehicle = dataclass_from_table(VehicleParams, tables["vehicle"], f"{where} [vehicle]")
+    inner = dataclass_from_table(InnerLoopParams, tables["inner_loop"], f"{where} [inner_loop]")
+    aero = load_aero(tables["aero"], f"{where} [aero]")
+    thrust = (dataclass_from_table(ThrustParams, tables["thrust"], f"{where} [thrust]")
               if "thrust" in data else None)
-    return VehicleFile(vehicle, inner, str(data.get("source", where)), aero, thrust)
+    return VehicleFile(vehicle, inner, data.get("source", where), aero, thrust)
 
 
 def load_aero(table: dict[str, Any], where: str) -> AeroParams:
