@@ -1,17 +1,21 @@
 """Log files written off the caller's path: `BackgroundWriter` (items queued in O(1), written and
 flushed by a writer thread at least every WRITE_PERIOD_S) and `TlogWriter`, telemetry logs in
 pymavlink's .tlog format: each frame prefixed by a big-endian uint64 of microseconds since the
-Unix epoch. mavlogdump, MAVExplorer and QGroundControl read it."""
+Unix epoch. mavlogdump, MAVExplorer and QGroundControl read it. A log is never merged into or
+overwritten: `open_new` refuses a file that exists, and `prepare_log_dir` a --log folder that
+holds a run's logs (LogDirError, bad input)."""
 
 from __future__ import annotations
 
 import atexit
+import errno
 import struct
 import sys
+import tempfile
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import IO, Any, Generic, TypeVar
 
@@ -165,15 +169,50 @@ def _write_frames(file: IO[bytes], items: list[tuple[float, bytes]]) -> None:
     file.write(b"".join([_TLOG_STAMP(int(t * 1e6)) + f for t, f in items]))
 
 
+class LogDirError(ValueError):
+    """A log folder cannot be used (bad input: exit 2); the message names the folder and, when
+    one is there already, the file."""
+
+
+def open_new(path: Path, mode: str = "wb", **kwargs: Any) -> IO[Any]:
+    """Create the log file ``path`` for writing; one that exists is never appended to or
+    overwritten (FileExistsError naming it). A device (/dev/null, /dev/full) is opened as is."""
+    try:
+        return open(path, mode.replace("w", "x"), **kwargs)  # noqa: SIM115 (the caller closes)
+    except FileExistsError:
+        if path.is_file() or path.is_dir():
+            raise FileExistsError(errno.EEXIST, "a log is there already; logs are never merged "
+                                  "or overwritten", str(path)) from None
+    return open(path, mode, **kwargs)  # noqa: SIM115
+
+
+def prepare_log_dir(path: Path, outputs: Iterable[str] = ()) -> None:
+    """Make the log folder ``path`` (and its parents) and check that a file can be created in
+    it; refuse one that holds any of ``outputs`` already (a run's logs are never merged into
+    another's). Raises LogDirError."""
+    if path.exists() and not path.is_dir():
+        raise LogDirError(f"{path} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise LogDirError(f"cannot write in the folder {path} ({exc.strerror})") from None
+    for name in outputs:
+        if (path / name).exists():
+            raise LogDirError(f"the folder {path} already holds a run's logs ({path / name}); "
+                              "give a new folder: logs are never merged or overwritten")
+
+
 class TlogWriter:
-    """Append raw MAVLink frames to a .tlog; write() queues, a writer thread writes and flushes
-    at least every WRITE_PERIOD_S, close() writes the rest (and raises LogWriteError if writing
-    failed)."""
+    """Write raw MAVLink frames to a new .tlog (an existing one is refused, FileExistsError);
+    write() queues, a writer thread writes and flushes at least every WRITE_PERIOD_S, close()
+    writes the rest (and raises LogWriteError if writing failed)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        file = open(self.path, "ab", buffering=FILE_BUFFER)  # noqa: SIM115 (the writer closes)
+        file = open_new(self.path, "wb", buffering=FILE_BUFFER)
         self._bg: BackgroundWriter[tuple[float, bytes]] | None = BackgroundWriter(
             self.path, file, _write_frames)
 

@@ -49,6 +49,8 @@ def load_params_file(path: str | Path) -> ParamsFile:
     """Read and validate a params TOML file (format in docs/mock_autopilot.md)."""
     from mock_autopilot.scenario import TABLES, ScenarioError, scenario_from_tables
     from quadmodel.params import dataclass_from_table
+    from quadmodel.tomlcheck import check_keys, check_value
+    from quadmodel.tomlcheck import table as toml_table
     where = str(path)
     try:
         data = tomllib.loads(Path(path).read_text("utf-8"))
@@ -57,20 +59,19 @@ def load_params_file(path: str | Path) -> ParamsFile:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise quadmodel.ParamsError(f"{where}: not valid TOML ({exc})") from None
     world_tables = set(TABLES) - {"description"}
-    unknown = sorted(set(data) - {"vehicle", "inner_loop", "autopilot", "source"} - world_tables)
-    if unknown:
-        raise quadmodel.ParamsError(f"{where}: unknown table(s) {', '.join(unknown)}; "
-                                    "known: vehicle, inner_loop, autopilot, "
-                                    + ", ".join(sorted(world_tables)))
+    check_keys(data, {"vehicle", "inner_loop", "autopilot", "source"} | world_tables, where,
+               quadmodel.ParamsError, noun="table")
+    check_value(data.get("source", ""), "string", f"{where}: source", quadmodel.ParamsError)
     vehicle = None
     if "vehicle" in data:
         vehicle = dataclass_from_table(quadmodel.VehicleParams, data["vehicle"],
                                        f"{where} [vehicle]")
+        if "inner_loop" in data:  # a vehicle file's, not flown by the mock: checked all the same
+            dataclass_from_table(quadmodel.InnerLoopParams, data["inner_loop"],
+                                 f"{where} [inner_loop]")
     elif "inner_loop" in data:
         raise quadmodel.ParamsError(f"{where}: [inner_loop] given without [vehicle]")
-    autopilot = data.get("autopilot", {})
-    if not isinstance(autopilot, dict):
-        raise quadmodel.ParamsError(f"{where}: [autopilot] must be a table")
+    autopilot = toml_table(data, "autopilot", where, quadmodel.ParamsError)
     ParamStore(autopilot, f"{where} [autopilot]")  # validates names and values
     scenario = None
     if world := {k: v for k, v in data.items() if k in world_tables}:
@@ -94,7 +95,7 @@ def _turbulence(text: str) -> str | float:
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"must be light, moderate, severe or a sigma in m/s, got {text!r}") from None
-    if not (sigma >= 0.0 and sigma <= 50.0):
+    if not (sigma >= 0.0 and sigma <= 50.0):  # scenario.MAX_WIND_M_S (not loaded for --help)
         raise argparse.ArgumentTypeError(f"sigma must be in [0, 50] m/s, got {text!r}")
     return sigma
 
@@ -181,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink system id (overrides MAV_SYS_ID; default 1)")
     p.add_argument("--home", metavar="LAT,LON,ALT", type=floats(3, "LAT,LON,ALT (deg, deg, m)"),
                    help="origin of the local frame (default 47.397742,8.545594,488)")
-    p.add_argument("--log", metavar="DIR", help="write a .tlog of all traffic into DIR")
+    p.add_argument("--log", metavar="DIR", help="write a .tlog of all traffic into DIR "
+                   "(DIR/mock-autopilot-<time>.tlog, never appended to)")
     p.add_argument("--event-loop", choices=("asyncio", "uvloop"), default="asyncio",
                    help="asyncio's own event loop (default) or uvloop, the optional extra "
                    "pip install '.[fast]'")
@@ -224,7 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
 def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> MockConfig:
     """A MockConfig from parsed arguments; bad files or values exit 2 through parser.error."""
     from mock_autopilot.runner import LinkSpec, MockConfig
-    from mock_autopilot.scenario import ScenarioError
+    from mavio.tlog import LogDirError, prepare_log_dir
+    from mock_autopilot.scenario import ScenarioError, wind_speed_problem
     from mock_autopilot.telemetry import GeoOrigin
     params = None
     if args.params is not None:
@@ -248,6 +251,14 @@ def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> M
         scenario = build_scenario(args, params)
     except ScenarioError as exc:
         parser.error(f"argument --scenario: {exc}")
+    if (text := wind_speed_problem(args.wind, "argument --wind")) is not None:
+        parser.error(text)
+    log_dir = Path(args.log) if args.log else None
+    if log_dir is not None:
+        try:  # each run writes a .tlog of its own, named by its start time (never appended to)
+            prepare_log_dir(log_dir)
+        except LogDirError as exc:
+            parser.error(f"argument --log: {exc}")
     try:
         home = GeoOrigin(*args.home) if args.home else GeoOrigin()
     except ValueError as exc:
@@ -291,7 +302,7 @@ def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> M
                           params_source=params.source if params else "",
                           wind_enu_m_s=tuple(args.wind),  # type: ignore[arg-type]
                           mass_scale=args.mass_scale, seed=args.seed, sysid=sysid,
-                          home=home, log_dir=Path(args.log) if args.log else None,
+                          home=home, log_dir=log_dir,
                           sensor_noise=args.sensor_noise, scenario=scenario, aero=aero,
                           signing_key=key,
                           signing_timestamp_file=(Path(args.signing_key + ".mock-timestamp")
@@ -320,6 +331,12 @@ async def serve(config: MockConfig, duration_s: float | None = None) -> int:
     except LinkError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:  # its .tlog: one of the same name there already, or unwritable
+        if config.log_dir is None or exc.filename is None or (
+                Path(exc.filename).parent != Path(config.log_dir)):
+            raise
+        print(f"{PROG}: error: argument --log: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
     links = [f"{config.link} (local port {mock.port}, onboard)"] + [
         f"{spec.url} (local port {mock.link_port(k + 1)}, {spec.mode})"
         for k, spec in enumerate(config.extra_links)]

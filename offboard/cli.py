@@ -21,6 +21,7 @@ from offboard.link import OUR_COMPID, OUR_SYSID
 if TYPE_CHECKING:
     from offboard.app import Flight, FlightConfig, FlightResult
     from offboard.flightlog import FlightLog
+    from quadmodel.tomlcheck import Kind
 
 # The parser needs none of numpy's science stack: what a command needs (python-control, scipy,
 # matplotlib through the app, the study, identification or the plots) is imported when it runs,
@@ -38,7 +39,7 @@ TRAJ_OPTIONS = {
     "amplitude_y": ("amplitude_y_m", ("lissajous",)),
     "line_speed": ("speed_m_s", ("line",)),
 }
-FLIGHT_FILE_TABLES = {"trajectory", "flight", "safety", "source"}
+FLIGHT_FILE_TABLES = ("trajectory", "flight", "safety")
 
 
 class UsageError(ValueError):
@@ -249,45 +250,97 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "campaign":  # the one command that flies the mock's core in-process
         from campaign.cli import run as run_campaign
         return run_campaign(args)
-    import asyncio
-    import datetime as dt
-
     from mavio.endpoint import LinkError
+    from mavio.tlog import LogDirError
     from quadmodel.params import ParamsError
     from trajectories.file import TrajectoryFileError
-    try:
+    try:  # every input is checked before anything connects, let alone arms
         config, name = flight_config(args)
+        if args.udp is None and args.connect is None:
+            _check_mock_inputs(args)
+        from mavio.eventloop import loop_factory, run
+        loop_factory(args.event_loop)
+        log_dir = _log_dir(args, name)
     except (UsageError, ParamsError, TrajectoryFileError, ValueError) as exc:
         print(f"offboard: {exc}", file=sys.stderr)
         return 2
-    from mavio.eventloop import loop_factory, run
-    try:
-        loop_factory(args.event_loop)
-    except ValueError as exc:
-        print(f"offboard: {exc}", file=sys.stderr)
-        return 2
-    log_dir = args.log or Path("flights") / f"{dt.datetime.now():%Y%m%d-%H%M%S}-{name}"
     try:
         return run(_fly(args, config, log_dir), args.event_loop)
-    except LinkError as exc:
+    except (LinkError, LogDirError) as exc:
         print(f"offboard: {exc}", file=sys.stderr)
         return 2
+
+
+#: what a flight writes in its --log folder; a folder holding any of them is refused
+FLIGHT_OUTPUTS = ("flight.tlog", "flight.csv", "summary.json", "tracking.png", "inputs.png",
+                  "mock.log", "mock")
+
+
+def _log_dir(args: argparse.Namespace, name: str) -> Path:
+    """The flight's log folder, made: --log DIR, refused when it holds a flight's outputs
+    already (never merged or overwritten), or a new flights/<time>-<traj>[-k]. Also checks
+    that --summary can be written."""
+    import datetime as dt
+
+    from mavio.tlog import LogDirError, prepare_log_dir
+    if args.summary is not None:
+        if args.summary.is_dir():
+            raise UsageError(f"argument --summary: {args.summary} is a folder")
+        try:
+            prepare_log_dir(args.summary.parent)
+        except LogDirError as exc:
+            raise UsageError(f"argument --summary: {exc}") from None
+    if args.log is not None:
+        try:
+            prepare_log_dir(args.log, FLIGHT_OUTPUTS)
+        except LogDirError as exc:
+            raise UsageError(f"argument --log: {exc}") from None
+        return args.log
+    base = Path("flights") / f"{dt.datetime.now():%Y%m%d-%H%M%S}-{name}"
+    for k in range(1, 1000):  # a folder of its own, even for flights started in the same second
+        path = base if k == 1 else base.with_name(f"{base.name}-{k}")
+        try:
+            path.mkdir(parents=True)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise UsageError(f"cannot make the log folder {path} ({exc.strerror})") from None
+        return path
+    raise UsageError(f"{base}: 999 log folders of this name already; give --log DIR")
+
+
+def _check_mock_inputs(args: argparse.Namespace) -> None:
+    """The embedded mock's files (--scenario, --mock-params), read as the mock will read them,
+    so that a bad one is refused before the mock starts."""
+    if args.scenario is None and args.mock_params is None:
+        return
+    from mock_autopilot.cli import load_params_file
+    from mock_autopilot.params import ParamError
+    from mock_autopilot.scenario import ScenarioError, load_scenario
+    from quadmodel.params import ParamsError
+    try:
+        params = load_params_file(args.mock_params) if args.mock_params is not None else None
+    except (ParamsError, ParamError) as exc:
+        raise UsageError(f"argument --mock-params: {exc}") from None
+    if args.scenario is None:
+        return
+    try:
+        load_scenario(args.scenario)
+    except ScenarioError as exc:
+        raise UsageError(f"argument --scenario: {exc}") from None
+    if params is not None and params.scenario is not None:
+        raise UsageError(f"argument --scenario: the --mock-params file {params.source} has world "
+                         "tables already; give one or the other")
 
 
 def _compare(args: argparse.Namespace) -> int:
     from mock_autopilot.scenario import ScenarioError, load_scenario
     from offboard.compare import run_compare
-    from trajectories.file import FileTrajectory, TrajectoryFileError
-    try:  # the inputs are checked before anything flies
+    from quadmodel.params import ParamsError
+    try:  # the inputs are checked before anything flies, as each flight will check them
         load_scenario(args.scenario)
-        if args.traj.endswith(".csv"):
-            FileTrajectory.load(args.traj)
-        elif args.traj.endswith(".toml"):
-            _load_flight_file(Path(args.traj))
-        elif args.traj not in TRAJECTORIES:
-            raise UsageError(f"--traj {args.traj!r}: not one of {', '.join(TRAJECTORIES)}, a "
-                             ".csv file or a .toml flight file")
-    except (ScenarioError, UsageError, TrajectoryFileError) as exc:
+        flight_config(_parser().parse_args(["--traj", args.traj]))
+    except (ScenarioError, UsageError, ParamsError, ValueError) as exc:
         print(f"offboard compare: {exc}", file=sys.stderr)
         return 2
     data = run_compare(args.traj, args.scenario, args.controllers, args.out,
@@ -373,90 +426,121 @@ def _identify(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_flight_file(path: Path) -> dict[str, Any]:
+def _load_flight_file(path: Path) -> dict[str, dict[str, Any]]:
+    """The [trajectory], [flight] and [safety] tables of a flight file (each a table, ``{}``
+    when absent; ``source``, a string saying what the file is, may stand beside them)."""
+    from quadmodel.tomlcheck import check_keys, check_value
+    from quadmodel.tomlcheck import table as toml_table
     try:
         data = tomllib.loads(path.read_text("utf-8"))
     except OSError as exc:
         raise UsageError(f"{path}: cannot read flight file ({exc.strerror})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UsageError(f"{path}: not valid TOML ({exc})") from None
-    if unknown := sorted(set(data) - FLIGHT_FILE_TABLES):
-        raise UsageError(f"{path}: unknown table(s) {', '.join(unknown)}; "
-                         f"known: trajectory, flight, safety")
-    return data
+    check_keys(data, FLIGHT_FILE_TABLES + ("source",), str(path), UsageError, noun="table")
+    check_value(data.get("source", ""), "string", f"{path}: source (what the file is)",
+                UsageError)
+    return {name: toml_table(data, name, str(path), UsageError) for name in FLIGHT_FILE_TABLES}
+
+
+def _file_trajectory(table: dict[str, Any], path: Path) -> tuple[str | None, str, dict[str, Any]]:
+    """(CSV path or None, name, parameters) of a flight file's [trajectory]: ``name`` and its
+    parameters, or ``file`` alone (relative to the flight file)."""
+    from quadmodel.tomlcheck import check_value
+    where = f"{path} [trajectory]"
+    for key in ("name", "file"):
+        if key in table:
+            check_value(table[key], "string", f"{where} {key}", UsageError)
+    if "file" in table:
+        if others := sorted(set(table) - {"file"}):
+            raise UsageError(f"{where}: file cannot be combined with {', '.join(others)} (a CSV "
+                             "trajectory has no name and no parameters)")
+        csv_path = path.parent / table["file"]
+        return str(csv_path), csv_path.stem, {}
+    params = dict(table)
+    name = params.pop("name", None)
+    if name is None:
+        raise UsageError(f"{where}: needs name = 'helix'|... or file = 'x.csv'")
+    if name not in TRAJECTORIES:
+        raise UsageError(f"{where} name must be one of {', '.join(TRAJECTORIES)}, got {name!r}"
+                         + (f" (a CSV file is given as file = {name!r})"
+                            if name.endswith(".csv") else ""))
+    return None, name, params
+
+
+def _flight_tables(tables: dict[str, dict[str, Any]], path: Path
+                   ) -> tuple[dict[str, Any], dict[str, str]]:
+    """FlightConfig keyword arguments from a flight file's [flight] and [safety] tables (keys
+    and types checked), and the table each came from."""
+    from offboard.app import FlightConfig
+    from quadmodel.tomlcheck import check_table, dataclass_kinds
+    kinds = {k: v for k, v in dataclass_kinds(FlightConfig).items()
+             if k not in ("trajectory", "vehicle", "weights")}
+    check_table(tables["flight"], kinds, f"{path} [flight]", UsageError)
+    check_table(tables["safety"], SAFETY_KEYS, f"{path} [safety]", UsageError)
+    kwargs: dict[str, Any] = {}
+    origins: dict[str, str] = {}
+    for table, schema, fld_of in (("flight", kinds, {}), ("safety", SAFETY_KEYS, SAFETY_FIELDS)):
+        for key, value in tables[table].items():
+            fld = fld_of.get(key, key)
+            if fld in kwargs:
+                raise UsageError(f"{path}: {fld} is given in both [flight] and [safety] ({key});"
+                                 " give it once")
+            if schema[key] == "vec3":
+                value = tuple(float(v) for v in value)
+            kwargs[fld] = math.radians(value) if key == "max_tilt_deg" else value
+            origins[fld] = f"{path} [{table}]"
+    return kwargs, origins
 
 
 def flight_config(args: argparse.Namespace) -> tuple[FlightConfig, str]:
     """The FlightConfig from the arguments (and a flight file); raises on bad input."""
-    from dataclasses import fields
-
     from offboard.app import FlightConfig
     from quadmodel.params import load_vehicle
     from trajectories import Sysid, make_trajectory
     from trajectories.file import FileTrajectory
-    flight: dict[str, Any] = {}
-    safety: dict[str, Any] = {}
-    traj_table: dict[str, Any] = {}
-    source = args.traj
-    traj_name = args.traj
+    kwargs: dict[str, Any] = {}
+    origins: dict[str, str] = {}
+    traj_params: dict[str, Any] = {}
+    csv_path: str | None = args.traj if args.traj.endswith(".csv") else None
+    name, where = args.traj, f"--traj {args.traj}"
     if args.traj.endswith(".toml"):
-        data = _load_flight_file(Path(args.traj))
-        traj_table = dict(data.get("trajectory", {}))
-        flight = dict(data.get("flight", {}))
-        safety = dict(data.get("safety", {}))
-        traj_name = traj_table.pop("name", None) or traj_table.pop("file", None)
-        if traj_name is None:
-            raise UsageError(f"{args.traj}: [trajectory] needs name = 'helix'|... or file = 'x.csv'")
-        if traj_name.endswith(".csv"):
-            traj_name = str(Path(args.traj).parent / traj_name)
-    if traj_name.endswith(".csv"):
-        trajectory: Any = FileTrajectory.load(traj_name)
-        name = Path(traj_name).stem
-    elif traj_name in TRAJECTORIES:
-        params = dict(traj_table)
-        for opt, (fld, kinds) in TRAJ_OPTIONS.items():
-            value = getattr(args, opt)
-            if value is None:
-                continue
-            if traj_name not in kinds:
-                raise UsageError(f"--{opt.replace('_', '-')} does not apply to --traj {traj_name}")
-            params[fld] = value
+        path = Path(args.traj)
+        tables = _load_flight_file(path)
+        csv_path, name, traj_params = _file_trajectory(tables["trajectory"], path)
+        where = f"{path} [trajectory]"
+        kwargs, origins = _flight_tables(tables, path)
+    options = {opt: getattr(args, opt) for opt in TRAJ_OPTIONS if getattr(args, opt) is not None}
+    for opt in options:
+        if csv_path is not None or name not in TRAJ_OPTIONS[opt][1]:
+            raise UsageError(f"--{opt.replace('_', '-')} does not apply to --traj "
+                             f"{'FILE.csv' if csv_path is not None else name}")
+        traj_params[TRAJ_OPTIONS[opt][0]] = options[opt]
+    if csv_path is not None:
+        trajectory: Any = FileTrajectory.load(csv_path)
+        name = Path(csv_path).stem
+    elif name in TRAJECTORIES:
         try:
-            trajectory = make_trajectory(traj_name, **params)
+            trajectory = make_trajectory(name, **traj_params)
         except ValueError as exc:
-            raise UsageError(f"trajectory {traj_name} ({source}): {exc}") from None
-        name = traj_name
+            with_options = " with " + ", ".join(f"--{o.replace('_', '-')}" for o in options)
+            raise UsageError(f"{where}{with_options if options else ''}: {exc}") from None
     else:
         raise UsageError(f"--traj {args.traj!r}: not one of {', '.join(TRAJECTORIES)}, "
                          "a .csv file or a .toml flight file")
+    if args.wind is not None and args.udp is None and args.connect is None:
+        from mock_autopilot.scenario import wind_speed_problem
+        if (text := wind_speed_problem(args.wind, "--wind")) is not None:
+            raise UsageError(text)
     vehicle = load_vehicle(args.vehicle)
-    known = {f.name for f in fields(FlightConfig)} - {"trajectory", "vehicle", "weights"}
-    if unknown := sorted(set(flight) - known):
-        raise UsageError(f"{args.traj} [flight]: unknown key(s) {', '.join(unknown)}")
-    kwargs: dict[str, Any] = dict(flight)
-    for key, value in (("geofence_min_enu_m", safety.get("geofence_min_enu_m")),
-                       ("geofence_max_enu_m", safety.get("geofence_max_enu_m"))):
-        if value is not None:
-            if not (isinstance(value, list) and len(value) == 3 and all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-                raise UsageError(f"{args.traj} [safety] {key} must be 3 numbers, got {value!r}")
-            kwargs[key] = tuple(float(v) for v in value)
-    for key in ("max_error_m", "max_tilt_deg", "min_height_m", "thrust_margin"):
-        if key in safety:
-            v = safety[key]
-            if not isinstance(v, (int, float)) or isinstance(v, bool):
-                raise UsageError(f"{args.traj} [safety] {key} must be a number, got {v!r}")
-            kwargs["max_tilt_rad" if key == "max_tilt_deg" else key] = (
-                math.radians(v) if key == "max_tilt_deg" else float(v))
-    if unknown := sorted(set(safety) - {"geofence_min_enu_m", "geofence_max_enu_m",
-                                        "max_tilt_deg", "max_error_m", "min_height_m",
-                                        "thrust_margin"}):
-        raise UsageError(f"{args.traj} [safety]: unknown key(s) {', '.join(unknown)}")
     overrides = {"duration_s": args.duration, "setpoint": args.setpoint,
                  "schedule": args.schedule, "takeoff_alt_m": args.takeoff_alt,
                  "hover_thrust": args.hover_thrust, "telemetry_rate_hz": args.rate,
                  "max_error_m": args.max_error}
-    kwargs.update({k: v for k, v in overrides.items() if v is not None})
+    for key, value in overrides.items():
+        if value is not None:
+            kwargs[key] = value
+            origins.pop(key, None)
     if args.no_integral:
         kwargs["integral"] = False
     if args.no_feedforward:
@@ -480,8 +564,15 @@ def flight_config(args: argparse.Namespace) -> tuple[FlightConfig, str]:
         config = FlightConfig(trajectory=trajectory, vehicle=vehicle, **kwargs)
     except TypeError as exc:
         raise UsageError(f"{args.traj}: {exc}") from None
-    _validate(config, args.traj)
+    _validate(config, args.traj, origins)
     return config, name
+
+
+#: [safety] keys of a flight file and their kinds (quadmodel.tomlcheck)
+SAFETY_KEYS: dict[str, Kind] = {
+    "geofence_min_enu_m": "vec3", "geofence_max_enu_m": "vec3", "max_tilt_deg": "number",
+    "max_error_m": "number", "min_height_m": "number", "thrust_margin": "number"}
+SAFETY_FIELDS = {"max_tilt_deg": "max_tilt_rad"}  #: [safety] key -> FlightConfig field, if other
 
 
 #: FlightConfig number fields -> (low, high, low is open): the values a flight accepts.
@@ -498,39 +589,44 @@ BOOL_FIELDS = ("integral", "feedforward", "trim_streams", "compensate_delay", "d
                "check_only")
 
 
-def _validate(c: FlightConfig, source: str) -> None:
-    """Every field of the flight in its range and of its type; the error names the field."""
+def _validate(c: FlightConfig, source: str, origins: dict[str, str] | None = None) -> None:
+    """Every field of the flight in its range and of its type; the error names the field, and
+    the file and table it came from (``origins``: field -> "FILE [table]"; else ``source``)."""
+    def at(key: str) -> str:
+        return (origins or {}).get(key, source)
     for key, (lo, hi, open_lo) in NUMBER_RANGES.items():
         v = getattr(c, key)
         ok = (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
               and (v > lo if open_lo else v >= lo) and v <= hi)
         if not ok:
-            raise UsageError(f"{source}: {key} must be a number in {'(' if open_lo else '['}"
+            raise UsageError(f"{at(key)}: {key} must be a number in {'(' if open_lo else '['}"
                              f"{lo:g}, {hi:g}], got {v!r}")
     if c.hover_thrust is not None and not (
             isinstance(c.hover_thrust, (int, float)) and not isinstance(c.hover_thrust, bool)
             and 0.05 <= c.hover_thrust <= 0.95):
-        raise UsageError(f"{source}: hover_thrust must be a number in [0.05, 0.95] (normalized "
-                         f"thrust), got {c.hover_thrust!r}")
+        raise UsageError(f"{at('hover_thrust')}: hover_thrust must be a number in [0.05, 0.95] "
+                         f"(normalized thrust), got {c.hover_thrust!r}")
     for key in BOOL_FIELDS:
         if not isinstance(getattr(c, key), bool):
-            raise UsageError(f"{source}: {key} must be true or false, got {getattr(c, key)!r}")
+            raise UsageError(f"{at(key)}: {key} must be true or false, got {getattr(c, key)!r}")
     lo_f, hi_f = c.geofence_min_enu_m, c.geofence_max_enu_m
+    fence = at("geofence_min_enu_m")
     for axis, name in enumerate("ENU"):
         a, b = lo_f[axis], hi_f[axis]
         if not (math.isfinite(a) and math.isfinite(b) and a < b):
-            raise UsageError(f"{source}: geofence {name}: min {a!r} must be below max {b!r}")
+            raise UsageError(f"{fence}: geofence {name}: min {a!r} must be below max {b!r}")
         if not a <= 0.0 <= b:
-            raise UsageError(f"{source}: geofence {name} [{a:g}, {b:g}] m must contain the "
+            raise UsageError(f"{fence}: geofence {name} [{a:g}, {b:g}] m must contain the "
                              "take-off point (0)")
     if c.min_height_m >= c.takeoff_alt_m:
-        raise UsageError(f"{source}: min_height_m {c.min_height_m:g} must be below "
+        raise UsageError(f"{at('min_height_m')}: min_height_m {c.min_height_m:g} must be below "
                          f"takeoff_alt_m {c.takeoff_alt_m:g}")
     if c.setpoint not in ("attitude", "rates", "position"):
-        raise UsageError(f"{source}: setpoint must be attitude, rates or position, got "
+        raise UsageError(f"{at('setpoint')}: setpoint must be attitude, rates or position, got "
                          f"{c.setpoint!r}")
     if c.schedule not in ("continuous", "discrete"):
-        raise UsageError(f"{source}: schedule must be continuous or discrete, got {c.schedule!r}")
+        raise UsageError(f"{at('schedule')}: schedule must be continuous or discrete, got "
+                         f"{c.schedule!r}")
 
 
 async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) -> int:
@@ -542,12 +638,14 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
     from mavio.endpoint import LinkError
     from mavio.eventloop import freeze_heap, split_cpus
     from mavio.signing import CLIENT_UNSIGNED_ALLOWED, SigningError, load_key
-    from mavio.tlog import LogWriteError
+    from mavio.tlog import LogDirError, LogWriteError
     from offboard.app import Flight
     from offboard.embedded import EmbeddedMock
     from offboard.flightlog import FlightLog
-    log_dir.mkdir(parents=True, exist_ok=True)
-    tlog = TlogWriter(log_dir / "flight.tlog")
+    try:  # made and checked by _log_dir; another run may have taken it since
+        tlog = TlogWriter(log_dir / "flight.tlog")
+    except OSError as exc:
+        raise LogDirError(f"argument --log: {exc.filename}: {exc.strerror}") from None
     embedded = args.udp is None and args.connect is None
     if embedded:
         url = "udpin:127.0.0.1:0"

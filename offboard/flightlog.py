@@ -16,7 +16,7 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mavio.tlog import FILE_BUFFER, BackgroundWriter
+from mavio.tlog import FILE_BUFFER, BackgroundWriter, open_new
 from offboard import metrics
 from quadmodel import state as S
 from quadmodel.frames import wrap_pi
@@ -224,6 +224,7 @@ class FlightLog:
     add() only queues the row (O(1 us)); a writer thread formats and writes the CSV at least
     every 0.5 s and fills the record; close() writes the rest and raises LogWriteError if
     writing the CSV failed. Reading `record` or `arrays()` first takes in the queued rows.
+    A flight.csv already in ``directory`` is never overwritten (FileExistsError).
     """
 
     def __init__(self, directory: Path | None) -> None:
@@ -234,8 +235,7 @@ class FlightLog:
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
             path = directory / "flight.csv"
-            file = open(path, "w", newline="", encoding="utf-8",  # noqa: SIM115 (writer closes)
-                        buffering=FILE_BUFFER)
+            file = open_new(path, "w", newline="", encoding="utf-8", buffering=FILE_BUFFER)
             csv.writer(file).writerow(COLUMNS)
         self._bg: BackgroundWriter[Row] = BackgroundWriter(path, file, _write_rows,
                                                            self._record.extend)
