@@ -1,0 +1,634 @@
+"""The safety claims the mutation run found untested (docs/testing.md, "Mutation testing"), as
+fast tests on the functions themselves: the supervisor's judgement of each heartbeat, its
+landing, recovery and watchdog; the pre-flight check's limits; signing's replay and signature
+checks; the endpoint's peers. Each test states a behaviour a broken line would change.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from mavio import Endpoint, Px4Mode
+from mavio.endpoint import parse_url
+from offboard.app import PHASES, Flight, FlightConfig
+from offboard.estimate import Estimate
+from offboard.flightlog import FlightLog
+from offboard.link import AutopilotState, FlightError
+from offboard.setpoints import AttitudeSetpoint
+from quadmodel import default_vehicle
+from quadmodel import state as S
+from trajectories import Hover
+
+# -- the supervisor, on a flight without a link ------------------------------------------------
+
+
+def flight(**config: Any) -> Flight:
+    """A Flight whose link is never opened: its state is set by the test, its commands are
+    recorded (FakeCommands)."""
+    ep = Endpoint(parse_url("udpin:127.0.0.1:0"), source_system=1, source_component=191)
+    defaults: dict[str, Any] = dict(trajectory=Hover((0.0, 0.0, 1.5)), vehicle=default_vehicle())
+    defaults.update(config)
+    f = Flight(ep, FlightConfig(**defaults), FlightLog(None))
+    f.link.state.sysid, f.link.state.compid = 1, 1
+    f.link.state.autopilot = 12  # PX4
+    return f
+
+
+class FakeCommands:
+    """Stands in for the link's commands: records the modes and arming asked for; a LAND
+    request can run a scripted landing (a list of heartbeats and estimates)."""
+
+    def __init__(self, f: Flight) -> None:
+        self.f = f
+        self.modes: list[tuple[Px4Mode, int]] = []
+        self.on_land: list[Any] = []
+        f.link.set_mode = self.set_mode  # type: ignore[method-assign]
+
+    async def set_mode(self, mode: Px4Mode, *, retries: int = 3) -> None:
+        self.modes.append((mode, retries))
+        self.f.link.state.mode = mode
+        if mode == Px4Mode.LAND and self.on_land:
+            asyncio.get_running_loop().call_soon(self._step, 0)
+
+    def _step(self, i: int) -> None:
+        """Step i of the landing, then the next one loop turn later: the supervisor, woken by
+        each step, judges it before the next."""
+        self.on_land[i]()
+        if i + 1 < len(self.on_land):
+            asyncio.get_running_loop().call_soon(self._step, i + 1)
+
+
+def estimate(t_s: float = 1.0, z: float = 0.0, vz: float = 0.0, phi: float = 0.0,
+             theta: float = 0.0, xy: tuple[float, float] = (0.0, 0.0)) -> Estimate:
+    x = np.zeros(S.N_STATES)
+    x[S.X], x[S.Y], x[S.Z], x[S.VZ], x[S.PHI], x[S.THETA] = (*xy, z, vz, phi, theta)
+    return Estimate(t_s, x, (1.0, 0.0, 0.0, 0.0), None, tuple(float(v) for v in x))
+
+
+def beat(f: Flight, *, armed: bool, mode: Px4Mode | None,
+         landed_state: int | None = None) -> None:
+    """A heartbeat of the autopilot with this armed state and mode."""
+    s = f.link.state
+    s.armed, s.mode = armed, mode
+    s.custom_mode = mode.custom_mode if mode is not None else 0x7F0000
+    if landed_state is not None:
+        s.landed_state = landed_state
+    f._on_heartbeat()
+
+
+def airborne(phase: str) -> Flight:
+    """A flight the app armed in OFFBOARD, now in ``phase``."""
+    f = flight()
+    f._modes_requested.add(Px4Mode.OFFBOARD)
+    f._armed_by_app = True
+    f.phase = "arm"
+    beat(f, armed=True, mode=Px4Mode.OFFBOARD)
+    f.phase = phase
+    f.streaming = True
+    return f
+
+
+def released(f: Flight, *needles: str) -> None:
+    """The app let go: the flight ends with each of ``needles`` in its reason, no more
+    setpoints, and no mode command ever goes out again (a recovery does nothing)."""
+    reason = f._abort
+    assert reason is not None and all(n in reason for n in needles), (needles, reason)
+    assert not f.streaming
+    cmds = FakeCommands(f)
+    assert asyncio.run(f._recover()) is (not f.link.state.armed)
+    assert cmds.modes == [], cmds.modes
+    with pytest.raises(FlightError) as info:
+        asyncio.run(f._set_mode(Px4Mode.HOLD))
+    assert str(info.value) == reason
+    assert cmds.modes == []
+
+
+@pytest.mark.parametrize("phase", ["takeoff", "track", "hold"])
+def test_a_disarm_in_the_air_releases_in_each_flight_phase(phase: str) -> None:
+    f = airborne(phase)
+    beat(f, armed=True, mode=Px4Mode.OFFBOARD)
+    assert f._abort is None
+    beat(f, armed=False, mode=Px4Mode.OFFBOARD)
+    released(f, "disarmed in flight", f"({phase})")
+    assert f._abort.endswith("auto-disarm")  # type: ignore[union-attr]
+
+
+def said(f: Flight, text: str) -> None:
+    """A STATUSTEXT of the autopilot (system 1, component 1), through the link."""
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    msg = mav.parse_char(M.MAVLink_statustext_message(M.MAV_SEVERITY_CRITICAL,
+                                                      text.encode()).pack(mav))
+    f.link.feed(msg)
+
+
+def test_a_disarm_quotes_the_autopilots_last_text() -> None:
+    f = airborne("track")
+    beat(f, armed=True, mode=Px4Mode.OFFBOARD)
+    for text in ("first", "second", "Kill switch engaged"):
+        said(f, text)
+    beat(f, armed=False, mode=Px4Mode.OFFBOARD)
+    released(f, "disarmed in flight")
+    assert f._abort.endswith("; autopilot said: 'Kill switch engaged'")  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("phase", ["connect", "estimate", "check", "prestream", "offboard"])
+def test_before_the_app_arms_a_disarmed_heartbeat_is_no_event(phase: str) -> None:
+    f = flight()
+    f.phase = phase
+    f._modes_requested.add(Px4Mode.OFFBOARD)
+    for _ in range(2):
+        beat(f, armed=False, mode=Px4Mode.POSCTL)
+    assert f._abort is None and not f._hands_off
+
+
+@pytest.mark.parametrize("phase", ["check", "prestream", "offboard"])
+def test_an_arming_by_someone_else_before_the_app_arms_releases(phase: str) -> None:
+    f = flight()
+    f.phase = phase
+    beat(f, armed=False, mode=Px4Mode.POSCTL)
+    assert f._abort is None
+    beat(f, armed=True, mode=Px4Mode.POSCTL)
+    released(f, "armed by someone else", f"({phase})")
+
+
+def test_the_apps_own_arming_is_not_someone_elses() -> None:
+    f = flight()
+    f._modes_requested.add(Px4Mode.OFFBOARD)
+    f.phase = "offboard"
+    beat(f, armed=False, mode=Px4Mode.OFFBOARD)
+    f.phase = "arm"
+    f._armed_by_app = True
+    beat(f, armed=True, mode=Px4Mode.OFFBOARD)
+    f.phase = "takeoff"
+    beat(f, armed=True, mode=Px4Mode.OFFBOARD)
+    assert f._abort is None and not f._hands_off
+
+
+@pytest.mark.parametrize("phase", ["offboard", "arm", "takeoff", "track", "hold", "land"])
+def test_a_mode_the_app_did_not_ask_for_releases_once_offboard_was_seen(phase: str) -> None:
+    f = flight()
+    f.phase = "offboard"
+    f._modes_requested.add(Px4Mode.OFFBOARD)
+    beat(f, armed=False, mode=Px4Mode.POSCTL)  # the mode before the switch is not judged
+    assert f._abort is None
+    beat(f, armed=False, mode=Px4Mode.OFFBOARD)
+    f._armed_by_app = True
+    f.phase = phase
+    armed = phase != "offboard"
+    beat(f, armed=armed, mode=Px4Mode.OFFBOARD)
+    if phase == "land":
+        f._modes_requested.add(Px4Mode.LAND)
+        beat(f, armed=armed, mode=Px4Mode.LAND)
+    assert f._abort is None
+    beat(f, armed=armed, mode=Px4Mode.POSCTL)
+    released(f, f"({phase}", "POSCTL", "took over")
+
+
+def test_a_mode_not_in_px4s_list_is_named_by_its_number() -> None:
+    f = airborne("track")
+    beat(f, armed=True, mode=None)
+    released(f, "now custom_mode 8323072")
+
+
+def test_a_mode_change_after_the_landing_is_no_event() -> None:
+    f = airborne("track")
+    landing(f, [0.0, 0.0])
+    assert f._landed_seen
+    beat(f, armed=False, mode=Px4Mode.POSCTL)
+    assert f._abort is None
+
+
+def test_before_offboard_is_seen_no_mode_is_judged() -> None:
+    f = flight()
+    f.phase = "offboard"
+    beat(f, armed=False, mode=Px4Mode.OFFBOARD)  # someone else's OFFBOARD, not asked for
+    beat(f, armed=False, mode=Px4Mode.POSCTL)
+    assert f._abort is None
+
+
+# -- the landing -------------------------------------------------------------------------------
+
+
+def landing(f: Flight, heights: list[float], *, landed_state: int = 1,
+            vz: float = 0.0) -> None:
+    """In LAND: an armed heartbeat, estimates at these heights, a disarm."""
+    f.phase = "land"
+    f._modes_requested.add(Px4Mode.LAND)
+    f._ground_window = False
+    f.tracker.last = estimate(5.0, z=heights[0] + float(f.origin_enu_m[2]), vz=vz)
+    beat(f, armed=True, mode=Px4Mode.LAND)
+    for i, h in enumerate(heights[1:]):
+        est = estimate(5.1 + 0.1 * i, z=h + float(f.origin_enu_m[2]), vz=vz)
+        f.tracker.last = est
+        f._on_estimate(est)
+    beat(f, armed=False, mode=Px4Mode.LAND, landed_state=landed_state)
+
+
+def test_a_disarm_on_the_ground_ends_land_as_a_landing() -> None:
+    f = airborne("track")
+    f.origin_enu_m = np.array([3.0, -2.0, 120.0])  # the take-off point's height is not 0
+    landing(f, [0.2, 0.1, 0.0, -0.3])
+    assert f._landed_seen and f._abort is None
+
+
+def test_a_disarm_high_or_after_a_climb_in_land_is_a_failure() -> None:
+    f = airborne("track")
+    f.origin_enu_m = np.array([0.0, 0.0, 50.0])
+    landing(f, [5.0, 5.0])
+    assert not f._landed_seen
+    released(f, "disarmed during LAND", "5.0 m above the take-off point")
+    g = airborne("track")  # on the ground at the armed heartbeat, then 3 m up before the disarm
+    landing(g, [0.0, 3.0, 0.0])
+    assert not g._landed_seen
+    released(g, "before it was seen on the ground")
+
+
+def test_a_disarm_while_the_land_detector_says_in_air_is_a_failure() -> None:
+    f = airborne("track")
+    landing(f, [0.0, 0.0], landed_state=2)
+    assert not f._landed_seen
+    released(f, "disarmed during LAND")
+
+
+def test_each_armed_heartbeat_in_land_opens_a_new_window() -> None:
+    """Estimates in the air before the last armed heartbeat do not spoil a later landing."""
+    f = airborne("track")
+    f.phase = "land"
+    f._modes_requested.add(Px4Mode.LAND)
+    f.tracker.last = estimate(5.0, z=4.0)
+    beat(f, armed=True, mode=Px4Mode.LAND)
+    f._on_estimate(estimate(5.1, z=2.0))
+    f.tracker.last = estimate(6.0, z=0.0)
+    beat(f, armed=True, mode=Px4Mode.LAND)
+    f._on_estimate(f.tracker.last)
+    beat(f, armed=False, mode=Px4Mode.LAND, landed_state=1)
+    assert f._landed_seen and f._abort is None
+
+
+@pytest.mark.parametrize("z, vz, on_ground", [
+    (0.0, 0.0, True), (1.0, 0.0, True), (-1.0, 0.0, True), (0.0, 0.5, True), (0.0, -0.5, True),
+    (1.01, 0.0, False), (-1.01, 0.0, False), (0.0, 0.51, False), (0.0, -0.51, False),
+    (5.0, 0.0, False), (0.0, 3.0, False)])
+def test_on_the_ground_is_within_a_metre_and_half_a_metre_per_second(
+        z: float, vz: float, on_ground: bool) -> None:
+    f = flight()
+    f.origin_enu_m = np.array([10.0, 10.0, 40.0])
+    assert f._on_ground(estimate(z=40.0 + z, vz=vz)) is on_ground
+
+
+# -- recovery, LAND and the flight's end -------------------------------------------------------
+
+
+def scripted_landing(f: Flight, cmds: FakeCommands, end_height_m: float = 0.0) -> None:
+    """On LAND: an armed heartbeat on the ground, an estimate there, a disarm."""
+    def armed() -> None:
+        f.tracker.last = estimate(f._t() + 0.1, z=float(f.origin_enu_m[2]) + end_height_m)
+        beat(f, armed=True, mode=Px4Mode.LAND)
+
+    def est() -> None:
+        e = estimate(f._t() + 0.1, z=float(f.origin_enu_m[2]) + end_height_m)
+        f.tracker.last = e
+        f._on_estimate(e)
+
+    def disarm() -> None:
+        beat(f, armed=False, mode=Px4Mode.LAND, landed_state=1)
+
+    cmds.on_land = [armed, est, disarm]
+
+
+def test_recovery_holds_then_lands_and_waits_for_the_landing() -> None:
+    f = airborne("track")
+    f.tracker.last = estimate(3.0, z=2.0)
+    cmds = FakeCommands(f)
+    scripted_landing(f, cmds)
+    f.abort("tracking lost: test")
+    assert asyncio.run(f._recover()) is True
+    assert [m for m, _ in cmds.modes] == [Px4Mode.HOLD, Px4Mode.LAND]
+    assert f._landed_seen and f.phase == "landed" and not f.streaming
+
+
+def test_a_hold_recovery_sends_hold_only() -> None:
+    f = airborne("track")
+    cmds = FakeCommands(f)
+    f.abort("state estimate stale", recovery="hold")
+    assert asyncio.run(f._recover()) is False  # still armed: it holds
+    assert [m for m, _ in cmds.modes] == [Px4Mode.HOLD]
+
+
+@pytest.mark.parametrize("state", ["disarmed", "never connected", "hands off"])
+def test_recovery_sends_nothing_on_the_ground_unconnected_or_hands_off(state: str) -> None:
+    f = airborne("track")
+    cmds = FakeCommands(f)
+    if state == "disarmed":
+        f.link.state.armed = False
+    elif state == "never connected":
+        f.link.state.sysid = 0
+    else:
+        f._hands_off = True
+    f.abort("test")
+    assert asyncio.run(f._recover()) is (state == "disarmed")
+    assert cmds.modes == []
+
+
+def test_land_asks_for_land_stops_the_setpoints_and_sees_the_landing() -> None:
+    f = airborne("hold")
+    f.tracker.last = estimate(10.0, z=2.0)
+    cmds = FakeCommands(f)
+    scripted_landing(f, cmds)
+    asyncio.run(f._land())
+    assert cmds.modes == [(Px4Mode.LAND, 5)]
+    assert not f.streaming and f._landed_seen and f.phase == "landed"
+
+
+def test_land_fails_when_the_disarm_was_not_a_landing() -> None:
+    f = airborne("hold")
+    f.tracker.last = estimate(10.0, z=2.0)
+    cmds = FakeCommands(f)
+    scripted_landing(f, cmds, end_height_m=4.0)
+    with pytest.raises(FlightError, match="disarmed during LAND"):
+        asyncio.run(f._land())
+    assert not f._landed_seen
+
+
+@pytest.mark.parametrize("late_s, fails", [(29.9, False), (30.1, True)])
+def test_land_waits_height_over_0_3_m_s_plus_20_s_of_autopilot_time(late_s: float,
+                                                                    fails: bool) -> None:
+    """From 3 m: 3 / 0.3 + 20 = 30 s of the autopilot's clock, then "not disarmed"."""
+    f = airborne("hold")
+    f.origin_enu_m = np.array([0.0, 0.0, 7.0])
+    f.tracker.last = estimate(10.0, z=10.0)
+    cmds = FakeCommands(f)
+
+    def late() -> None:
+        e = estimate(10.0 + late_s, z=7.0)
+        f.tracker.last = e
+        f._on_estimate(e)
+
+    def disarm() -> None:
+        beat(f, armed=True, mode=Px4Mode.LAND)
+        beat(f, armed=False, mode=Px4Mode.LAND, landed_state=1)
+
+    cmds.on_land = [late, disarm]  # the supervisor judges the late estimate before the disarm
+    if fails:
+        with pytest.raises(FlightError, match="not disarmed 30 s"):
+            asyncio.run(f._land())
+    else:
+        asyncio.run(f._land())
+        assert f._landed_seen
+
+
+def test_a_plan_flown_on_the_ground_or_without_tracking_fails() -> None:
+    f = flight(takeoff_alt_m=2.0)
+    f._max_height_m, f.stats.track_steps = 1.0, 1  # half the take-off height: flown
+    f._check_flown(None)  # type: ignore[arg-type]
+    f._max_height_m = 0.99
+    with pytest.raises(FlightError, match="never left the ground: 0.99 m"):
+        f._check_flown(None)  # type: ignore[arg-type]
+    f._max_height_m, f.stats.track_steps = 2.0, 0
+    with pytest.raises(FlightError, match="never tracked"):
+        f._check_flown(None)  # type: ignore[arg-type]
+
+
+def test_set_mode_records_the_request_and_never_fights_once_hands_off() -> None:
+    f = flight()
+    cmds = FakeCommands(f)
+    asyncio.run(f._set_mode(Px4Mode.OFFBOARD, retries=5))
+    asyncio.run(f._set_mode(Px4Mode.HOLD))
+    assert cmds.modes == [(Px4Mode.OFFBOARD, 5), (Px4Mode.HOLD, 3)]
+    assert f._modes_requested == {Px4Mode.OFFBOARD, Px4Mode.HOLD}
+    f._hands_off = True
+    with pytest.raises(FlightError, match="someone else has the vehicle"):
+        asyncio.run(f._set_mode(Px4Mode.LAND))
+    f._abort = "the pilot took over"
+    with pytest.raises(FlightError, match="the pilot took over"):
+        asyncio.run(f._set_mode(Px4Mode.LAND))
+    assert len(cmds.modes) == 2
+
+
+# -- the limits checked on every estimate ------------------------------------------------------
+
+
+def test_the_tracking_error_limit_is_the_distance_in_three_axes() -> None:
+    f = flight(max_error_m=5.0)
+    ref = [1.0, 2.0, 3.0] + [0.0] * 9
+    f._check_safety([4.0, 6.0, 3.0] + [0.0] * 9, ref)  # 3-4-0: exactly 5 m, not beyond
+    assert f._abort is None
+    for x in ([4.01, 6.0, 3.0], [1.0, 2.0, 8.01], [1.0, -3.01, 3.0], [-2.01, -2.0, 3.0]):
+        g = flight(max_error_m=5.0)
+        g._check_safety(x + [0.0] * 9, ref)
+        assert g._abort is not None and g._abort.startswith("tracking lost"), (x, g._abort)
+
+
+def test_the_geofence_is_from_the_take_off_point_and_its_faces_are_inside() -> None:
+    lo, hi = (-10.0, -20.0, -1.0), (30.0, 40.0, 50.0)
+    origin = np.array([100.0, 200.0, 300.0])
+    for axis in range(3):
+        for bound, inside in ((lo[axis], True), (hi[axis], True), (lo[axis] - 0.01, False),
+                              (hi[axis] + 0.01, False)):
+            f = flight(geofence_min_enu_m=lo, geofence_max_enu_m=hi, max_error_m=1e9)
+            f.origin_enu_m = origin
+            x = [float(v) for v in origin] + [0.0] * 9
+            x[axis] += bound
+            f._check_safety(x, x)
+            assert (f._abort is None) is inside, (axis, bound, f._abort)
+            if not inside:
+                assert f._abort is not None and f._abort.startswith("geofence: position")
+
+
+@pytest.mark.parametrize("phi_deg, theta_deg", [(50.5, 0.0), (0.0, 50.5), (-50.5, 0.0),
+                                                (0.0, -50.5), (38.0, 38.0), (170.0, 0.0)])
+def test_a_tilt_over_the_limit_plus_15_deg_ends_the_flight(phi_deg: float,
+                                                            theta_deg: float) -> None:
+    f = flight(max_tilt_rad=math.radians(35.0))
+    x = [0.0] * 12
+    x[S.PHI], x[S.THETA] = math.radians(phi_deg), math.radians(theta_deg)
+    f._check_safety(x, x)
+    assert f._abort is not None and f._abort.startswith("tilt ")
+    assert "exceeds the limit 35 + 15 deg" in f._abort, f._abort
+
+
+@pytest.mark.parametrize("phi_deg, theta_deg", [(49.5, 0.0), (0.0, -49.5), (30.0, 30.0),
+                                                (0.0, 0.0)])
+def test_a_tilt_within_the_limit_plus_15_deg_flies_on(phi_deg: float, theta_deg: float) -> None:
+    f = flight(max_tilt_rad=math.radians(35.0))
+    x = [0.0] * 12
+    x[S.PHI], x[S.THETA] = math.radians(phi_deg), math.radians(theta_deg)
+    f._check_safety(x, x)
+    assert f._abort is None, f._abort
+
+
+@pytest.mark.parametrize("age_s, streaming, stale", [(0.6, True, True), (0.4, True, False),
+                                                    (5.0, False, False)])
+def test_the_watchdog_ends_a_flight_whose_estimate_is_stale(
+        monkeypatch: pytest.MonkeyPatch, age_s: float, streaming: bool, stale: bool) -> None:
+    """The staleness is the time since the last estimate, against stale_s (0.5 s), while
+    setpoints stream; the clock and the watchdog's period are the test's."""
+    import offboard.app as app
+    clock = FakeClock(1000.0)
+    monkeypatch.setattr(app, "time", clock)
+    monkeypatch.setattr(app, "asyncio", clock)
+    f = flight(stale_s=0.5)
+    f.streaming = streaming
+    f._last_est_wall = 1000.0 - age_s
+
+    async def run() -> None:
+        task = asyncio.create_task(f._watchdog())
+        await clock.periods(3)
+        task.cancel()
+
+    asyncio.run(run())
+    if stale:
+        assert f._abort is not None and f._abort.startswith(
+            "state estimate stale for more than 0.5 s"), f._abort
+        assert f._recovery == "hold" and not f.streaming
+    else:
+        assert f._abort is None and f.streaming is streaming
+
+
+class FakeClock:
+    """The app module's ``time`` and ``asyncio`` for the watchdog: a fixed monotonic time and
+    a sleep that only yields, counting the watchdog's periods."""
+
+    def __init__(self, now: float) -> None:
+        self.now, self.slept = now, 0
+        self._woke: asyncio.Event | None = None
+
+    def monotonic(self) -> float:
+        return self.now
+
+    async def sleep(self, _s: float) -> None:
+        self.slept += 1
+        if self._woke is not None:
+            self._woke.set()
+        await asyncio.sleep(0)
+
+    async def periods(self, n: int) -> None:
+        self._woke = asyncio.Event()
+        while self.slept <= n:
+            self._woke.clear()
+            await self._woke.wait()
+
+    def __getattr__(self, name: str) -> Any:
+        import time
+        return getattr(asyncio, name, None) or getattr(time, name)
+
+
+# -- what is sent --------------------------------------------------------------------------------
+
+
+class Sent:
+    def __init__(self, f: Flight) -> None:
+        self.msgs: list[Any] = []
+        f.ep.send = lambda msg: self.msgs.append(msg) or True  # type: ignore[method-assign]
+
+
+def test_a_setpoint_goes_out_whole_to_the_autopilot() -> None:
+    f = flight()
+    f.link.state.sysid, f.link.state.compid = 7, 9
+    sent = Sent(f)
+    q = (0.9, 0.1, -0.2, 0.3)
+    f._send(AttitudeSetpoint(0b111, q, (0.4, -0.5, 0.6), 0.55), 4294967.2961)
+    (m,) = sent.msgs
+    assert m.get_type() == "SET_ATTITUDE_TARGET"
+    assert (m.target_system, m.target_component, m.type_mask) == (7, 9, 0b111)
+    assert m.time_boot_ms == int(4294967.2961 * 1e3) & 0xFFFFFFFF == 0  # wraps at 2^32 ms
+    assert list(m.q) == list(q) and m.thrust == 0.55
+    assert (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate) == (0.4, -0.5, 0.6)
+    assert f.stats.setpoints_sent == 1 and f._abort is None
+
+
+@pytest.mark.parametrize("bad", ["q", "rates", "thrust"])
+def test_a_non_finite_setpoint_is_never_sent(bad: str) -> None:
+    f = flight()
+    sent = Sent(f)
+    q, rates, thrust = [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.5
+    if bad == "q":
+        q[2] = math.nan
+    elif bad == "rates":
+        rates[1] = math.inf
+    else:
+        thrust = math.nan
+    f._send(AttitudeSetpoint(0, tuple(q), tuple(rates), thrust), 1.0)  # type: ignore[arg-type]
+    assert sent.msgs == [] and f.stats.setpoints_sent == 0
+    assert f._abort == "refused to send a non-finite setpoint"
+
+
+# -- connecting ------------------------------------------------------------------------------------
+
+
+def connect(f: Flight, *, autopilot: int = 12, hover: float = 0.5,
+            fail_heartbeat: bool = False) -> list[str]:
+    """_connect against a scripted autopilot; returns what it did."""
+    did: list[str] = []
+
+    async def wait_heartbeat(timeout_s: float) -> AutopilotState:
+        did.append(f"wait {timeout_s:g}")
+        if fail_heartbeat:
+            raise FlightError("no autopilot HEARTBEAT")
+        f.link.state.autopilot = autopilot
+        return f.link.state
+
+    async def read_param(name: str, **_: Any) -> float:
+        did.append(f"read {name}")
+        return hover
+
+    async def streams() -> None:
+        did.append("set streams")
+
+    async def listen() -> None:
+        did.append("listen")
+
+    f.link.wait_heartbeat = wait_heartbeat  # type: ignore[method-assign]
+    f.link.read_param = read_param  # type: ignore[method-assign]
+    f._set_streams = streams  # type: ignore[method-assign]
+    f._pick_streamed_estimate = listen  # type: ignore[method-assign]
+    asyncio.run(f._connect())
+    return did
+
+
+def test_connect_sets_the_streams_on_a_dedicated_link_and_reads_the_hover_thrust() -> None:
+    f = flight(dedicated_link=True, heartbeat_timeout_s=7.0)
+    assert connect(f, hover=0.31) == ["wait 7", "set streams", "read MPC_THR_HOVER"]
+    assert f.hover_thrust == 0.31
+    g = flight(hover_thrust=0.4)  # given: not read; a shared link is listened to
+    assert connect(g, hover=0.9) == ["wait 15", "listen"]
+    assert g.hover_thrust == 0.4
+
+
+@pytest.mark.parametrize("value", [0.05, 0.95, 0.0, 1.0, math.nan, math.inf])
+def test_an_unusable_hover_thrust_is_refused(value: float) -> None:
+    with pytest.raises(FlightError, match="is not a usable hover thrust"):
+        connect(flight(), hover=value)
+
+
+@pytest.mark.parametrize("autopilot, needle", [(3, "ArduPilot detected"),
+                                               (0, "autopilot type 0 is not PX4"),
+                                               (8, "autopilot type 8 is not PX4")])
+def test_only_px4_is_flown(autopilot: int, needle: str) -> None:
+    f = flight(dedicated_link=True)
+    with pytest.raises(FlightError, match=needle):
+        connect(f, autopilot=autopilot)
+
+
+def test_no_heartbeat_on_a_signed_link_says_what_signing_rejected() -> None:
+    f = flight()
+    f.ep.enable_signing(bytes(range(32)))
+    c = f.ep.signing.counters  # type: ignore[union-attr]
+    with pytest.raises(FlightError) as info:
+        connect(f, fail_heartbeat=True)
+    assert str(info.value) == "no autopilot HEARTBEAT"  # nothing rejected: nothing to say
+    c.unsigned_rejected, c.bad_signature = 3, 0
+    with pytest.raises(FlightError) as info:
+        connect(f, fail_heartbeat=True)
+    assert str(info.value).endswith(
+        " (3 unsigned and 0 badly signed messages were rejected: does the autopilot sign, "
+        "with this key?)")
+    c.unsigned_rejected, c.bad_signature = 0, 2
+    with pytest.raises(FlightError, match="0 unsigned and 2 badly signed"):
+        connect(f, fail_heartbeat=True)
