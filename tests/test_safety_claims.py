@@ -632,3 +632,307 @@ def test_no_heartbeat_on_a_signed_link_says_what_signing_rejected() -> None:
     c.unsigned_rejected, c.bad_signature = 0, 2
     with pytest.raises(FlightError, match="0 unsigned and 2 badly signed"):
         connect(f, fail_heartbeat=True)
+
+
+# -- the pre-flight check ----------------------------------------------------------------------
+
+from offboard.preflight import (PX4_LIMIT_DEFAULTS, CheckRow, FlightPlan,  # noqa: E402
+                                check_plan, describe, envelope, flight_plan, table,
+                                violations)
+from trajectories import Helix, Lissajous, Sysid  # noqa: E402
+from trajectories.shaping import base_clock  # noqa: E402
+
+G = 9.81
+#: reported limits, none of them PX4's default, so that a limit read from the wrong place shows
+REPORTED = {"MPC_TILTMAX_AIR": 30.0, "MPC_XY_VEL_MAX": 7.0, "MPC_Z_VEL_MAX_UP": 2.5,
+            "MPC_Z_VEL_MAX_DN": 1.2, "MC_YAWRATE_MAX": 90.0, "MPC_THR_MAX": 0.9}
+
+
+def config(trajectory: Any = None, **kw: Any) -> FlightConfig:
+    return FlightConfig(trajectory=trajectory or Helix(), vehicle=default_vehicle(), **kw)
+
+
+def plan_of(cfg: FlightConfig, origin: Any = (0.0, 0.0, 0.0), yaw0: float = 0.0,
+            t0: float = 10.0) -> FlightPlan:
+    return flight_plan(cfg.trajectory, origin_enu_m=np.asarray(origin, dtype=float),
+                       yaw0_rad=yaw0, t0_s=t0, takeoff_alt_m=cfg.takeoff_alt_m,
+                       takeoff_speed_m_s=cfg.takeoff_speed_m_s, duration_s=cfg.duration_s,
+                       ramp_s=cfg.ramp_s, hold_s=cfg.hold_s)
+
+
+def rows_of(cfg: FlightConfig, params: dict[str, float] | None = None,
+            origin: Any = (0.0, 0.0, 0.0), hover: float = 0.5,
+            excitation: Sysid | None = None) -> dict[str, CheckRow]:
+    veh = cfg.vehicle.vehicle
+    rows = check_plan(plan_of(cfg, origin), envelope(cfg, params or {}), mass_kg=veh.mass_kg,
+                      gravity_m_s2=veh.gravity_m_s2, hover_thrust=hover,
+                      origin_enu_m=np.asarray(origin, dtype=float), excitation=excitation)
+    return {r.name: r for r in rows}
+
+
+def test_the_envelope_takes_each_limit_the_autopilot_reports() -> None:
+    cfg = config(max_tilt_rad=math.radians(25.0), thrust_margin=0.7, min_height_m=0.8,
+                 geofence_min_enu_m=(-5.0, -6.0, -0.5), geofence_max_enu_m=(7.0, 8.0, 9.0))
+    env = envelope(cfg, REPORTED)
+    assert env.autopilot_tilt_rad == pytest.approx(math.radians(30.0))
+    assert env.max_tilt_rad == pytest.approx(math.radians(25.0))
+    assert (env.max_speed_xy_m_s, env.max_speed_up_m_s, env.max_speed_down_m_s) == (7.0, 2.5,
+                                                                                    1.2)
+    assert env.max_yaw_rate_rad_s == pytest.approx(math.radians(90.0))
+    assert env.max_thrust_norm == 0.9
+    assert env.max_thrust_n == pytest.approx(0.7 * 4.0 * cfg.vehicle.vehicle.rotor_force_max_n)
+    assert env.min_height_m == 0.8
+    assert env.geofence_min_enu_m == (-5.0, -6.0, -0.5)
+    assert env.geofence_max_enu_m == (7.0, 8.0, 9.0)
+    one = envelope(cfg, {"MPC_XY_VEL_MAX": 3.0})  # the rest: PX4's defaults
+    assert one.max_speed_xy_m_s == 3.0 and one.max_speed_up_m_s == 3.0
+    assert one.autopilot_tilt_rad == pytest.approx(math.radians(45.0))
+
+
+def test_without_answers_the_check_holds_px4s_defaults() -> None:
+    env = envelope(config(), {})
+    assert PX4_LIMIT_DEFAULTS == {"MPC_TILTMAX_AIR": 45.0, "MPC_XY_VEL_MAX": 12.0,
+                                  "MPC_Z_VEL_MAX_UP": 3.0, "MPC_Z_VEL_MAX_DN": 1.5,
+                                  "MC_YAWRATE_MAX": 200.0, "MPC_THR_MAX": 1.0}
+    assert (env.max_speed_xy_m_s, env.max_speed_up_m_s, env.max_speed_down_m_s,
+            env.max_thrust_norm) == (12.0, 3.0, 1.5, 1.0)
+    assert env.max_yaw_rate_rad_s == pytest.approx(math.radians(200.0))
+    assert env.autopilot_tilt_rad == pytest.approx(math.radians(45.0))
+
+
+def oracle(plan: FlightPlan, cfg: FlightConfig, params: dict[str, float], origin: Any,
+           hover: float) -> dict[str, tuple[float, float, bool, Any]]:
+    """The check recomputed point by point (plan.point, plain floats): per row its peak, its
+    limit, whether it is a floor, and the value as a function of the row's time."""
+    env = envelope(cfg, params)
+    veh = cfg.vehicle.vehicle
+    tl = min(env.max_tilt_rad, env.autopilot_tilt_rad)
+    n = int(round((plan.end_s - plan.t0_s) * 100.0)) + 1
+    ts = [plan.t0_s + i / 100.0 for i in range(n)]
+    pts = {round(t - plan.t0_s, 6): plan.point(t) for t in ts}
+
+    def f(p: Any) -> tuple[float, float, float]:
+        a = p.acc_enu_m_s2
+        return a[0], a[1], a[2] + G
+
+    def norm(v: Any) -> float:
+        return math.sqrt(sum(c * c for c in v))
+
+    def tilt(p: Any) -> float:
+        fx, fy, fz = f(p)
+        return math.pi if fz <= 0 else math.acos(min(1.0, fz / norm((fx, fy, fz))))
+
+    def rel(p: Any, axis: int) -> float:
+        return p.pos_enu_m[axis] - origin[axis]
+
+    lo, hi = cfg.geofence_min_enu_m, cfg.geofence_max_enu_m
+    funcs: dict[str, tuple[Any, float, bool]] = {
+        "tilt": (lambda p: math.degrees(tilt(p)), math.degrees(tl), False),
+        "collective thrust": (lambda p: veh.mass_kg * norm(f(p)), env.max_thrust_n, False),
+        "thrust command": (lambda p: hover * norm(f(p)) / G, env.max_thrust_norm, False),
+        "horizontal speed": (lambda p: math.hypot(*p.vel_enu_m_s[:2]), env.max_speed_xy_m_s,
+                             False),
+        "climb speed": (lambda p: p.vel_enu_m_s[2], env.max_speed_up_m_s, False),
+        "descent speed": (lambda p: -p.vel_enu_m_s[2], env.max_speed_down_m_s, False),
+        "yaw rate": (lambda p: math.degrees(abs(p.yaw_rate_rad_s)),
+                     math.degrees(env.max_yaw_rate_rad_s), False),
+    }
+    for axis, name in enumerate("ENU"):
+        funcs[f"geofence {name} max"] = (lambda p, a=axis: rel(p, a), hi[axis], False)
+        funcs[f"geofence {name} min"] = (lambda p, a=axis: rel(p, a), lo[axis], True)
+    out: dict[str, tuple[float, float, bool, Any]] = {}
+    for name, (fn, limit, low) in funcs.items():
+        values = [fn(p) for p in pts.values()]
+        out[name] = ((min if low else max)(values), limit, low,
+                     lambda t, fn=fn: fn(pts[round(t, 6)]))
+    after = [p for t, p in pts.items() if t + plan.t0_s >= plan.takeoff_end_s]
+    out["height above take-off"] = (min(rel(p, 2) for p in after), cfg.min_height_m, True,
+                                    lambda t: rel(pts[round(t, 6)], 2))
+
+    def acc_margin(p: Any) -> float:
+        return math.hypot(*p.acc_enu_m_s2[:2]) - max(f(p)[2], 0.0) * math.tan(tl)
+
+    worst = max(pts.values(), key=acc_margin)
+    out["horizontal acceleration"] = (math.hypot(*worst.acc_enu_m_s2[:2]),
+                                      max(f(worst)[2], 0.0) * math.tan(tl), False,
+                                      lambda t: math.hypot(*pts[round(t, 6)].acc_enu_m_s2[:2]))
+    return out
+
+
+@pytest.mark.parametrize("case", ["helix", "lissajous fast", "descending tight fence"])
+def test_every_row_of_the_check_is_the_plans_peak_against_its_limit(case: str) -> None:
+    origin = (4.0, -3.0, 100.0)  # the take-off point is not the origin of the frame
+    if case == "helix":
+        cfg, params = config(Helix(), duration_s=20.0), REPORTED
+    elif case == "lissajous fast":
+        cfg, params = config(Lissajous(time_scale=0.6), duration_s=15.0, hold_s=2.0), {}
+    else:
+        cfg = config(Helix(radius_m=2.0, climb_rate_m_s=-0.3, start_pos_enu_m=(0.0, 0.0, 6.0)),
+                     duration_s=12.0, takeoff_alt_m=6.0, geofence_min_enu_m=(-1.0, -2.5, 0.5),
+                     geofence_max_enu_m=(1.5, 2.0, 5.0), min_height_m=2.5,
+                     max_tilt_rad=math.radians(10.0))
+        params = {"MPC_Z_VEL_MAX_DN": 0.2, "MPC_TILTMAX_AIR": 8.0}
+    plan = plan_of(cfg, origin)
+    rows = rows_of(cfg, params, origin, hover=0.45)
+    expected = oracle(plan, cfg, params, origin, hover=0.45)
+    assert set(rows) == set(expected)
+    for name, (value, limit, low, at) in expected.items():
+        r = rows[name]
+        assert r.low is low, name
+        assert r.value == pytest.approx(value, rel=1e-6, abs=1e-6), name
+        assert r.limit == pytest.approx(limit, rel=1e-9, abs=1e-9), name
+        assert at(r.t_s) == pytest.approx(r.value, rel=1e-6, abs=1e-6), (name, r.t_s)
+    bad = {r.name for r in violations(list(rows.values()))}
+    assert bad == {n for n, (v, lim, low, _) in expected.items()
+                   if (v < lim if low else v > lim)}, bad
+    if case == "descending tight fence":  # each lower bound, the descent and the floor
+        assert bad == {"descent speed", "geofence E min", "geofence U min", "geofence U max",
+                       "height above take-off"}, bad
+
+
+def test_the_tilt_limit_is_the_tighter_of_the_apps_and_mpc_tiltmax_air() -> None:
+    cfg = config(Lissajous(time_scale=0.3), max_tilt_rad=math.radians(35.0))
+    tilt = rows_of(cfg, {})["tilt"]
+    assert tilt.limit == pytest.approx(35.0) and tilt.ok, tilt
+    assert 25.0 < tilt.value < 35.0
+    tight = rows_of(cfg, {"MPC_TILTMAX_AIR": tilt.value - 1.0})
+    assert tight["tilt"].limit == pytest.approx(tilt.value - 1.0) and not tight["tilt"].ok
+    assert "tilt" in {r.name for r in violations(list(tight.values()))}
+    assert not rows_of(cfg, {"MPC_TILTMAX_AIR": 80.0})["tilt"].limit > 35.0
+
+
+@pytest.mark.parametrize("param, row", [("MPC_XY_VEL_MAX", "horizontal speed"),
+                                        ("MPC_Z_VEL_MAX_UP", "climb speed"),
+                                        ("MC_YAWRATE_MAX", "yaw rate"),
+                                        ("MPC_THR_MAX", "thrust command"),
+                                        ("MPC_TILTMAX_AIR", "tilt")])
+def test_a_plan_over_a_reported_limit_is_refused(param: str, row: str) -> None:
+    """A plan within PX4's defaults, against an autopilot that reports 10 % under its peak."""
+    cfg = config(Helix(climb_rate_m_s=0.5, yaw_rate_rad_s=0.8), duration_s=20.0)
+    ok = rows_of(cfg, {})
+    assert not violations(list(ok.values()))
+    refused = rows_of(cfg, {param: 0.9 * ok[row].value})
+    bad = [r.name for r in violations(list(refused.values()))]
+    # the tilt limit also bounds the horizontal acceleration at the thrust then asked for
+    assert bad == (["horizontal acceleration", "tilt"] if row == "tilt" else [row]), bad
+
+
+def test_the_check_covers_the_hold_and_the_take_off() -> None:
+    """The plan is sampled from the take-off's start to the hold's end."""
+    cfg = config(Helix(), duration_s=10.0, hold_s=4.0)
+    plan = plan_of(cfg)
+    rows = rows_of(cfg)
+    assert not violations(list(rows.values()))
+    assert plan.end_s == pytest.approx(plan.track.rest_s + 4.0)
+    assert plan.takeoff_end_s == pytest.approx(plan.track_start_s - 1.0)
+    assert max(r.t_s for r in rows.values()) <= plan.end_s - plan.t0_s + 1e-9
+    assert rows["climb speed"].t_s < plan.takeoff_end_s - plan.t0_s  # the take-off's climb
+    # the floor is judged once the take-off is done, never on the ground before it
+    assert rows["height above take-off"].t_s >= plan.takeoff_end_s - plan.t0_s - 1e-9
+    assert rows["height above take-off"].value == pytest.approx(2.0, abs=0.05)
+
+
+def test_the_plan_climbs_from_the_take_off_point_to_the_trajectorys_start() -> None:
+    origin = np.array([4.0, -3.0, 100.0])
+    cfg = config(Helix(start_pos_enu_m=(9.0, 9.0, 9.0), phase_rad=0.0), takeoff_alt_m=5.0,
+                 takeoff_speed_m_s=0.5)
+    plan = plan_of(cfg, origin, yaw0=3.0, t0=20.0)
+    first = plan.point(20.0)
+    assert first.pos_enu_m == pytest.approx(tuple(origin)) and first.yaw_rad == pytest.approx(
+        3.0)
+    assert first.vel_enu_m_s == pytest.approx((0.0, 0.0, 0.0))
+    climb_s = 5.0 / 0.5  # above the 3 s minimum
+    assert plan.track_start_s == pytest.approx(20.0 + climb_s + 1.0)
+    top = plan.point(20.0 + climb_s)
+    start = cfg.trajectory.sample(0.0)
+    assert top.pos_enu_m == pytest.approx((4.0, -3.0, 105.0))
+    assert top.vel_enu_m_s == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    heading = 3.0 + math.remainder(float(start.yaw_rad) - 3.0, 2 * math.pi)
+    assert top.yaw_rad == pytest.approx(heading)  # the shortest turn from the take-off heading
+    track = plan.point(plan.track_start_s)
+    assert track.pos_enu_m == pytest.approx((4.0, -3.0, 105.0))
+    assert plan.track.rest_s >= plan.track_start_s + cfg.duration_s
+    short = plan_of(config(Hover((0.0, 0.0, 1.0)), takeoff_alt_m=1.0), origin, t0=0.0)
+    assert short.track_start_s == pytest.approx(3.0 + 1.0)  # at least 3 s to climb
+    s = plan.sample(np.array([plan.track_start_s - 0.5, plan.track_start_s + 0.5]))
+    for i, t in enumerate((plan.track_start_s - 0.5, plan.track_start_s + 0.5)):
+        p = plan.point(t)
+        for got, want in ((s.pos_enu_m[i], p.pos_enu_m), (s.vel_enu_m_s[i], p.vel_enu_m_s),
+                          (s.acc_enu_m_s2[i], p.acc_enu_m_s2),
+                          (s.jerk_enu_m_s3[i], p.jerk_enu_m_s3)):
+            assert tuple(got) == pytest.approx(want, abs=1e-9)
+        assert float(s.yaw_rad[i]) == pytest.approx(p.yaw_rad)
+        assert float(s.yaw_rate_rad_s[i]) == pytest.approx(p.yaw_rate_rad_s)
+
+
+def test_a_non_finite_reference_is_a_violation() -> None:
+    row = CheckRow("finite reference", 0.0, 1.0, "", 0.0, "the trajectory", True)
+    assert violations([row]) == [row]
+    inf_floor = CheckRow("height", math.inf, 0.5, "m", 0.0, "x", low=True)
+    nan = CheckRow("tilt", math.nan, 35.0, "deg", 0.0, "x")
+    fine = CheckRow("tilt", 10.0, 35.0, "deg", 0.0, "x")
+    assert violations([fine, inf_floor, nan]) == [inf_floor, nan]
+
+
+def test_an_excitation_is_held_to_half_the_tilt_and_inside_the_fence() -> None:
+    sysid = Sysid(pos_enu_m=(0.0, 0.0, 2.0))
+    cfg = config(sysid, duration_s=sysid.duration_s, geofence_min_enu_m=(-3.0, -4.0, -1.0),
+                 geofence_max_enu_m=(5.0, 6.0, 2.5))
+    origin = (1.0, 2.0, 50.0)
+    rows = rows_of(cfg, REPORTED, origin, hover=0.4, excitation=sysid)
+    plan = plan_of(cfg, origin)
+    hor, ver = sysid.excursion_bound_m(G)
+    after = [plan.point(plan.t0_s + i / 100.0) for i in range(
+        int(round((plan.end_s - plan.t0_s) * 100.0)) + 1)
+        if plan.t0_s + i / 100.0 >= plan.takeoff_end_s]
+    rel = [tuple(p.pos_enu_m[a] - origin[a] for a in range(3)) for p in after]
+    room = min(min(r[0] + 3.0, r[1] + 4.0, 5.0 - r[0], 6.0 - r[1]) for r in rel)
+    tl = math.degrees(min(cfg.max_tilt_rad, math.radians(30.0)))
+    want = {
+        "excitation tilt": (math.degrees(max(sysid.peak("roll"), sysid.peak("pitch"))),
+                            tl / 2.0, False),
+        "excitation thrust command": (0.4 * (1.0 + sysid.peak("thrust")), 0.9, False),
+        "excitation horizontal excursion": (hor, room, False),
+        "excitation height": (min(r[2] for r in rel) - ver, cfg.min_height_m, True),
+        "excitation top": (max(r[2] for r in rel) + ver, 2.5, False),
+    }
+    for name, (value, limit, low) in want.items():
+        r = rows[name]
+        assert (r.value, r.limit, r.low) == (pytest.approx(value, abs=1e-6),
+                                             pytest.approx(limit, abs=1e-6), low), name
+    assert "excitation top" in {r.name for r in violations(list(rows.values()))}
+
+
+def test_a_violation_reads_as_value_limit_time_and_source() -> None:
+    high = CheckRow("tilt", 41.26, 35.0, "deg", 12.345, "max_tilt_deg, MPC_TILTMAX_AIR")
+    assert describe(high) == ("pre-flight check: tilt 41.3 deg at t = 12.35 s is above the "
+                              "limit 35 deg (max_tilt_deg, MPC_TILTMAX_AIR)")
+    low = CheckRow("height above take-off", -5.0, 0.5, "m", 3.0, "min_height_m", low=True,
+                   where="CSV t = 2.00 s, near line 4 of down.csv")
+    assert describe(low) == ("pre-flight check: height above take-off -5 m at t = 3.00 s of "
+                             "the flight (CSV t = 2.00 s, near line 4 of down.csv) is below "
+                             "the limit 0.5 m (min_height_m)")
+    assert describe(CheckRow("thrust command", 1.2, 1.0, "", 0.5, "MPC_THR_MAX")) == (
+        "pre-flight check: thrust command 1.2 at t = 0.50 s is above the limit 1 (MPC_THR_MAX)")
+    assert table([high, low]).splitlines() == [
+        "| check | peak | limit | unit | at t s | limit from | ok |",
+        "|---|---|---|---|---|---|---|",
+        "| tilt | 41.26 | <= 35 | deg | 12.35 | max_tilt_deg, MPC_TILTMAX_AIR | NO |",
+        "| height above take-off | -5 | >= 0.5 | m | 3.00 | min_height_m | NO |"]
+
+
+def test_a_row_after_the_take_off_says_the_trajectorys_own_time() -> None:
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Told(Helix):
+        def describe_time(self, s: float) -> str:
+            return f"own t = {s:.2f}"
+
+    cfg = config(Told(), duration_s=20.0)
+    plan = plan_of(cfg)
+    for r in rows_of(cfg).values():
+        t = plan.t0_s + r.t_s
+        want = "" if t < plan.track_start_s else f"own t = {base_clock(plan.track, t)[1]:.2f}"
+        assert r.where == want, (r.name, r.t_s)
+    assert any(r.where for r in rows_of(cfg).values())
