@@ -145,8 +145,6 @@ EDITS: list[tuple[str, str, str, str, str]] = [
      "CLIENT_UNSIGNED_ALLOWED = frozenset({mavlink2.MAVLINK_MSG_ID_RADIO_STATUS})",
      "CLIENT_UNSIGNED_ALLOWED = frozenset({mavlink2.MAVLINK_MSG_ID_RADIO_STATUS, "
      "mavlink2.MAVLINK_MSG_ID_HEARTBEAT})"),
-    ("the app's link takes PX4's allow-list", "signing", "offboard/cli.py",
-     "unsigned_allowed=CLIENT_UNSIGNED_ALLOWED)", "unsigned_allowed=PX4_UNSIGNED_ALLOWED)"),
     ("a new stream may be ten minutes old", "signing", "mavio/signing.py",
      "NEW_STREAM_WINDOW = 6_000_000", "NEW_STREAM_WINDOW = 60_000_000"),
     ("no margin after a stored timestamp", "signing", "mavio/signing.py",

@@ -936,3 +936,309 @@ def test_a_row_after_the_take_off_says_the_trajectorys_own_time() -> None:
         want = "" if t < plan.track_start_s else f"own t = {base_clock(plan.track, t)[1]:.2f}"
         assert r.where == want, (r.name, r.t_s)
     assert any(r.where for r in rows_of(cfg).values())
+
+
+# -- signing: replays, bad signatures, the unsigned allow-list ---------------------------------
+
+from mavio.signing import (CLIENT_UNSIGNED_ALLOWED, NEW_STREAM_WINDOW,  # noqa: E402
+                           PX4_UNSIGNED_ALLOWED, SAVE_EVERY_S, STORED_MARGIN, TIMESTAMP_LIMIT,
+                           SigningError, now_timestamp)
+
+KEY = bytes(range(32))
+WRONG_KEY = bytes(range(1, 33))
+SENDER = ("127.0.0.1", 40001)
+
+
+def signed_endpoint(unsigned_allowed: Any = CLIENT_UNSIGNED_ALLOWED, **kw: Any) -> Endpoint:
+    """A signing endpoint that is never opened: frames are handed to it as datagrams."""
+    ep = Endpoint(parse_url(kw.pop("url", "udpin:127.0.0.1:0")), source_system=1,
+                  source_component=191, **kw)
+    ep.enable_signing(KEY, unsigned_allowed=unsigned_allowed)
+    return ep
+
+
+def signed(msg: Any, stamp: int | None, *, key: bytes = KEY, sysid: int = 1,
+           compid: int = 1, link_id: int = 0) -> bytes:
+    """msg as a frame of system sysid: signed with key at stamp, or unsigned (stamp None)."""
+    mav = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    if stamp is not None:
+        mav.signing.secret_key, mav.signing.link_id = key, link_id
+        mav.signing.sign_outgoing, mav.signing.timestamp = True, stamp
+    return bytes(msg.pack(mav))
+
+
+def status(text: str = "x") -> Any:
+    return M.MAVLink_statustext_message(M.MAV_SEVERITY_INFO, text.encode())
+
+
+def heartbeat_msg(armed: bool = False) -> Any:
+    return M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4,
+        M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0),
+        Px4Mode.POSCTL.custom_mode, M.MAV_STATE_STANDBY, 3)
+
+
+def delivered(ep: Endpoint, data: bytes, source: tuple[str, int] = SENDER) -> list[str]:
+    """The message types the endpoint delivers from one datagram."""
+    ep._datagram(data, source)
+    out = []
+    while (m := ep.recv_nowait()) is not None:
+        out.append(m.get_type())
+    return out
+
+
+def counters(ep: Endpoint) -> dict[str, int]:
+    assert ep.signing is not None
+    return ep.signing.counters.as_dict()
+
+
+def test_a_frame_again_or_at_the_streams_last_timestamp_is_a_replay_and_dropped() -> None:
+    ep = signed_endpoint()
+    t = ep.mav.signing.timestamp
+    first = signed(status("a"), t + 10)
+    assert delivered(ep, first) == ["STATUSTEXT"]
+    assert delivered(ep, first) == []  # the same frame again
+    assert delivered(ep, signed(status("b"), t + 10)) == []  # another, at the same timestamp
+    assert delivered(ep, signed(status("c"), t + 5)) == []  # older
+    assert counters(ep) == {"signed_accepted": 1, "unsigned_accepted": 0,
+                            "unsigned_rejected": 0, "bad_signature": 0, "replay": 3}
+    assert delivered(ep, signed(status("d"), t + 11)) == ["STATUSTEXT"]
+    assert counters(ep)["signed_accepted"] == 2
+    assert ep.stats.bad_frames == 0  # signing's rejections are its own, not garbage
+
+
+def test_each_stream_has_its_own_timestamps() -> None:
+    """A stream is (link id, system, component): another's later frames do not age this one."""
+    ep = signed_endpoint()
+    t = ep.mav.signing.timestamp
+    assert delivered(ep, signed(status(), t + 100, sysid=1)) == ["STATUSTEXT"]
+    assert delivered(ep, signed(status(), t + 50, sysid=2)) == ["STATUSTEXT"]
+    assert delivered(ep, signed(status(), t + 60, compid=2)) == ["STATUSTEXT"]
+    assert delivered(ep, signed(status(), t + 70, link_id=3)) == ["STATUSTEXT"]
+    assert delivered(ep, signed(status(), t + 100, sysid=2)) == ["STATUSTEXT"]
+    assert counters(ep)["replay"] == 0
+
+
+def test_a_bad_signature_neither_moves_nor_opens_a_stream() -> None:
+    ep = signed_endpoint()
+    t = ep.mav.signing.timestamp
+    assert delivered(ep, signed(status(), t + 100)) == ["STATUSTEXT"]
+    assert delivered(ep, signed(status(), t + 900, key=WRONG_KEY)) == []  # forged, far ahead
+    assert delivered(ep, signed(status(), t + 200)) == ["STATUSTEXT"]  # not taken for a replay
+    assert delivered(ep, signed(status(), t + 900, key=WRONG_KEY, sysid=7)) == []  # a new one
+    assert delivered(ep, signed(status(), t + 50, sysid=7)) == ["STATUSTEXT"]
+    assert counters(ep) == {"signed_accepted": 3, "unsigned_accepted": 0,
+                            "unsigned_rejected": 0, "bad_signature": 2, "replay": 0}
+
+
+def test_a_new_stream_a_minute_behind_is_accepted_and_older_is_a_replay() -> None:
+    ep = signed_endpoint()
+    t = ep.mav.signing.timestamp
+    assert NEW_STREAM_WINDOW == 60 * 100_000  # one minute of 10 us units
+    assert delivered(ep, signed(status(), t - NEW_STREAM_WINDOW - 1, sysid=3)) == []
+    assert counters(ep)["replay"] == 1 and counters(ep)["bad_signature"] == 0
+    assert delivered(ep, signed(status(), t - NEW_STREAM_WINDOW, sysid=4)) == ["STATUSTEXT"]
+    assert counters(ep)["signed_accepted"] == 1
+
+
+def test_the_app_takes_no_unsigned_heartbeat_on_a_signed_link() -> None:
+    """A forged, unsigned HEARTBEAT could say disarmed or another mode: the app's allow-list
+    (CLIENT_UNSIGNED_ALLOWED) is the radio's status only."""
+    assert CLIENT_UNSIGNED_ALLOWED == {M.MAVLINK_MSG_ID_RADIO_STATUS}
+    ep = signed_endpoint(CLIENT_UNSIGNED_ALLOWED)
+    assert delivered(ep, signed(heartbeat_msg(), None)) == []
+    radio = M.MAVLink_radio_status_message(200, 180, 90, 50, 40, 0, 0)
+    assert delivered(ep, signed(radio, None)) == ["RADIO_STATUS"]
+    assert counters(ep) == {"signed_accepted": 0, "unsigned_accepted": 1,
+                            "unsigned_rejected": 1, "bad_signature": 0, "replay": 0}
+    f = airborne("track")  # the app's flight on such a link: its state does not move
+    f.ep = ep
+    ep._datagram(signed(heartbeat_msg(armed=False), None), SENDER)
+    assert ep.recv_nowait() is None and f.link.state.armed and f._abort is None
+
+
+def test_px4s_allow_list_takes_its_four_messages_unsigned_and_no_other() -> None:
+    assert PX4_UNSIGNED_ALLOWED == {M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_RADIO_STATUS,
+                                    M.MAVLINK_MSG_ID_ADSB_VEHICLE, M.MAVLINK_MSG_ID_COLLISION}
+    ep = signed_endpoint(PX4_UNSIGNED_ALLOWED)
+    assert delivered(ep, signed(heartbeat_msg(), None)) == ["HEARTBEAT"]
+    assert delivered(ep, signed(status(), None)) == []
+    assert counters(ep)["unsigned_accepted"] == 1 and counters(ep)["unsigned_rejected"] == 1
+
+
+def test_a_badly_signed_or_replayed_allowed_message_is_not_let_through_unsigned() -> None:
+    ep = signed_endpoint(PX4_UNSIGNED_ALLOWED)
+    t = ep.mav.signing.timestamp
+    assert delivered(ep, signed(heartbeat_msg(), t + 10, key=WRONG_KEY)) == []
+    assert delivered(ep, signed(heartbeat_msg(), t + 20)) == ["HEARTBEAT"]
+    assert delivered(ep, signed(heartbeat_msg(), t + 20)) == []  # replayed
+    assert delivered(ep, signed(heartbeat_msg(), None)) == ["HEARTBEAT"]  # truly unsigned
+    assert counters(ep) == {"signed_accepted": 1, "unsigned_accepted": 1,
+                            "unsigned_rejected": 0, "bad_signature": 1, "replay": 1}
+
+
+def test_outgoing_timestamps_follow_the_clock_and_never_pass_48_bits(tmp_path: Any) -> None:
+    ep = signed_endpoint()
+    s = ep.mav.signing
+    s.timestamp = 5  # behind the clock: brought up to it
+    ep.encode(heartbeat_msg())
+    assert now_timestamp() - 100_000 <= s.timestamp - 1 <= now_timestamp()
+    ahead = now_timestamp() + 10**9  # ahead of it (a stored timestamp): kept, one per frame
+    s.timestamp = ahead
+    ep.encode(heartbeat_msg())
+    ep.encode(heartbeat_msg())
+    assert s.timestamp == ahead + 2
+    s.timestamp = TIMESTAMP_LIMIT - 1
+    ep.encode(heartbeat_msg())  # the last one a signature carries
+    with pytest.raises(SigningError, match="48 bits"):
+        ep.encode(heartbeat_msg())
+    assert TIMESTAMP_LIMIT == 1 << 48
+
+
+def test_a_run_starts_after_the_stored_timestamp_with_the_unsaved_frames_margin(
+        tmp_path: Any) -> None:
+    stored = tmp_path / "key.timestamp"
+    ahead = now_timestamp() + 10**10
+    stored.write_text(f"{ahead}\n")
+    ep = Endpoint(parse_url("udpin:127.0.0.1:0"), source_system=1, source_component=191)
+    sg = ep.enable_signing(KEY, timestamp_file=stored)
+    assert STORED_MARGIN >= int(SAVE_EVERY_S * 1e5)  # a clock's worth of SAVE_EVERY_S
+    assert ep.mav.signing.timestamp == ahead + STORED_MARGIN
+    sg._next_save = 0.0  # the save is due: before the frame, its timestamp
+    ep.encode(heartbeat_msg())
+    assert int(stored.read_text()) == ep.mav.signing.timestamp - 1
+    ep.mav.signing.timestamp += 7
+    sg.save()
+    assert int(stored.read_text()) == ep.mav.signing.timestamp
+    later = Endpoint(parse_url("udpin:127.0.0.1:0"), source_system=1, source_component=191)
+    later.enable_signing(KEY, timestamp_file=stored)
+    assert later.mav.signing.timestamp == ep.mav.signing.timestamp + STORED_MARGIN
+    stored.write_text(f"{TIMESTAMP_LIMIT - STORED_MARGIN}\n")  # no signature could follow it
+    with pytest.raises(SigningError, match="48-bit"):
+        Endpoint(parse_url("udpin:127.0.0.1:0"), source_system=1,
+                 source_component=191).enable_signing(KEY, timestamp_file=stored)
+
+
+# -- the endpoint's peers ------------------------------------------------------------------------
+
+
+class FakeSocket:
+    """A UDP socket that records what is sent (and can fail as a full buffer does)."""
+
+    def __init__(self, fail: type[Exception] | None = None) -> None:
+        self.sent: list[tuple[bytes, tuple[str, int]]] = []
+        self.fail = fail
+
+    def sendto(self, data: bytes, addr: tuple[str, int]) -> int:
+        if self.fail is not None:
+            raise self.fail()
+        self.sent.append((data, addr))
+        return len(data)
+
+
+def udp(url: str, *, key: bool = False, **kw: Any) -> tuple[Endpoint, FakeSocket]:
+    ep = Endpoint(parse_url(url), source_system=1, source_component=191, **kw)
+    if url.startswith("udpout"):
+        ep.peer = (ep.url.host, ep.url.port)  # as open() sets it
+    if key:
+        ep.enable_signing(KEY, unsigned_allowed=PX4_UNSIGNED_ALLOWED)
+    sock = FakeSocket()
+    ep._udp = sock  # type: ignore[assignment]
+    return ep, sock
+
+
+A, B, C = ("127.0.0.1", 41001), ("127.0.0.1", 41002), ("127.0.0.1", 41003)
+
+
+def test_an_unsigned_udpin_link_answers_the_last_sender_until_pinned() -> None:
+    ep, sock = udp("udpin:127.0.0.1:0")
+    assert not ep.send(heartbeat_msg()) and ep.stats.send_without_peer == 1  # nobody yet
+    ep._datagram(b"garbage", A)  # even garbage tells who is there
+    ep._datagram(signed(status(), None), B)
+    assert ep.send(heartbeat_msg()) and sock.sent[-1][1] == B
+    ep.pin_peer(A)
+    ep._datagram(signed(status(), None), C)
+    assert ep.send(heartbeat_msg()) and sock.sent[-1][1] == A and ep.peer == A
+    assert ep.peers == {B: 1, C: 1}  # heard (the garbage made no peer entry)
+
+
+def test_pinning_without_a_socket_or_an_address_changes_nothing() -> None:
+    ep = Endpoint(parse_url("udpin:127.0.0.1:0"), source_system=1, source_component=191)
+    ep.pin_peer(A)  # not open: nothing to pin
+    assert ep.peer is None and not ep._pinned
+    ep2, _ = udp("udpin:127.0.0.1:0")
+    ep2.pin_peer(None)
+    assert ep2.peer is None and not ep2._pinned
+    ep2._datagram(signed(status(), None), B)
+    assert ep2.peer == B
+
+
+def test_a_locking_udpout_link_keeps_the_first_answer() -> None:
+    ep, sock = udp("udpout:127.0.0.1:14550", lock_peer=True)
+    ep._datagram(signed(status(), None), A)
+    ep._datagram(signed(status(), None), B)
+    assert ep.peer == A
+    plain, _ = udp("udpout:127.0.0.1:14550")  # without lock_peer: the address it was given
+    plain._datagram(signed(status(), None), A)
+    assert plain.peer == ("127.0.0.1", 14550)
+
+
+def test_on_a_signed_link_only_a_good_signature_makes_a_peer() -> None:
+    ep, sock = udp("udpin:127.0.0.1:0", key=True)
+    t = ep.mav.signing.timestamp
+    ep._datagram(signed(heartbeat_msg(), None), A)  # allowed unsigned: delivered, no peer
+    ep._datagram(signed(status(), t + 5, key=WRONG_KEY), B)
+    ep._datagram(b"garbage", B)
+    assert ep.peer is None and ep.peers == {}
+    assert not ep.send(heartbeat_msg()) and sock.sent == []
+    ep._datagram(signed(status(), t + 10, sysid=5), C)
+    assert ep.peer == C and ep.peers == {C: 5}
+    ep._datagram(signed(heartbeat_msg(), None), A)
+    assert ep.peer == C  # an unsigned sender never takes the link over
+    lock, _ = udp("udpout:127.0.0.1:14550", key=True, lock_peer=True)
+    lock._datagram(signed(heartbeat_msg(), None), A)
+    lock._datagram(signed(status(), t + 10), B)
+    lock._datagram(signed(status(), t + 20), C)
+    assert lock.peer == B
+
+
+def test_the_peer_table_keeps_the_most_recently_heard() -> None:
+    from mavio.endpoint import PEERS_MAX
+    ep, _ = udp("udpin:127.0.0.1:0")
+    addrs = [("127.0.0.1", 42000 + i) for i in range(PEERS_MAX + 2)]
+    for i, a in enumerate(addrs[:PEERS_MAX]):
+        ep._datagram(signed(status(), None, sysid=i + 1), a)
+    ep._datagram(signed(status(), None, sysid=99), addrs[0])  # heard again: the newest
+    for a in addrs[PEERS_MAX:]:
+        ep._datagram(signed(status(), None), a)
+    assert len(ep.peers) == PEERS_MAX
+    assert addrs[1] not in ep.peers and addrs[2] not in ep.peers  # the two heard longest ago
+    assert ep.peers[addrs[0]] == 99 and list(ep.peers)[-3:] == [addrs[0], *addrs[PEERS_MAX:]]
+
+
+def test_a_multi_peer_link_sends_to_every_peer_until_pinned() -> None:
+    ep, sock = udp("udpin:127.0.0.1:0", multi_peer=True)
+    for a in (A, B):
+        ep._datagram(signed(status(), None), a)
+    assert ep.send(heartbeat_msg())
+    assert [addr for _, addr in sock.sent] == [A, B]
+    assert sock.sent[0][0] == sock.sent[1][0]
+    ep.pin_peer(C)
+    sock.sent.clear()
+    ep.send(heartbeat_msg())
+    assert [addr for _, addr in sock.sent] == [C]
+    single, s2 = udp("udpin:127.0.0.1:0")
+    for a in (A, B):
+        single._datagram(signed(status(), None), a)
+    single.send(heartbeat_msg())
+    assert [addr for _, addr in s2.sent] == [B]
+
+
+@pytest.mark.parametrize("error, counted", [(BlockingIOError, 1), (OSError, 0)])
+def test_a_send_the_socket_refuses_is_dropped_not_raised(error: type[Exception],
+                                                         counted: int) -> None:
+    ep, sock = udp("udpin:127.0.0.1:0")
+    ep._datagram(signed(status(), None), A)
+    sock.fail = error
+    assert ep.send(heartbeat_msg())  # UDP: handed over, whatever became of it
+    assert ep.stats.dropped_send_full == counted and ep.stats.sent == 1
