@@ -328,6 +328,9 @@ async def serve(config: MockConfig, duration_s: float | None = None) -> int:
     freeze_heap()  # set up: no full collection of the start-up heap while serving
     try:
         await mock.start()
+    except SigningError as exc:  # an impossible timestamp file (before LinkError: it is one)
+        print(f"{PROG}: error: argument --signing-key: {exc}", file=sys.stderr)
+        return 2
     except LinkError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 1

@@ -9,6 +9,7 @@ bad input (the message names the input). See docs/cli.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import tomllib
@@ -343,10 +344,15 @@ def _compare(args: argparse.Namespace) -> int:
     except (ScenarioError, UsageError, ParamsError, ValueError) as exc:
         print(f"offboard compare: {exc}", file=sys.stderr)
         return 2
-    data = run_compare(args.traj, args.scenario, args.controllers, args.out,
-                       duration_s=args.duration, speed=args.speed, seed=args.seed,
-                       plots=args.plot, progress=lambda name, r: print(
-                           f"  flew {name}: ok {r['ok']}, rmse {r['rmse_m']}", file=sys.stderr))
+    try:
+        data = run_compare(args.traj, args.scenario, args.controllers, args.out,
+                           duration_s=args.duration, speed=args.speed, seed=args.seed,
+                           plots=args.plot, progress=lambda name, r: print(
+                               f"  flew {name}: ok {r['ok']}, rmse {r['rmse_m']}",
+                               file=sys.stderr))
+    except ValueError as exc:  # an --out folder of an earlier run
+        print(f"offboard compare: {exc}", file=sys.stderr)
+        return 2
     print((args.out / "compare.md").read_text("utf-8"))
     print(f"wrote {args.out / 'compare.json'}, compare.md and plots in {data['wall_time_s']} s")
     bad = [n for n, r in data["controllers"].items() if r["exit_code"] == 2]
@@ -541,6 +547,12 @@ def flight_config(args: argparse.Namespace) -> tuple[FlightConfig, str]:
         if value is not None:
             kwargs[key] = value
             origins.pop(key, None)
+    if isinstance(trajectory, FileTrajectory):  # the flight's ramp is the file's stop too
+        if "ramp_s" in kwargs:
+            trajectory = dataclasses.replace(trajectory, ramp_s=float(kwargs["ramp_s"]))
+        # to rest on the last row, unless told otherwise: a shorter flight would stop the
+        # file's motion with the flight's own (harder) stop
+        kwargs.setdefault("duration_s", trajectory.duration_s)
     if args.no_integral:
         kwargs["integral"] = False
     if args.no_feedforward:
@@ -668,9 +680,13 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
         tlog.close()
         raise
     if key is not None:
-        ep.enable_signing(key, link_id=args.signing_link_id,
-                          timestamp_file=Path(str(args.signing_key) + ".timestamp"),
-                          unsigned_allowed=CLIENT_UNSIGNED_ALLOWED)
+        try:
+            ep.enable_signing(key, link_id=args.signing_link_id,
+                              timestamp_file=Path(str(args.signing_key) + ".timestamp"),
+                              unsigned_allowed=CLIENT_UNSIGNED_ALLOWED)
+        except SigningError as exc:  # an impossible timestamp file: closed, named, exit 2
+            ep.close()
+            raise LinkError(f"argument --signing-key: {exc}") from None
     loop = asyncio.get_running_loop()
     mock_cm: Any = contextlib.nullcontext()
     if embedded:
@@ -791,6 +807,9 @@ def _print_summary(s: dict[str, Any], log_dir: Path) -> None:
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         print(f"{key:>{width}}  {value}")
+    if loop.get("degraded"):  # the figures above are those of a loop that did not keep up
+        print(f"offboard: warning: the control loop was degraded: {loop['degraded']}",
+              file=sys.stderr)
 
 
 if __name__ == "__main__":

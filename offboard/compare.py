@@ -65,7 +65,15 @@ def run_compare(traj: str, scenario: str, controllers: list[str], out: Path, *,
                 duration_s: float = 30.0, speed: float = 10.0, seed: int = 0,
                 extra: list[str] | None = None, plots: bool = True,
                 progress: Any = None) -> dict[str, Any]:
-    """Fly each controller and write the comparison; returns compare.json's content."""
+    """Fly each controller and write the comparison; returns compare.json's content. An out
+    folder that holds an earlier comparison or flight is refused (ValueError naming it):
+    a comparison never merges with, or overwrites, another run."""
+    from offboard.cli import FLIGHT_OUTPUTS
+    earlier = [out / "compare.json"] + [out / name / f for name in controllers
+                                        for f in FLIGHT_OUTPUTS]
+    if found := [p for p in earlier if p.exists()]:
+        raise ValueError(f"argument --out: {out} holds an earlier run ({found[0]}): choose a "
+                         "new folder")
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {}
     commands: dict[str, str] = {}
@@ -73,8 +81,6 @@ def run_compare(traj: str, scenario: str, controllers: list[str], out: Path, *,
     for name in controllers:
         cmd = flight_command(name, traj, scenario, seed, duration_s, speed, out, extra or [])
         commands[name] = " ".join(cmd)
-        for stale in ("summary.json", "flight.csv"):  # never read an earlier run's
-            (out / name / stale).unlink(missing_ok=True)
         proc = subprocess.run([sys.executable, "-m", "offboard", *cmd[1:]], capture_output=True,
                               text=True, timeout=FLIGHT_TIMEOUT_S, check=False)
         summary_path = out / name / "summary.json"

@@ -38,10 +38,16 @@ async def test_the_baseline_flies_on_the_autopilots_position_controller(tmp_path
         attitude_before = h.mock.endpoint.stats.by_type.get("SET_ATTITUDE_TARGET", 0)
         target_interval_us = h.mock.telemetry.interval_us(M.MAVLINK_MSG_ID_ATTITUDE_TARGET)
         result = await h.result()
+        sent = result.summary["setpoints_sent"]
         by_type = h.mock.endpoint.stats.by_type
+        # every setpoint the app sent reaches the mock (loopback): awaited, then told by kind
+        await h.until(lambda: by_type.get("SET_POSITION_TARGET_LOCAL_NED", 0)
+                      + by_type.get("SET_ATTITUDE_TARGET", 0) >= sent)
     assert result.ok and result.summary["landed"], result.reason
     assert by_type.get("SET_ATTITUDE_TARGET", 0) == attitude_before  # none while tracking
-    assert by_type.get("SET_POSITION_TARGET_LOCAL_NED", 0) > 500
+    # the rest were position setpoints: how many depends on how many estimates the machine let
+    # the app act on (836 of them, or more than 1500 when quiet), not on the controller
+    assert by_type.get("SET_POSITION_TARGET_LOCAL_NED", 0) == sent - attitude_before > 0
     # PX4's cascade has no drag feed-forward: it lags the helix (docs/controller.md)
     assert 0.05 < result.summary["rmse_m"] < 1.0
     assert result.summary["ss_error"]["psi"] < 0.05  # the heading follows (yaw and its rate)
@@ -77,6 +83,21 @@ def test_compare_refuses_bad_input(tmp_path: Path, args: list[str], needle: str)
     proc = run_cli([*args, "--out", str(tmp_path / "o")], timeout_s=60.0)
     assert proc.returncode == 2
     assert needle in proc.stderr
+
+
+@pytest.mark.parametrize("earlier", ["compare.json", "lqi/summary.json", "position/flight.tlog"])
+def test_compare_refuses_an_out_folder_of_an_earlier_run(tmp_path: Path, earlier: str) -> None:
+    """A second comparison into the same --out would merge with or overwrite the first: it is
+    refused before anything flies, naming the folder and what it holds."""
+    out = tmp_path / "cmp"
+    (out / earlier).parent.mkdir(parents=True, exist_ok=True)
+    (out / earlier).write_text("{}")
+    proc = run_cli(["compare", "--traj", "hover", "--controllers", "lqi,position",
+                    "--out", str(out)], timeout_s=60.0)
+    assert proc.returncode == 2, proc.stderr
+    assert "--out" in proc.stderr and str(out / earlier) in proc.stderr, proc.stderr
+    assert (out / earlier).read_text() == "{}"  # untouched
+    assert not (out / "lqi" / "flight.csv").exists()  # nothing flew
 
 
 @pytest.mark.slow

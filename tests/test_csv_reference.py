@@ -143,3 +143,27 @@ def test_the_spline_follows_the_data_up_to_its_ends(tmp_path: Path) -> None:
         assert np.allclose(p.pos_enu_m, data[i, :3], atol=1e-6)
         assert p.vel_enu_m_s == p.acc_enu_m_s2 == (0.0, 0.0, 0.0) and p.yaw_rate_rad_s == 0.0
 
+
+
+def test_a_csv_flight_lasts_the_file_to_rest_and_its_flight_files_ramp_is_the_files_stop(
+        tmp_path: Path) -> None:
+    """offboard --traj FILE.csv flies the whole file to rest on its last row by default (not
+    the built-ins' 60 s), --duration still rules, and a flight file's ramp_s is the file's stop
+    as well as the flight's start."""
+    from offboard import cli
+    t = np.linspace(0.0, 100.0, 201)
+    csv = write_csv(tmp_path / "path.csv", t, 0.05 * t, 0 * t, 2.0 + 0 * t, 0 * t)
+
+    def config(*argv: str) -> FlightConfig:
+        return cli.flight_config(cli._parser().parse_args(["--traj", *argv]))[0]
+
+    flown = config(str(csv))
+    assert isinstance(flown.trajectory, FileTrajectory)
+    assert flown.duration_s == pytest.approx(100.0 + 1.5)  # the span and half the 3 s stop
+    assert config(str(csv), "--duration", "20").duration_s == 20.0
+    flight = tmp_path / "flight.toml"
+    flight.write_text('[trajectory]\nfile = "path.csv"\n[flight]\nramp_s = 6\n', "utf-8")
+    ramped = config(str(flight))
+    assert isinstance(ramped.trajectory, FileTrajectory)
+    assert ramped.ramp_s == 6.0 and ramped.trajectory.ramp_s == 6.0
+    assert ramped.duration_s == pytest.approx(100.0 + 3.0)

@@ -251,6 +251,23 @@ async def test_a_loop_that_acts_on_a_quarter_of_the_periods_says_so(tmp_path: Pa
     assert loop["flight_acted"] < 0.3 * loop["flight_estimates"] + 2, loop
 
 
+def test_the_printed_table_warns_of_a_degraded_loop(capsys: pytest.CaptureFixture[str],
+                                                     tmp_path: Path) -> None:
+    """The summary table a user reads ends in a warning naming why the loop was degraded, and
+    says nothing of the kind when it was not."""
+    from offboard.cli import _print_summary
+    summary: dict[str, Any] = {"ok": True, "landed": True, "duration_s": 30.0, "rmse_m": 0.003,
+                               "max_error_m": 0.007, "ss_error": {}, "setpoints_sent": 690,
+                               "telemetry_received": 3000,
+                               "loop": {"missed": 0, "stale_skipped": 3542, "degraded": None}}
+    _print_summary(summary, tmp_path)
+    assert "degraded" not in capsys.readouterr().err
+    summary["loop"]["degraded"] = "the app acted on 690 of 3000 control periods (23 %)"
+    _print_summary(summary, tmp_path)
+    err = capsys.readouterr().err
+    assert "warning" in err and "acted on 690 of 3000 control periods" in err, err
+
+
 @pytest.mark.parametrize("axis", [0, 1, 2])
 @pytest.mark.parametrize("side", ["low", "high"])
 def test_the_geofence_holds_each_bound(axis: int, side: str) -> None:
