@@ -31,6 +31,15 @@ def number(lo: float, hi: float, *, integer: bool = False,
     return parse
 
 
+def speed(hi: float) -> Callable[[str], float]:
+    """A speed factor in (0, hi], or ``max`` (math.inf: as fast as the machine goes)."""
+    bounded = number(0.0, hi, open_lo=True)
+
+    def parse(text: str) -> float:
+        return math.inf if text.strip().lower() == "max" else bounded(text)
+    return parse
+
+
 def floats(n: int, what: str) -> Callable[[str], tuple[float, ...]]:
     """n finite comma-separated numbers, e.g. a wind vector 'E,N,U'."""
     def parse(text: str) -> tuple[float, ...]:

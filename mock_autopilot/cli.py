@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import signal
 import sys
 import tomllib
@@ -18,7 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import quadmodel
-from mavio.cliargs import floats, link_spec, link_url, number
+from mavio.cliargs import floats, link_spec, link_url, number, speed
 from mavio.endpoint import LinkError, parse_url
 from mavio.px4 import sitl_ports
 from mavio.signing import SigningError, load_key
@@ -166,8 +167,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--instance", "-i", metavar="I", type=number(0, 255, integer=True),
                    default=0, help="PX4 SITL instance: port offsets and MAV_SYS_ID 1+I "
                    "(default 0)")
-    p.add_argument("--speed", metavar="N", type=number(0.0, 1000.0, open_lo=True), default=1.0,
-                   help="simulated time runs N times faster than wall time (default 1)")
+    p.add_argument("--speed", metavar="N|max", type=speed(1000.0), default=1.0,
+                   help="simulated time runs N times faster than wall time (default 1); max: "
+                   "as fast as the machine goes. With --lockstep an upper bound")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the clock advances only as far as the onboard peer has answered: "
+                   "after each estimate the world waits for the setpoint that answers it "
+                   "(PX4 SITL's lockstep; the same flight whatever the machine's load)")
+    p.add_argument("--lockstep-patience", metavar="S", type=number(0.05, 600.0), default=2.0,
+                   help="with --lockstep, wall seconds to wait for an answer before counting "
+                   "it lost and running free until the next setpoint (default 2)")
     p.add_argument("--params", metavar="FILE.toml", help="[vehicle] and [autopilot] parameters")
     p.add_argument("--vehicle", metavar="NAME|FILE",
                    help="a shipped vehicle name or a vehicle TOML file (default: the default "
@@ -295,6 +304,8 @@ def build_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> M
         1 + args.instance if args.instance else None)
     try:
         return MockConfig(link=link, lock_peer=lock, speed=args.speed,
+                          lockstep=args.lockstep,
+                          lockstep_patience_s=args.lockstep_patience,
                           link_local_port=local_port, extra_links=tuple(extra),
                           lint=args.lint, streams_on_contact=args.streams_on_contact,
                           vehicle=vehicle,
@@ -344,7 +355,8 @@ async def serve(config: MockConfig, duration_s: float | None = None) -> int:
         f"{spec.url} (local port {mock.link_port(k + 1)}, {spec.mode})"
         for k, spec in enumerate(config.extra_links)]
     print(f"{PROG}: PX4 mock sysid {mock.sysid} on {'; '.join(links)}, "
-          f"speed {config.speed:g}x", file=sys.stderr, flush=True)
+          f"speed {'max' if math.isinf(config.speed) else f'{config.speed:g}x'}"
+          f"{' lockstep' if config.lockstep else ''}", file=sys.stderr, flush=True)
     code = 0
     try:
         waiter = asyncio.create_task(stop.wait())
@@ -369,6 +381,10 @@ async def serve(config: MockConfig, duration_s: float | None = None) -> int:
           f" tx {c.get('sent', 0)} bad {c.get('bad_frames', 0)} rejected "
           f"{c.get('rejected_setpoints', 0)} foreign {c.get('foreign_target', 0)}"
           + (f", log {mock.tlog_path}" if mock.tlog_path else ""), file=sys.stderr, flush=True)
+    if (ls := c.get("lockstep")) is not None:
+        print(f"{PROG}: lockstep: {ls['lock_points']} lock points, {ls['answers']} answered, "
+              f"{ls['lost_answers']} lost; waited {ls['wait_wall_s']:.2f} s of wall time for "
+              f"answers, held {ls['held_wall_s']:.2f} s at boot", file=sys.stderr, flush=True)
     for kind, finding in c.get("lint", {}).items():
         print(f"{PROG}: lint: {kind}: {finding['count']} message(s), e.g. {finding['example']}",
               file=sys.stderr, flush=True)

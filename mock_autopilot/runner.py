@@ -4,7 +4,23 @@ Simulated time drives everything. The loop runs physics steps (1 ms of sim time 
 paced to wall time x speed factor, drains and handles incoming messages between batches, and sends
 each telemetry message at the sim time it is due (so its timestamp is exact). If the machine
 cannot keep up, the clock slips (the deficit is dropped, not caught up in a burst) and the
-achieved speed factor shows it. Each link has its own streams and peers (with a signing key,
+achieved speed factor shows it. ``speed = inf`` (``--speed max``) does not pace at all.
+
+With ``lockstep`` the clock advances only as far as the peer has answered (PX4 SITL's lockstep
+between PX4 and its simulator, here between the simulated world and its MAVLink peer):
+
+- at boot the clock is held at 0 until the peer's first setpoint (or an arming, or
+  LOCKSTEP_HOLD patience after the peer's last request, for a client that sends no setpoint);
+  while held, the heartbeat goes out every wall second and the streams once at first contact;
+- while the peer streams setpoints (the vehicle in OFFBOARD, or disarmed and prestreamed), each
+  estimate (ODOMETRY or LOCAL_POSITION_NED on the onboard link) is a lock point: the world
+  simulates on to its time plus ``lockstep_latency_s`` and waits, within
+  ``lockstep_patience_s`` of wall time, for the next setpoint. Input is handled in arrival
+  order up to that setpoint, the rest at the next lock point, and replies leave with the next
+  estimate in one datagram, so the same peer meets the same world at the same simulated times
+  whatever the machine's load. A setpoint that never comes counts as lost and the lockstep lets
+  go (the offboard-loss failsafe then follows in simulated time); the next setpoint engages it
+  again. ``speed`` is then an upper bound. Each link has its own streams and peers (with a signing key,
 only senders of good signatures, from the first datagram on); what is not for the
 mock alone is forwarded between links, as PX4's ``mavlink start -f`` does. ``MockAutopilot`` is the in-process API (tests, embedded mock);
 mock_autopilot.cli wraps it.
@@ -26,7 +42,7 @@ import numpy as np
 import quadmodel
 from mavio import Endpoint, TlogWriter, parse_url
 from mavio.impair import ImpairedLink
-from mavio.px4 import PX4_LINK_RATES_HZ
+from mavio.px4 import PX4_LINK_RATES_HZ, Px4Mode
 from mavio.signing import SigningError
 from mock_autopilot import flight
 from mock_autopilot.handlers import Handlers
@@ -39,6 +55,19 @@ STEP_S = 0.001  #: physics step (1 kHz of sim time)
 MAX_BATCH_STEPS = 50  #: physics steps between two looks at the input
 MAX_LAG_WALL_S = 0.1  #: behind by more than this, the clock slips instead of catching up
 DATAGRAM_MAX_BYTES = 1200  #: frames are packed into datagrams up to this size (one per batch)
+#: lockstep: a lock point's frames leave in one datagram (loopback), so a reply and the estimate
+#: after it are read together by the peer, never split by its scheduling
+LOCKSTEP_DATAGRAM_MAX_BYTES = 60000
+#: the setpoints that answer a lock point (the offboard signal, PX4 MavlinkReceiver)
+ANSWERS = frozenset({"SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED",
+                     "SET_POSITION_TARGET_GLOBAL_INT"})
+_ODOMETRY_ID = 331
+_LOCAL_POSITION_NED_ID = 32
+#: lockstep at --speed max with no lock point due: steps per batch (the next estimate ends it)
+LOCKSTEP_BATCH_STEPS = 1000
+#: lockstep: messages that keep the boot hold (a client setting up); a heartbeat or a TIMESYNC
+#: alone does not
+_SETUP_IDLE = frozenset({"HEARTBEAT", "TIMESYNC", "RADIO_STATUS"})
 COMPID = 1  #: MAV_COMP_ID_AUTOPILOT1
 
 CoreFactory = Callable[..., Core]
@@ -105,10 +134,26 @@ class MockConfig:
     #: the streams start at that contact: a client still starting up (the embedded mock's app,
     #: designing its controller) is not sent a backlog of telemetry to read through first
     streams_on_contact: bool = False
+    #: the clock advances only as far as the peer has answered (module doc); speed: a bound
+    lockstep: bool = False
+    #: lockstep: wall seconds to wait for a setpoint before counting it lost, and after the
+    #: peer's last request before the boot hold lets go
+    lockstep_patience_s: float = 2.0
+    #: lockstep: simulated seconds from an estimate to the setpoint that answers it (the peer's
+    #: step and its link; a radio's own latency comes on top, from the scenario's [link])
+    lockstep_latency_s: float = 0.002
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.speed) and 0.0 < self.speed <= 1000.0):
-            raise ValueError(f"speed must be in (0, 1000], got {self.speed!r}")
+        if not (0.0 < self.speed <= 1000.0 or self.speed == math.inf):
+            raise ValueError(f"speed must be in (0, 1000] or inf (max), got {self.speed!r}")
+        if not (math.isfinite(self.lockstep_patience_s) and 0.05 <= self.lockstep_patience_s
+                <= 600.0):
+            raise ValueError("lockstep patience must be in [0.05, 600] s, got "
+                             f"{self.lockstep_patience_s!r}")
+        if not (math.isfinite(self.lockstep_latency_s) and 0.0 <= self.lockstep_latency_s
+                <= 1.0):
+            raise ValueError("lockstep latency must be in [0, 1] s, got "
+                             f"{self.lockstep_latency_s!r}")
         if not (math.isfinite(self.mass_scale) and 0.2 <= self.mass_scale <= 5.0):
             raise ValueError(f"mass scale must be in [0.2, 5], got {self.mass_scale!r}")
         if self.sysid is not None and not 1 <= self.sysid <= 250:
@@ -123,6 +168,11 @@ class RunnerStats:
     slips: int = 0
     messages_handled: int = 0
     physics_wall_s: float = 0.0  #: wall time spent in the step batches
+    lock_points: int = 0  #: lockstep: estimates that waited for their setpoint
+    answers: int = 0  #: lockstep: lock points answered
+    lost_answers: int = 0  #: lockstep: lock points whose setpoint did not come in patience
+    held_wall_s: float = 0.0  #: lockstep: wall time the boot hold lasted
+    wait_wall_s: float = 0.0  #: lockstep: wall time spent waiting for answers
 
 
 class MockAutopilot:
@@ -185,6 +235,15 @@ class MockAutopilot:
         self._down = self.link.down if sc.link_down.active else None
         self._awaiting_contact = cfg.streams_on_contact
         self._contact_beat_s = 0.0  #: sim time of the next heartbeat while awaiting contact
+        self._lockstep = cfg.lockstep
+        #: lockstep: the peer streams setpoints (a setpoint came since the last lost answer)
+        self._engaged = False
+        self._lock_due: list[float] = []  #: lockstep: sim times of the lock points to wait at
+        self._last_stamp_s = -math.inf  #: the newest estimate sent on the onboard link
+        self._lock_open = False  #: a lock point's datagram is being filled
+        self._armed_once = False
+        self._holding = False  #: lockstep's boot hold: the radio's impairment waits too
+        self._datagram_max = LOCKSTEP_DATAGRAM_MAX_BYTES if cfg.lockstep else DATAGRAM_MAX_BYTES
 
     # -- life cycle ---------------------------------------------------------------------------
 
@@ -326,6 +385,12 @@ class MockAutopilot:
                 out["lint"] = {k: dict(v) for k, v in self.handlers.lint_findings.items()}
         out.update(sim_time_s=self.vehicle.t_s, steps=self.stats.steps, slips=self.stats.slips,
                    achieved_speed=self.achieved_speed, step_cost_us=self.step_cost_us)
+        if self._lockstep:
+            st = self.stats
+            out["lockstep"] = {"lock_points": st.lock_points, "answers": st.answers,
+                               "lost_answers": st.lost_answers,
+                               "held_wall_s": round(st.held_wall_s, 3),
+                               "wait_wall_s": round(st.wait_wall_s, 3)}
         if self.link.active:
             out["link"] = {name: {"offered": p.stats.offered, "delivered": p.stats.delivered,
                                   "loss_rate": p.stats.loss_rate,
@@ -337,20 +402,25 @@ class MockAutopilot:
 
     # -- the loop -----------------------------------------------------------------------------
 
-    def _drain_input(self) -> None:
+    def _drain_input(self) -> bool:
+        """Handle everything waiting on every link; True if a setpoint came on the onboard
+        link (lockstep engages on it)."""
         assert self.endpoint is not None and self.handlers is not None
         up = self._up
+        setpoint = False
         for link in self.links:
             ep = link.endpoint
             while (msg := ep.recv_nowait()) is not None:
                 if ep is self.endpoint:
                     self._awaiting_contact = False
+                    setpoint = setpoint or msg.get_type() in ANSWERS
                 if up is not None and ep is self.endpoint:  # the radio: lost, late, doubled
                     up.push(msg, self.vehicle.t_s)  # or reordered on the way in
                     continue
                 self._handle(msg, link)
         if up is not None:
             self._deliver_up()
+        return setpoint
 
     def _handle(self, msg: Any, link: _Link) -> None:
         """Forward what is not for the mock alone to the other links (PX4 -f), then act on it
@@ -386,8 +456,142 @@ class MockAutopilot:
 
     def _deliver_down(self) -> None:
         assert self._down is not None
-        for frame in self._down.pop_due(self.vehicle.t_s):
+        t_s = self.vehicle.t_s
+        for frame in self._down.pop_due(t_s):
             self._queue_frame(self.links[0], frame)
+            if self._lockstep:
+                self._estimate_out(frame)  # the estimate leaves the radio now
+
+    # -- lockstep -----------------------------------------------------------------------------
+
+    def _lock_message(self) -> str:
+        """The estimate the peer answers: ODOMETRY where it is streamed on the onboard link
+        (what a PX4 offboard client flies on), else LOCAL_POSITION_NED."""
+        on = self.links[0].streams.rate_hz(_ODOMETRY_ID) > 0.0
+        return "ODOMETRY" if on else "LOCAL_POSITION_NED"
+
+    def _lock_wanted(self) -> bool:
+        """The peer owes a setpoint for each estimate: the vehicle in OFFBOARD, or disarmed
+        before its first arming (the prestream PX4 asks for before OFFBOARD)."""
+        v = self.vehicle
+        if v.armed:
+            self._armed_once = True
+            return v.nav_state == Px4Mode.OFFBOARD
+        return not self._armed_once
+
+    def _estimate_out(self, frame: bytes) -> None:
+        """A frame queued on the onboard link: an estimate newer than any sent before makes
+        its datagram a lock point while engaged. The peer answers each datagram with a new
+        estimate once (from its newest estimate: not a repeat, not an older one the radio
+        reordered); its setpoint is waited for at now + latency, when the datagram leaves."""
+        stamp_s = _estimate_time_s(frame, self._lock_message())
+        if stamp_s is None or stamp_s <= self._last_stamp_s:
+            return
+        self._last_stamp_s = stamp_s
+        if self._engaged and not self._lock_open and self._lock_wanted():
+            self._lock_open = True  # until the datagram leaves
+            self._lock_due.append(self.vehicle.t_s + self.config.lockstep_latency_s)
+            self.stats.lock_points += 1
+
+    def _take(self, msg: Any, link: _Link) -> bool:
+        """Handle one message as it comes in (through the radio on the onboard link); True if
+        it is a setpoint (the answer to a lock point)."""
+        answer = link is self.links[0] and msg.get_type() in ANSWERS
+        if link is self.links[0]:
+            self._awaiting_contact = False
+            if self._up is not None and not self._holding:
+                self._up.push(msg, self.vehicle.t_s)
+                self._deliver_up()
+                return answer
+        self._handle(msg, link)
+        return answer
+
+    def _drain_others(self) -> None:
+        for link in self.links[1:]:
+            while (msg := link.endpoint.recv_nowait()) is not None:
+                self._take(msg, link)
+
+    async def _answer(self) -> bool:
+        """At a lock point: handle the onboard link's input in arrival order up to the next
+        setpoint, waiting for it within the patience. False: none came (lost), or the vehicle
+        no longer wants one (it left OFFBOARD while the input was handled)."""
+        assert self.endpoint is not None
+        ep, primary = self.endpoint, self.links[0]
+        clock = time.perf_counter
+        start = clock()
+        self._drain_others()
+        try:
+            while True:
+                msg = ep.recv_nowait()
+                if msg is None:
+                    self._flush_gcs()
+                    remaining = start + self.config.lockstep_patience_s - clock()
+                    if remaining <= 0.0:
+                        return False
+                    try:
+                        msg = await ep.recv(remaining)
+                    except TimeoutError:
+                        return False
+                    if msg is None:  # closed
+                        return False
+                if self._take(msg, primary):
+                    return True
+                if not self._lock_wanted():
+                    return False
+        finally:
+            self.stats.wait_wall_s += clock() - start
+
+    def _flush_gcs(self) -> None:
+        """The other links are not lockstepped: their replies go out at once."""
+        for link in self.links[1:]:
+            self._flush_link(link)
+
+    async def _hold(self) -> None:
+        """Lockstep's boot: the clock stays at its start until the peer's first setpoint, an
+        arming, or the patience after the peer's last request (a client that sends no
+        setpoint). Meanwhile the heartbeat goes out every wall second, and one message of each
+        stream at the first contact; the radio's loss and latency start with the clock."""
+        assert self.endpoint is not None
+        ep, primary = self.endpoint, self.links[0]
+        clock = time.perf_counter
+        start = last_request = next_beat = clock()
+        contact = False
+        patience = self.config.lockstep_patience_s
+        self._holding = True
+        try:
+            while True:
+                now = clock()
+                if now >= next_beat:
+                    next_beat = now + 1.0
+                    for link in self.links:
+                        self._send_on(link, self.telemetry.heartbeat())
+                self._drain_others()
+                msg = ep.recv_nowait()
+                if msg is None:
+                    self._flush()
+                    if self._engaged or self.vehicle.armed or (
+                            contact and now - last_request > patience):
+                        return
+                    wake = min(next_beat, last_request + patience + 1e-3) if contact \
+                        else next_beat
+                    try:
+                        msg = await ep.recv(max(wake - clock(), 1e-4))
+                    except TimeoutError:
+                        continue
+                    if msg is None:  # closed
+                        return
+                if not contact:
+                    contact = True
+                    for link in self.links:
+                        for m in link.streams.snapshot(self.vehicle.t_s):
+                            self._send_on(link, m)
+                if msg.get_type() not in _SETUP_IDLE:
+                    last_request = clock()
+                if self._take(msg, primary):
+                    self._engaged = True
+        finally:
+            self._holding = False
+            self.stats.held_wall_s = clock() - start
 
     def _apply_params(self) -> None:
         if self.params.version != self._gains_version:
@@ -412,7 +616,9 @@ class MockAutopilot:
         frame = ep.encode(msg)
         if ep.tlog is not None:
             ep.tlog.write(frame)
-        if self._down is not None and ep is self.endpoint:  # the radio on the way out
+        if self._lockstep and ep is self.endpoint and self._down is None:
+            self._estimate_out(frame)
+        if self._down is not None and ep is self.endpoint and not self._holding:  # the radio
             self._down.push(frame, self.vehicle.t_s)
             if self._down.next_release_s <= self.vehicle.t_s:
                 self._deliver_down()
@@ -420,7 +626,7 @@ class MockAutopilot:
         self._queue_frame(link, frame)
 
     def _queue_frame(self, link: _Link, frame: bytes) -> None:
-        if len(link.out) + len(frame) > DATAGRAM_MAX_BYTES:
+        if len(link.out) + len(frame) > self._datagram_max:
             self._flush_link(link)
         link.out += frame
         link.count += 1
@@ -452,6 +658,8 @@ class MockAutopilot:
         ep = link.endpoint
         if not link.out:
             return
+        if ep is self.endpoint:
+            self._lock_open = False  # the lock point's datagram is out
         if ep.send_raw(bytes(link.out)):
             ep.stats.sent += link.count
         else:
@@ -461,6 +669,7 @@ class MockAutopilot:
 
     async def _run(self) -> None:
         speed = self.config.speed
+        paced = math.isfinite(speed)
         vehicle, tel, stats = self.vehicle, self.telemetry, self.stats
         clock = time.perf_counter
         links = self.links
@@ -470,30 +679,64 @@ class MockAutopilot:
         else:
             def next_due() -> float:
                 return min(link.streams.next_due_s for link in links)
-        self._wall_start = wall0 = clock()
-        self._sim_start = sim0 = vehicle.t_s
+        self._wall_start = clock()
+        self._sim_start = vehicle.t_s
         self._send_streams(vehicle.t_s)  # PX4 streams from boot
         self._flush()
+        if self._lockstep:
+            await self._hold()
+        wall0, sim0 = clock(), vehicle.t_s  #: the pacing's origin
+        lock_due = self._lock_due
         while True:
-            self._drain_input()
+            if vehicle.armed:
+                self._armed_once = True
+            if self._engaged and not self._lock_wanted():  # out of OFFBOARD: nothing owed
+                self._engaged = False
+                lock_due.clear()
+            locked = self._engaged  # lockstep, and the peer streams setpoints
+            if locked and lock_due and vehicle.t_s >= lock_due[0] - 1e-9:
+                del lock_due[0]
+                if await self._answer():
+                    stats.answers += 1
+                else:  # lost, or the vehicle left OFFBOARD meanwhile: let go
+                    if self._lock_wanted():
+                        stats.lost_answers += 1
+                    self._engaged = False
+                    lock_due.clear()
+            elif not locked:
+                if self._drain_input() and self._lockstep and self._lock_wanted():
+                    self._engaged = True
             self._apply_params()
             self._send_all(tel.statustexts())
             self._send_all(tel.mission_status())
-            self._flush()
+            if not self._engaged:
+                self._flush()
             now = clock()
-            behind_s = sim0 + (now - wall0) * speed - vehicle.t_s
-            if behind_s < STEP_S:
-                await asyncio.sleep(max((STEP_S - behind_s) / speed, 0.0005))
-                continue
-            if behind_s > MAX_LAG_WALL_S * speed:  # cannot keep up: slip the clock
-                stats.slips += 1
-                wall0, sim0 = now, vehicle.t_s
-                behind_s = STEP_S
-            n = min(int(behind_s / STEP_S + 1e-9), MAX_BATCH_STEPS)
+            if paced:
+                behind_s = sim0 + (now - wall0) * speed - vehicle.t_s
+                if behind_s < STEP_S:
+                    await asyncio.sleep(max((STEP_S - behind_s) / speed, 0.0005))
+                    continue
+                if behind_s > MAX_LAG_WALL_S * speed:  # cannot keep up (or waited): no burst
+                    if not self._lockstep:
+                        stats.slips += 1
+                    wall0, sim0 = now, vehicle.t_s
+                    behind_s = STEP_S
+                n = min(int(behind_s / STEP_S + 1e-9), MAX_BATCH_STEPS)
+            else:
+                n = MAX_BATCH_STEPS
+            if self._engaged:  # to the lock point, however far (its estimate ends the batch)
+                n = (max(int(math.ceil((lock_due[0] - vehicle.t_s) / STEP_S - 1e-9)), 1)
+                     if lock_due else max(n, LOCKSTEP_BATCH_STEPS if not paced else n))
             t0 = clock()
             up, down = self._up, self._down
-            for _ in range(n):
+            k = 0
+            # a lock point that opens during the batch extends it to its time: its datagram
+            # leaves whole then, with every estimate released meanwhile, never split in two
+            # (two datagrams read in one burst get one answer, from the newer)
+            while k < n or lock_due:
                 vehicle.step(STEP_S)
+                k += 1
                 if vehicle.outbox:
                     self._send_all(tel.statustexts())
                 if vehicle.t_s >= next_due():
@@ -502,8 +745,25 @@ class MockAutopilot:
                     self._deliver_up()
                 if down is not None and down.next_release_s <= vehicle.t_s:
                     self._deliver_down()
+                if lock_due and vehicle.t_s >= lock_due[0] - 1e-9:
+                    break  # a lock point: its estimate and the replies go out together
             self._flush()
             stats.physics_wall_s += clock() - t0
-            stats.steps += n
+            stats.steps += k
             stats.batches += 1
-            await asyncio.sleep(0)
+            if not (self._engaged and lock_due):  # (a lock point's wait yields anyway)
+                await asyncio.sleep(0)
+
+
+def _estimate_time_s(frame: bytes, kind: str) -> float | None:
+    """The time of a ``kind`` frame, ODOMETRY (time_usec) or LOCAL_POSITION_NED (time_boot_ms),
+    None for any other frame (MAVLink 2: the payload starts after a 10-byte header, and its
+    leading fields are never truncated)."""
+    if len(frame) < 14 or frame[0] != 0xFD:
+        return None
+    msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+    if kind == "ODOMETRY" and msg_id == _ODOMETRY_ID and len(frame) >= 18:
+        return int.from_bytes(frame[10:18], "little") * 1e-6
+    if kind == "LOCAL_POSITION_NED" and msg_id == _LOCAL_POSITION_NED_ID:
+        return int.from_bytes(frame[10:14], "little") * 1e-3
+    return None

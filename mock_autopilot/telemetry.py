@@ -147,6 +147,14 @@ class Streams:
         stream = self.streams.get(msg_id)
         return 0.0 if stream is None or stream.interval_s is None else 1.0 / stream.interval_s
 
+    def snapshot(self, t_s: float) -> list[Any]:
+        """One message of every stream on the link at t_s, the schedules unchanged (a
+        lockstepped mock's boot hold answers a first contact with them)."""
+        tel = self.telemetry
+        out = [tel._builders[st.msg_id](tel.vehicle.state, t_s)
+               for st in self.streams.values() if st.interval_s is not None]
+        return [m for m in out if m is not None]
+
     def due(self, t_s: float) -> list[Any]:
         """The messages due at sim time t_s (at most one per stream per call)."""
         out: list[Any] = []

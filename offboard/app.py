@@ -99,10 +99,14 @@ FLIGHT_PHASES = ("takeoff", "track", "hold")
 CONTROL_PHASES = FLIGHT_PHASES + ("land",)
 MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
-#: On the ground, for a disarm at the end of LAND: every estimate since the last armed heartbeat
-#: within this height of the take-off point and below this vertical speed. PX4's land detector
-#: asks for less than LNDMC_Z_VEL_MAX (0.5 m/s) of vertical speed; the height tolerance leaves
-#: an estimate's vertical drift over a flight (a barometer: decimetres).
+#: On the ground, for a disarm at the end of LAND: the land detector said ON_GROUND while the
+#: vehicle was still armed (at the last armed heartbeat), and every estimate since that heartbeat
+#: is within this height of the estimate at it and below this vertical speed. PX4's land detector
+#: asks for less than LNDMC_Z_VEL_MAX (0.5 m/s) of vertical speed. The height is taken over the
+#: window, not from the take-off point: an estimate's vertical drift over a flight (GPS: up to a
+#: metre or more) must not turn a landing into a failure. Without EXTENDED_SYS_STATE (an autopilot
+#: that does not stream it), the window's first estimate must also be within this height of the
+#: take-off point.
 LANDED_MAX_HEIGHT_M = 1.0
 LANDED_MAX_VZ_M_S = 0.5
 #: A flight whose vehicle never climbed this share of the take-off height never left the ground.
@@ -110,7 +114,9 @@ LEFT_GROUND_SHARE = 0.5
 #: loop.degraded: the share of control periods the app must act on, free-running
 MIN_ACTED_SHARE = 0.95
 LANDING_TIMEOUT_WALL_S = 300.0  #: bound of the disarm wait even if telemetry stops
-CLOCK_WINDOW_S = 2.0  #: wall seconds of estimates over which the autopilot clock's rate is taken
+HEARTBEAT_PERIOD_S = 1.0  #: the app's heartbeat (autopilot seconds, ours without telemetry)
+#: autopilot seconds between two TIMESYNC requests (each sent with a setpoint: the link's delay)
+TIMESYNC_PERIOD_S = 0.2
 #: High-rate onboard-link streams the app never reads (PX4 defaults 50-100 Hz): stopped on our
 #: link so that decoding them does not delay the control loop.
 RESTORE_TIMEOUT_S = 10.0  #: wall bound of giving the stream rates back at the end
@@ -235,6 +241,9 @@ class Flight:
         self._armed_seen = False  #: the autopilot's heartbeat showed it armed
         self._armed_last = False  #: the armed state of the last heartbeat
         self._ground_window = False  #: on the ground at every estimate since the last armed beat
+        #: the window's height (ENU m): the estimate's at the last armed heartbeat in LAND
+        self._ground_ref_m = 0.0
+        self._detector_on_ground = False  #: the land detector's word at the last armed heartbeat
         self._max_height_m = 0.0  #: the highest the estimate went above the take-off point
         self._frd_reported = False
         self._pending_est: tuple[Estimate, int] | None = None  #: the burst's newest estimate
@@ -270,7 +279,9 @@ class Flight:
                           and config.setpoint != "position" else None)
         #: the autopilot's ATTITUDE_TARGET (what its controller commands): u and the setpoint
         self._att_target: tuple[tuple[float, ...], AttitudeSetpoint] | None = None
-        self._clock: deque[tuple[float, float]] = deque()  #: (wall s, autopilot s) samples
+        self._next_timesync_s = -math.inf  #: the autopilot time of the next TIMESYNC request
+        self._next_beat_s = -math.inf  #: the autopilot time of the next heartbeat
+        self._beat_wall_s = -math.inf  #: our time of the last heartbeat sent
         #: an identification flight: its excitation is added to the command while tracking
         self._sysid = config.trajectory if isinstance(config.trajectory, Sysid) else None
         self.gravity_m_s2 = config.vehicle.vehicle.gravity_m_s2
@@ -429,21 +440,29 @@ class Flight:
                           "over; the app stopped commanding" + said)
             return
         self._mode_last = s.mode if self._mode_watch else self._mode_last
-        if s.armed and self.phase == "land" and self.tracker.last is not None:
-            self._ground_window = self._on_ground(self.tracker.last)  # a new window
+        if s.armed and self.phase == "land" and self.tracker.last is not None:  # a new window
+            last = self.tracker.last
+            self._detector_on_ground = s.landed_state == MAV_LANDED_STATE_ON_GROUND
+            if s.landed_state in (MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR):
+                self._ground_ref_m = float(last.xs[S.Z])
+            else:  # no land detector heard: the take-off point's height is the reference
+                self._detector_on_ground = True
+                self._ground_ref_m = float(self.origin_enu_m[2])
+            self._ground_window = self._on_ground(last)
 
     def _on_ground(self, est: Estimate) -> bool:
-        """The estimate is at the take-off point's height and still (a landing's end)."""
-        height = est.xs[S.Z] - float(self.origin_enu_m[2])
+        """The estimate is at the window's height and still (a landing's end)."""
+        height = est.xs[S.Z] - self._ground_ref_m
         return abs(height) <= LANDED_MAX_HEIGHT_M and abs(est.xs[S.VZ]) <= LANDED_MAX_VZ_M_S
 
     def _judge_landing(self, said: str) -> None:
-        """The disarm that ends LAND: a landing only if every estimate since the last armed
-        heartbeat was on the ground (and the land detector does not say in air). PX4's land
-        detector says ON_GROUND once disarmed, so its word after the disarm proves nothing."""
+        """The disarm that ends LAND: a landing only if the land detector said ON_GROUND at the
+        last armed heartbeat and every estimate since was still, at its height (and the land
+        detector does not say in air now). PX4's land detector says ON_GROUND once disarmed, so
+        its word after the disarm proves nothing; before it, PX4 disarms only once landed."""
         last = self.tracker.last
         in_air = self.link.state.landed_state == MAV_LANDED_STATE_IN_AIR
-        if self._ground_window and not in_air:
+        if self._ground_window and self._detector_on_ground and not in_air:
             self._landed_seen = True
             return
         height = (float(last.xs[S.Z] - self.origin_enu_m[2]) if last is not None
@@ -454,22 +473,19 @@ class Flight:
 
     @property
     def loop_delay_s(self) -> float:
-        """The link's round trip on the autopilot's clock: TIMESYNC's round trip (our clock)
-        times the autopilot clock's rate (1 on hardware, N against a sped-up mock)."""
-        rtt = self.link.round_trip_s
-        clock = self._clock
-        if rtt is None or len(clock) < 2 or clock[-1][0] - clock[0][0] < 0.1:
-            return 0.0
-        rate = (clock[-1][1] - clock[0][1]) / (clock[-1][0] - clock[0][0])
-        return rtt * rate if math.isfinite(rate) and rate > 0.0 else 0.0
+        """The link's delay on the autopilot's clock: from an estimate's sample to the arrival
+        of the setpoint computed from it (TIMESYNC requests sent with the setpoints; 0 before
+        any is answered)."""
+        delay = self.link.delay_s
+        return delay if delay is not None else 0.0
 
     def _on_estimate(self, est: Estimate) -> None:
-        """Every estimate: the autopilot's clock, missed cycles, estimator resets."""
+        """Every estimate: the autopilot's clock, the heartbeat, missed cycles, estimator
+        resets."""
         self._last_est_wall = time.monotonic()
-        clock = self._clock
-        clock.append((self._last_est_wall, est.t_s))
-        while clock[-1][0] - clock[0][0] > CLOCK_WINDOW_S:
-            clock.popleft()
+        if est.t_s >= self._next_beat_s:
+            self._next_beat_s = est.t_s + HEARTBEAT_PERIOD_S
+            self._beat()
         st = self.stats
         period = self._missed_period_s
         if period is not None and st.last_t_s is not None and est.t_s - st.last_t_s > 1.5 * period:
@@ -592,6 +608,7 @@ class Flight:
         assert est.reset is not None
         jump_m, jump_psi = est.reset
         self.origin_enu_m = self.origin_enu_m + jump_m
+        self._ground_ref_m += float(jump_m[2])  # a landing's window moves with it too
         if self.reference is not None:
             self.reference = Shifted(self.reference, tuple(float(v) for v in jump_m), 0.0,
                                      jump_psi)
@@ -608,6 +625,7 @@ class Flight:
                 and math.isfinite(thrust)):
             self.abort("refused to send a non-finite setpoint")
             return
+        self._timesync(t_s)
         s = self.link.state
         self.ep.send(mavlink2.MAVLink_set_attitude_target_message(
             int(t_s * 1e3) & 0xFFFFFFFF, s.sysid, s.compid, sp.type_mask,
@@ -615,7 +633,15 @@ class Flight:
             float(thrust)))
         self.stats.setpoints_sent += 1
 
+    def _timesync(self, t_s: float) -> None:
+        """Every TIMESYNC_PERIOD_S of the autopilot's clock, a TIMESYNC request just before
+        the setpoint for the estimate of t_s: the link's delay (AutopilotLink.send_timesync)."""
+        if t_s >= self._next_timesync_s:
+            self._next_timesync_s = t_s + TIMESYNC_PERIOD_S
+            self.link.send_timesync(t_s)
+
     def _send_position(self, sp: PositionSetpoint, t_s: float) -> None:
+        self._timesync(t_s)
         s = self.link.state
         self.ep.send(mavlink2.MAVLink_set_position_target_local_ned_message(
             int(t_s * 1e3) & 0xFFFFFFFF, s.sysid, s.compid, mavlink2.MAV_FRAME_LOCAL_NED,
@@ -653,14 +679,18 @@ class Flight:
 
     # -- periodic tasks -----------------------------------------------------------------------
 
+    def _beat(self) -> None:
+        self.link.send_heartbeat()
+        self._beat_wall_s = time.monotonic()
+
     async def _heartbeat(self) -> None:
-        beat = 0
+        """The 1 Hz heartbeat: each second of the autopilot's clock with the estimate that
+        crosses it (_on_estimate: the same autopilot times whatever the speed of its clock
+        against ours), and each second of ours while its clock stops (no telemetry)."""
         while True:
-            if beat % 5 == 0:
-                self.link.send_heartbeat()
-            self.link.send_timesync()  # the link's round trip, for the delay compensation
-            beat += 1
-            await asyncio.sleep(0.2)  # 1 Hz heartbeat and 5 Hz TIMESYNC streams, not sequencing
+            if time.monotonic() - self._beat_wall_s >= HEARTBEAT_PERIOD_S:
+                self._beat()
+            await asyncio.sleep(0.25)  # the fallback's look at the stream, not sequencing
 
     async def _watchdog(self) -> None:
         while True:
@@ -695,12 +725,9 @@ class Flight:
         return -math.inf if last is None else last.t_s
 
     def _signing_hint(self) -> str:
+        """Why nothing may have got through the signing layer (unsigned, bad, replayed)."""
         sg = self.ep.signing
-        if sg is None or not (sg.counters.unsigned_rejected or sg.counters.bad_signature):
-            return ""
-        c = sg.counters
-        return (f" ({c.unsigned_rejected} unsigned and {c.bad_signature} badly signed messages "
-                "were rejected: does the autopilot sign, with this key?)")
+        return "" if sg is None else sg.rejection_hint()
 
     async def _connect(self) -> None:
         try:
@@ -771,18 +798,12 @@ class Flight:
         embedded mock's first messages wait in the socket while the app starts): judged at the
         control rate, each of those gaps would count as two missed cycles that never were.
 
-        The link's delay starts afresh too. While the app started, its loop was blocked and it
-        then read the telemetry queued meanwhile in one burst: those estimates give the
-        autopilot's clock a rate about 3 times its own, and the TIMESYNC answers of that time a
-        round trip 5-18 times the link's. Their product predicted the state up to the
-        predictor's 0.5 s limit ahead through take-off and into tracking (a thrust limit cycle,
-        errors of 0.08-0.29 m at --speed 40). So the clock's rate and the round trip are
-        measured from here on; until both are, the step acts on the estimate as it is."""
+        The link's delay starts afresh too: until its first TIMESYNC is answered, the step
+        acts on the estimate as it is."""
         self.telemetry_rate_hz = rate_hz
         self._missed_period_s = 1.0 / rate_hz
         self.stats.last_t_s = None
-        self._clock.clear()
-        self.link.forget_round_trips()
+        self.link.forget_delays()
 
     async def _pick_streamed_estimate(self) -> None:
         """On a shared link: change nothing, fly on what the autopilot streams (ODOMETRY, else
@@ -849,6 +870,9 @@ class Flight:
             return "pre-flight check passed"
         self._enter_phase("prestream")
         self.streaming = True
+        last = self.tracker.last  # the first setpoint at once, from the last estimate
+        if last is not None:
+            self._act(last, time.perf_counter_ns())
         n0 = self.stats.setpoints_sent
         await self._until(lambda: self.stats.setpoints_sent - n0 >= 10, "setpoint stream", 5.0)
         self._enter_phase("offboard")
@@ -937,7 +961,7 @@ class Flight:
     async def _land(self) -> None:
         """LAND, then wait for the disarm; the heartbeat judges it (PHASES["land"])."""
         self._enter_phase("land")
-        self._ground_window = False
+        self._ground_window = self._detector_on_ground = False
         await self._set_mode(Px4Mode.LAND, retries=5)
         self.streaming = False
         self.controller.reset()
@@ -1055,6 +1079,17 @@ class Flight:
                                f"({period_us:.0f} us on the wall clock)")
         return "; ".join(reasons) or None
 
+    def speed_achieved(self) -> float | None:
+        """The autopilot's clock over ours from take-off to the end of the hold (1 on a
+        vehicle; a mock's speed, whether its clock ran free or in lockstep), or None."""
+        st = self.stats
+        if st.flight_t0_s is None or st.flight_t1_s is None:
+            return None
+        wall_s = st.flight_wall1_s - st.flight_wall0_s
+        if not (math.isfinite(wall_s) and wall_s > 0.0):
+            return None
+        return round((st.flight_t1_s - st.flight_t0_s) / wall_s, 2)
+
     def hover_estimate(self) -> float | None:
         h = self.hover.estimate
         return None if h is None else round(h, 4)
@@ -1064,6 +1099,7 @@ class Flight:
         loop = {**latency_summary(self.log.record.latency_us, self.telemetry_rate_hz,
                                   st.missed, st.stale_skipped),
                 "flight_estimates": st.flight_estimates, "flight_acted": st.flight_acted,
+                "speed_achieved": self.speed_achieved(),
                 "gc_pauses": self._gc.count,
                 "gc_longest_pause_ms": round(self._gc.longest_ms, 3),
                 "gc_frozen_objects": gc.get_freeze_count()}

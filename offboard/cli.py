@@ -16,7 +16,7 @@ import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mavio.cliargs import floats, link_url, number
+from mavio.cliargs import floats, link_url, number, speed
 from offboard.link import OUR_COMPID, OUR_SYSID
 
 if TYPE_CHECKING:
@@ -127,8 +127,13 @@ def _parser() -> argparse.ArgumentParser:
     field.add_argument("--signing-link-id", type=number(0, 255, integer=True), default=0,
                        metavar="N", help="the signing link id (default 0)")
     mock = parser.add_argument_group("embedded mock (no --udp/--connect)")
-    mock.add_argument("--speed", type=number(0.0, 100.0, open_lo=True), default=1.0,
-                      metavar="N", help="simulated time N times faster (default 1)")
+    mock.add_argument("--speed", type=speed(1000.0), default=1.0, metavar="N|max",
+                      help="simulated time up to N times faster (default 1); max: as fast as "
+                      "the app and the mock go")
+    mock.add_argument("--no-lockstep", dest="lockstep", action="store_false",
+                      help="let the embedded mock's clock run free at --speed instead of "
+                      "waiting for each setpoint (its default lockstep makes the flight the "
+                      "same whatever the machine's load; docs/field.md)")
     mock.add_argument("--wind", type=floats(3, "E,N,U in m/s"), metavar="E,N,U")
     mock.add_argument("--mass-scale", type=number(0.2, 5.0), default=1.0, metavar="K",
                       help="the mock's mass / the vehicle file's (default 1)")
@@ -179,7 +184,7 @@ def _parser() -> argparse.ArgumentParser:
                       help="output directory (default: %(default)s)")
     cmp_.add_argument("--duration", type=number(0.0, 3600.0, open_lo=True), default=30.0,
                       metavar="S", help="seconds of tracking (default: %(default)s)")
-    cmp_.add_argument("--speed", type=number(0.0, 100.0, open_lo=True), default=10.0,
+    cmp_.add_argument("--speed", type=speed(1000.0), default=10.0,
                       metavar="N", help="the mock's speed (default: %(default)s)")
     cmp_.add_argument("--seed", type=number(0, 2 ** 32 - 1, integer=True), default=0,
                       metavar="N", help="the world's seed, the same for every controller")
@@ -691,13 +696,15 @@ async def _fly(args: argparse.Namespace, config: FlightConfig, log_dir: Path) ->
     mock_cm: Any = contextlib.nullcontext()
     if embedded:
         assert ep.local_address is not None
-        mock_cm = EmbeddedMock(ep.local_address[1], speed=args.speed, wind_enu_m_s=args.wind,
+        mock_cm = EmbeddedMock(ep.local_address[1], speed=args.speed, lockstep=args.lockstep,
+                               wind_enu_m_s=args.wind,
                                mass_scale=args.mass_scale, seed=args.seed, log_dir=log_dir,
                                vehicle=args.vehicle, scenario=args.scenario,
                                signing_key=args.signing_key, params=args.mock_params,
                                event_loop=args.event_loop)
         if args.verbose:
-            print(f"offboard: embedded mock autopilot (speed {args.speed:g}) sending to "
+            print(f"offboard: embedded mock autopilot (speed {args.speed:g}x"
+                  f"{', lockstep' if args.lockstep else ''}) sending to "
                   f"127.0.0.1:{ep.local_address[1]}", file=sys.stderr)
     try:
         async with mock_cm:
@@ -803,6 +810,7 @@ def _print_summary(s: dict[str, Any], log_dir: Path) -> None:
             ("loop latency p50/p99", f"{f(loop.get('latency_us_p50'))}/"
                                      f"{f(loop.get('latency_us_p99'))} us"),
             ("missed cycles", loop.get("missed")),
+            ("speed achieved", f(loop.get("speed_achieved"), "x")),
             ("stale estimates skipped", loop.get("stale_skipped")), ("outputs", str(log_dir))]
     width = max(len(k) for k, _ in rows)
     for key, value in rows:

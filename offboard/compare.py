@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import subprocess
 import sys
 import time
@@ -42,7 +43,8 @@ def flight_command(name: str, traj: str, scenario: str, seed: int, duration_s: f
                    speed: float, out: Path, extra: list[str]) -> list[str]:
     """The ``offboard`` command line that flies controller ``name``."""
     return ["offboard", "--traj", traj, "--scenario", scenario, "--seed", str(seed),
-            "--duration", f"{duration_s:g}", "--speed", f"{speed:g}", *CONTROLLERS[name],
+            "--duration", f"{duration_s:g}", "--speed", "max" if math.isinf(speed) else f"{speed:g}",
+            *CONTROLLERS[name],
             *extra, "--no-plot", "--log", str(out / name), "--summary",
             str(out / name / "summary.json")]
 
@@ -94,7 +96,7 @@ def run_compare(traj: str, scenario: str, controllers: list[str], out: Path, *,
         if progress is not None:
             progress(name, results[name])
     data = {"traj": traj, "scenario": scenario, "seed": seed, "duration_s": duration_s,
-            "speed": speed, "controllers": results, "commands": commands,
+            "speed": "max" if math.isinf(speed) else speed, "controllers": results, "commands": commands,
             "wall_time_s": round(time.perf_counter() - t0, 1)}
     (out / "compare.json").write_text(json.dumps(data, indent=2) + "\n", "utf-8")
     (out / "compare.md").write_text(markdown(data), "utf-8")

@@ -1,14 +1,16 @@
 """The embedded mock: the mock autopilot started as a separate process that talks MAVLink only.
 
 ``offboard`` with no --udp/--connect listens on a free loopback port and starts
-``python -m mock_autopilot --udp PORT`` to send to it, exactly as PX4 SITL would. The app never
-imports the mock; it only knows its command line.
+``python -m mock_autopilot --udp PORT --lockstep`` to send to it, exactly as PX4 SITL would
+(lockstep as SITL's simulator: its clock waits for each setpoint; ``--no-lockstep`` lets it run
+free). The app never imports the mock; it only knows its command line.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -17,7 +19,8 @@ from typing import Any
 class EmbeddedMock:
     """Start and stop a mock-autopilot subprocess sending to 127.0.0.1:port."""
 
-    def __init__(self, port: int, *, speed: float = 1.0, wind_enu_m_s: tuple[float, ...] | None = None,
+    def __init__(self, port: int, *, speed: float = 1.0, lockstep: bool = True,
+                 wind_enu_m_s: tuple[float, ...] | None = None,
                  mass_scale: float = 1.0, seed: int = 0, log_dir: Path | None = None,
                  vehicle: Path | None = None, scenario: str | None = None,
                  signing_key: Path | None = None, params: Path | None = None,
@@ -26,8 +29,10 @@ class EmbeddedMock:
         # designed (mock-autopilot --streams-on-contact would spare that, but a real autopilot
         # does not)
         self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
-                     "--speed", f"{speed:g}", "--mass-scale", f"{mass_scale:g}",
-                     "--seed", str(seed)]
+                     "--speed", "max" if math.isinf(speed) else f"{speed:g}",
+                     "--mass-scale", f"{mass_scale:g}", "--seed", str(seed)]
+        if lockstep:  # its clock waits for each setpoint: the same flight at any load
+            self.args.append("--lockstep")
         if wind_enu_m_s is not None:
             self.args += ["--wind", ",".join(f"{w:g}" for w in wind_enu_m_s)]
         if log_dir is not None:

@@ -18,7 +18,6 @@ import contextlib
 import ipaddress
 import math
 import statistics
-import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -32,7 +31,10 @@ from mavio import Endpoint, Px4Mode, decode_px4_mode
 OUR_SYSID, OUR_COMPID = 1, mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 #: Sends of one command (or parameter request) while no answer comes (a lossy radio; see command()).
 COMMAND_SENDS = 5
-#: TIMESYNC round trips kept for the median.
+#: A command's wait on the autopilot's clock is bounded by this many times as much of ours (its
+#: telemetry stopped: its clock with it).
+COMMAND_WALL_FACTOR = 5.0
+#: TIMESYNC delays kept for the median.
 TIMESYNC_WINDOW = 15
 #: Distinct foreign addresses remembered for the count (a flood of senders must not grow it).
 FOREIGN_SENDERS_MAX = 64
@@ -92,9 +94,15 @@ class AutopilotLink:
         self._params: dict[str, asyncio.Future[float]] = {}
         self._intervals: dict[int, asyncio.Future[int]] = {}
         self.heartbeat_event = asyncio.Event()
-        self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_WINDOW)
-        self._round_trips_ns: deque[int] = deque(maxlen=TIMESYNC_WINDOW)
-        self._round_trip_s: float | None = None  #: their median, kept as they come
+        #: the autopilot's clock: the time of its newest estimate (ODOMETRY, LOCAL_POSITION_NED),
+        #: None before any; clock_event is set at each
+        self.autopilot_time_s: float | None = None
+        self.clock_event = asyncio.Event()
+        #: TIMESYNC requests unanswered: our request id (ts1) -> the estimate time it goes with
+        self._timesync_sent: dict[int, float] = {}
+        self._timesync_id = 0
+        self._delays_s: deque[float] = deque(maxlen=TIMESYNC_WINDOW)
+        self._delay_s: float | None = None  #: their median, kept as they come
         #: where the autopilot's datagrams come from: the address a udpout link was opened to
         #: (when it names an IP), else the sender of the autopilot's first HEARTBEAT; None on a
         #: stream link (serial, TCP), which has one peer
@@ -151,6 +159,10 @@ class AutopilotLink:
             s.mode = decode_px4_mode(msg.custom_mode) if s.is_px4 else None
             s.heartbeats += 1
             self.heartbeat_event.set()
+        elif kind == "ODOMETRY":
+            self._clock(msg.time_usec * 1e-6)
+        elif kind == "LOCAL_POSITION_NED":
+            self._clock(msg.time_boot_ms * 1e-3)
         elif kind == "EXTENDED_SYS_STATE":
             self.state.landed_state = msg.landed_state
         elif kind == "STATUSTEXT":
@@ -165,15 +177,23 @@ class AutopilotLink:
             if fut3 is not None and not fut3.done():
                 fut3.set_result(int(msg.interval_us))
         elif kind == "TIMESYNC":
-            if msg.tc1 != 0 and msg.ts1 in self._timesync_sent:  # the reply to one of ours
-                self._timesync_sent.remove(msg.ts1)
-                self._round_trips_ns.append(time.monotonic_ns() - msg.ts1)
-                self._round_trip_s = float(statistics.median(self._round_trips_ns)) * 1e-9
+            t_est_s = self._timesync_sent.pop(msg.ts1, None) if msg.tc1 != 0 else None
+            if t_est_s is not None:  # the reply to one of ours: the autopilot's clock at it
+                delay = msg.tc1 * 1e-9 - t_est_s
+                if math.isfinite(delay) and 0.0 <= delay < 60.0:
+                    self._delays_s.append(delay)
+                    self._delay_s = float(statistics.median(self._delays_s))
         elif kind == "PARAM_VALUE":
             name = str(msg.param_id).rstrip("\x00")
             fut2 = self._params.get(name)
             if fut2 is not None and not fut2.done():
                 fut2.set_result(float(msg.param_value))
+
+    def _clock(self, t_s: float) -> None:
+        last = self.autopilot_time_s
+        if last is None or t_s > last:
+            self.autopilot_time_s = t_s
+            self.clock_event.set()
 
     def _for_us(self, ack: Any) -> bool:
         """An ACK addressed to us (target 0: an autopilot that does not fill the target)."""
@@ -207,24 +227,34 @@ class AutopilotLink:
 
     # -- outgoing -----------------------------------------------------------------------------
 
-    def send_timesync(self) -> None:
-        """A TIMESYNC request (tc1 = 0, ts1 = our clock); PX4 answers with its own time."""
-        ts1 = time.monotonic_ns()
-        self._timesync_sent.append(ts1)
+    def send_timesync(self, t_est_s: float) -> None:
+        """A TIMESYNC request sent just before the setpoint computed from the estimate of time
+        t_est_s (the autopilot's clock). PX4 answers a request (tc1 = 0) with its boot clock as
+        it handles it, in the same receive pass as the setpoint after it: tc1 - t_est_s is the
+        delay from the estimate's sample to the setpoint's arrival, all on the autopilot's clock
+        (its estimate's age, the link both ways and our step), whatever the speed of that
+        clock against ours. ts1 is our request's id."""
+        self._timesync_id += 1
+        ts1 = self._timesync_id
+        sent = self._timesync_sent
+        sent[ts1] = t_est_s
+        while len(sent) > TIMESYNC_WINDOW:  # unanswered (lost): forget the oldest
+            del sent[next(iter(sent))]
         self.ep.send(mavlink2.MAVLink_timesync_message(0, ts1))
 
-    def forget_round_trips(self) -> None:
-        """Drop the round trips measured so far, and the requests still unanswered (for a
-        caller whose loop was blocked while they were answered: they measured its start-up)."""
+    def forget_delays(self) -> None:
+        """Drop the delays measured so far and the requests still unanswered (for a caller whose
+        loop was blocked while they were answered: they measured its start-up)."""
         self._timesync_sent.clear()
-        self._round_trips_ns.clear()
-        self._round_trip_s = None
+        self._delays_s.clear()
+        self._delay_s = None
 
     @property
-    def round_trip_s(self) -> float | None:
-        """Median round trip of the recent TIMESYNC requests (our clock), None before any (kept
-        up to date as the answers come: the control step reads it every time)."""
-        return self._round_trip_s
+    def delay_s(self) -> float | None:
+        """Median delay of the recent TIMESYNC requests from their estimate's time to the
+        autopilot's answer, on the autopilot's clock; None before any (kept up to date as the
+        answers come: the control step reads it every time)."""
+        return self._delay_s
 
     def send_heartbeat(self) -> None:
         self.ep.send(mavlink2.MAVLink_heartbeat_message(
@@ -272,17 +302,31 @@ class AutopilotLink:
 
     async def _ack_or_done(self, fut: asyncio.Future[Any], timeout_s: float,
                            done: Any) -> Any:
-        """The COMMAND_ACK, or None once done() holds (re-checked on each heartbeat)."""
-        async with asyncio.timeout(timeout_s):
+        """The COMMAND_ACK, or None once done() holds (re-checked on each heartbeat).
+
+        The wait is timeout_s of the autopilot's clock once its estimates flow (as right on a
+        vehicle, whose clock is ours, and the same against a mock at any speed or in
+        lockstep: the re-send goes out at the same autopilot time), bounded by
+        COMMAND_WALL_FACTOR times as much of ours should its clock stop; before any estimate,
+        timeout_s of ours."""
+        t0 = self.autopilot_time_s
+        wall_s = timeout_s if t0 is None else COMMAND_WALL_FACTOR * timeout_s
+        async with asyncio.timeout(wall_s):
             while True:
                 if done is not None and done():
                     return None
+                now = self.autopilot_time_s
+                if t0 is not None and now is not None and now - t0 >= timeout_s:
+                    raise TimeoutError
                 self.heartbeat_event.clear()
+                self.clock_event.clear()
                 beat = asyncio.ensure_future(self.heartbeat_event.wait())
+                tick = asyncio.ensure_future(self.clock_event.wait())
                 try:
-                    await asyncio.wait({fut, beat}, return_when=asyncio.FIRST_COMPLETED)
+                    await asyncio.wait({fut, beat, tick}, return_when=asyncio.FIRST_COMPLETED)
                 finally:
                     beat.cancel()
+                    tick.cancel()
                 if fut.done():
                     return fut.result()
 

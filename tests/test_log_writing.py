@@ -431,12 +431,21 @@ def test_a_full_disk_is_reported_with_the_flights_outputs(tmp_path: Path) -> Non
     """The CSV on a full disk: the flight still flies, lands and writes its summary; the failed
     log is named in it and on stderr, and the exit code is 1 (no traceback)."""
     log = tmp_path / "log"
-    log.mkdir()
-    (log / "flight.csv").symlink_to("/dev/full")  # every write fails with ENOSPC
     summary = tmp_path / "s.json"
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run([sys.executable, "-m", "offboard", "--traj", "hover", "--duration", "2",
+    # the program as installed, its CSV opened on /dev/full (every write fails with ENOSPC); a
+    # folder holding a flight.csv already is refused, so the disk fills after the check
+    full_disk = (
+        "import sys, offboard.flightlog as fl\n"
+        "real = fl.open_new\n"
+        "def full(path, *a, **k):\n"
+        "    return open('/dev/full', 'w', newline='', encoding='utf-8', buffering=k.get("
+        "'buffering', -1)) if path.name == 'flight.csv' else real(path, *a, **k)\n"
+        "fl.open_new = full\n"
+        "from offboard.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n")
+    proc = subprocess.run([sys.executable, "-c", full_disk, "--traj", "hover", "--duration", "2",
                            "--speed", "10", "--log", str(log), "--summary", str(summary),
                            "--no-plot"], capture_output=True, text=True, timeout=240, env=env,
                           cwd=ROOT)

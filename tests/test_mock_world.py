@@ -267,7 +267,10 @@ def test_bad_scenarios_name_the_field(text: str, match: str) -> None:
 
 
 @pytest.mark.asyncio
-async def test_the_app_measures_the_links_round_trip_with_timesync() -> None:
+async def test_the_app_measures_the_links_delay_with_timesync() -> None:
+    """TIMESYNC sent with the estimate's time: the delay from the estimate's sample to the
+    answer, on the autopilot's clock. 50 ms each way of simulated time: at least 0.1 s, and
+    more only by the estimate's age and the app's own time (a speed-2 clock, whatever ours)."""
     link_params = ImpairmentParams(latency_s=0.05)
     app = await open_endpoint("udpin:127.0.0.1:0", source_system=1, source_component=191)
     assert app.local_address is not None
@@ -275,21 +278,24 @@ async def test_the_app_measures_the_links_round_trip_with_timesync() -> None:
                                     lock_peer=True, speed=2.0,
                                     scenario=Scenario(link_up=link_params, link_down=link_params)))
     link = AutopilotLink(app)
+    last_est_s: list[float] = []
     try:
         await mock.start()
 
         async def feed() -> None:
             async for msg in app:
                 link.feed(msg)
+                if msg.get_type() == "LOCAL_POSITION_NED":
+                    last_est_s.append(msg.time_boot_ms * 1e-3)
+                    if len(last_est_s) % 5 == 0:  # asked with the newest estimate's time
+                        link.send_timesync(last_est_s[-1])
 
         reader = asyncio.create_task(feed())
         await link.wait_heartbeat(20.0)
-        for _ in range(10):
-            link.send_timesync()
-            await asyncio.sleep(0.05)  # the request stream's period, not sequencing
-        await link.wait_for(lambda: link.round_trip_s is not None, 5.0, "a TIMESYNC reply")
-        # 50 ms each way of simulated time at speed 2: 50 ms of our clock
-        assert link.round_trip_s * 2.0 == pytest.approx(0.1, abs=0.03)
+        await link.wait_for(lambda: link.delay_s is not None and len(link._delays_s) >= 5, 10.0,
+                            "five TIMESYNC replies")
+        assert link.delay_s is not None
+        assert 0.1 - 1e-3 <= link.delay_s < 0.1 + 0.2
         reader.cancel()
     finally:
         await mock.stop()

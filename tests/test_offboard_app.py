@@ -142,35 +142,38 @@ async def test_missed_cycles_count_at_the_rate_set_not_before() -> None:
 
 @pytest.mark.asyncio
 async def test_the_links_delay_is_measured_afresh_once_the_streams_are_set() -> None:
-    """While the app starts, its loop is blocked: it then reads the telemetry queued meanwhile
-    in one burst (the autopilot's clock seems to run many times its rate) and TIMESYNC answers
-    that waited (a round trip many times the link's). Their product must not drive the delay
-    predictor once flying: both are measured afresh from the moment the streams are set."""
+    """While the app starts, its loop is blocked: TIMESYNC answers that waited meanwhile
+    measure its start-up, not the link. They must not drive the delay predictor once flying:
+    the delay is measured afresh from the moment the streams are set, and a request from
+    before that moment is not counted when its answer comes after it."""
     ep = await open_endpoint("udpin:127.0.0.1:0", source_system=245, source_component=190)
     try:
         flight = Flight(ep, FlightConfig(trajectory=Hover(), vehicle=default_vehicle()),
                         FlightLog(None))
-        # what start-up leaves: 10 s of the autopilot's clock read in 0.2 s, a 20 ms round trip
-        flight._clock.extend([(100.0, 0.0), (100.2, 10.0)])
-        flight.link._round_trips_ns.append(20_000_000)
-        flight.link._round_trip_s = 0.02
-        assert flight.loop_delay_s == pytest.approx(1.0)  # 0.02 s x a clock at 50x
-        flight.link.state.sysid, flight.link.state.compid = 1, 1
+        link = flight.link
+        link.state.sysid, link.state.compid = 1, 1
 
-        def reply_to_last_request() -> Any:
-            reply = M.MAVLink_timesync_message(1, flight.link._timesync_sent[-1])
-            reply._header.srcSystem, reply._header.srcComponent = 1, 1
-            return reply
-        flight.link.send_timesync()  # asked during start-up, answered after the reset
-        late = reply_to_last_request()
+        def reply(ts1: int, tc1_s: float) -> Any:
+            msg = M.MAVLink_timesync_message(int(tc1_s * 1e9), ts1)
+            msg._header.srcSystem, msg._header.srcComponent = 1, 1
+            return msg
+
+        link.send_timesync(10.0)  # asked for the estimate of t = 10 s during start-up
+        early = max(link._timesync_sent)
+        link.feed(reply(early, 10.9))  # a start-up's 0.9 s
+        assert flight.loop_delay_s == pytest.approx(0.9)
+        link.send_timesync(11.0)
+        late = reply(max(link._timesync_sent), 11.6)
         flight._stream_rate_known(100.0)
         assert flight.loop_delay_s == 0.0  # until measured again: act on the estimate as it is
-        assert not flight._clock and flight.link.round_trip_s is None
-        flight.link.feed(late)
-        assert flight.link.round_trip_s is None  # its round trip measured the start-up
-        flight.link.send_timesync()  # asked and answered after the reset: measured
-        flight.link.feed(reply_to_last_request())
-        assert flight.link.round_trip_s is not None and flight.link.round_trip_s < 1.0
+        link.feed(late)
+        assert link.delay_s is None  # asked before the reset: it measured the start-up
+        link.send_timesync(12.0)  # asked and answered after the reset: measured
+        ask = max(link._timesync_sent)
+        link.feed(reply(ask, 12.02))
+        assert flight.loop_delay_s == pytest.approx(0.02)
+        link.feed(reply(ask, 12.5))  # the same answer twice: counted once
+        assert flight.loop_delay_s == pytest.approx(0.02)
     finally:
         ep.close()
 

@@ -216,13 +216,14 @@ def test_before_offboard_is_seen_no_mode_is_judged() -> None:
 
 
 def landing(f: Flight, heights: list[float], *, landed_state: int = 1,
-            vz: float = 0.0) -> None:
-    """In LAND: an armed heartbeat, estimates at these heights, a disarm."""
+            vz: float = 0.0, detector: int = 1) -> None:
+    """In LAND: an armed heartbeat (the land detector saying ``detector``), estimates at these
+    heights, a disarm (the land detector then saying ``landed_state``)."""
     f.phase = "land"
     f._modes_requested.add(Px4Mode.LAND)
     f._ground_window = False
     f.tracker.last = estimate(5.0, z=heights[0] + float(f.origin_enu_m[2]), vz=vz)
-    beat(f, armed=True, mode=Px4Mode.LAND)
+    beat(f, armed=True, mode=Px4Mode.LAND, landed_state=detector)
     for i, h in enumerate(heights[1:]):
         est = estimate(5.1 + 0.1 * i, z=h + float(f.origin_enu_m[2]), vz=vz)
         f.tracker.last = est
@@ -238,15 +239,42 @@ def test_a_disarm_on_the_ground_ends_land_as_a_landing() -> None:
 
 
 def test_a_disarm_high_or_after_a_climb_in_land_is_a_failure() -> None:
-    f = airborne("track")
+    f = airborne("track")  # in the air at the last armed heartbeat, still: a kill switch
     f.origin_enu_m = np.array([0.0, 0.0, 50.0])
-    landing(f, [5.0, 5.0])
+    landing(f, [5.0, 5.0], detector=2)
     assert not f._landed_seen
     released(f, "disarmed during LAND", "5.0 m above the take-off point")
     g = airborne("track")  # on the ground at the armed heartbeat, then 3 m up before the disarm
     landing(g, [0.0, 3.0, 0.0])
     assert not g._landed_seen
     released(g, "before it was seen on the ground")
+    h = airborne("track")  # on the ground by the detector's word, but descending at 0.7 m/s
+    landing(h, [2.0, 1.9, 1.8], vz=-0.7)
+    assert not h._landed_seen
+    released(h, "before it was seen on the ground")
+
+
+def test_a_landing_is_judged_on_its_window_not_on_a_drifted_take_off_height() -> None:
+    """An estimate that drifted 1.8 m down over the flight (GPS) still lands: still, at one
+    height, the land detector ON_GROUND while armed."""
+    f = airborne("track")
+    f.origin_enu_m = np.array([0.0, 0.0, 20.0])
+    landing(f, [-1.8, -1.85, -1.75, -1.8])
+    assert f._landed_seen and f._abort is None
+
+
+def test_without_the_land_detector_the_take_off_height_decides() -> None:
+    """An autopilot that streams no EXTENDED_SYS_STATE (landed state undefined): the window is
+    judged against the take-off point's height."""
+    f = airborne("track")
+    f.origin_enu_m = np.array([0.0, 0.0, 20.0])
+    landing(f, [0.1, 0.0, -0.1], detector=0, landed_state=0)
+    assert f._landed_seen and f._abort is None
+    g = airborne("track")
+    g.origin_enu_m = np.array([0.0, 0.0, 20.0])
+    landing(g, [5.0, 5.0], detector=0, landed_state=0)
+    assert not g._landed_seen
+    released(g, "disarmed during LAND")
 
 
 def test_a_disarm_while_the_land_detector_says_in_air_is_a_failure() -> None:
@@ -278,7 +306,7 @@ def test_each_armed_heartbeat_in_land_opens_a_new_window() -> None:
 def test_on_the_ground_is_within_a_metre_and_half_a_metre_per_second(
         z: float, vz: float, on_ground: bool) -> None:
     f = flight()
-    f.origin_enu_m = np.array([10.0, 10.0, 40.0])
+    f._ground_ref_m = 40.0  # the window's height
     assert f._on_ground(estimate(z=40.0 + z, vz=vz)) is on_ground
 
 
@@ -534,7 +562,8 @@ def test_a_setpoint_goes_out_whole_to_the_autopilot() -> None:
     sent = Sent(f)
     q = (0.9, 0.1, -0.2, 0.3)
     f._send(AttitudeSetpoint(0b111, q, (0.4, -0.5, 0.6), 0.55), 4294967.2961)
-    (m,) = sent.msgs
+    sync, m = sent.msgs  # the link's delay asked just before the setpoint (TIMESYNC_PERIOD_S)
+    assert sync.get_type() == "TIMESYNC" and sync.tc1 == 0
     assert m.get_type() == "SET_ATTITUDE_TARGET"
     assert (m.target_system, m.target_component, m.type_mask) == (7, 9, 0b111)
     assert m.time_boot_ms == int(4294967.2961 * 1e3) & 0xFFFFFFFF == 0  # wraps at 2^32 ms

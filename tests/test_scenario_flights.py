@@ -81,4 +81,6 @@ def test_the_app_reports_its_mocks_refusal_with_exit_2(tmp_path: Path) -> None:
     proc = run("offboard", ["--scenario", str(bad), "--duration", "5", "--speed", "10",
                             "--log", str(tmp_path / "log"), "--no-plot"], timeout_s=60.0)
     assert proc.returncode == 2
-    assert "refused its arguments" in proc.stderr and "lag_s" in proc.stderr
+    # the app checks the scenario as the mock will, before anything starts
+    assert "argument --scenario" in proc.stderr and "lag_s" in proc.stderr, proc.stderr
+    assert not (tmp_path / "log").exists()
