@@ -32,6 +32,7 @@ import asyncio
 import contextlib
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -243,6 +244,9 @@ class MockAutopilot:
         self._lock_open = False  #: a lock point's datagram is being filled
         self._armed_once = False
         self._holding = False  #: lockstep's boot hold: the radio's impairment waits too
+        #: lockstep: onboard input read at a lock point but left for the next one
+        self._held_input: deque[Any] = deque()
+        self._answer_at = -1
         self._datagram_max = LOCKSTEP_DATAGRAM_MAX_BYTES if cfg.lockstep else DATAGRAM_MAX_BYTES
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -292,12 +296,14 @@ class MockAutopilot:
     async def stop(self) -> None:
         """Stop the loop and close the link; re-raises a failure of the loop."""
         task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-        for link in self.links:
-            link.endpoint.close()
+        try:
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+        finally:  # a failed loop's links are closed too
+            for link in self.links:
+                link.endpoint.close()
 
     async def wait(self) -> None:
         """Until the loop ends (it ends only on failure or stop())."""
@@ -410,7 +416,8 @@ class MockAutopilot:
         setpoint = False
         for link in self.links:
             ep = link.endpoint
-            while (msg := ep.recv_nowait()) is not None:
+            while (msg := (self._next_input() if ep is self.endpoint
+                           else ep.recv_nowait())) is not None:
                 if ep is self.endpoint:
                     self._awaiting_contact = False
                     setpoint = setpoint or msg.get_type() in ANSWERS
@@ -511,18 +518,42 @@ class MockAutopilot:
             while (msg := link.endpoint.recv_nowait()) is not None:
                 self._take(msg, link)
 
+    def _next_input(self) -> Any:
+        """The onboard link's next message: those a lock point left for the next first."""
+        held = self._held_input
+        if held:
+            return held.popleft()
+        assert self.endpoint is not None
+        return self.endpoint.recv_nowait()
+
+    def _upto_last_answer(self) -> None:
+        """Of the onboard input waiting now, keep what follows its last setpoint for the next
+        lock point. A peer that answers once per estimate (the offboard app) is handled up to
+        its answer as if read one by one; one that sends setpoints at a rate of its own (a
+        MAVSDK offboard plugin, several per estimate) has its backlog handled at once, so its
+        commands are never starved behind setpoints."""
+        assert self.endpoint is not None
+        held = self._held_input
+        while (msg := self.endpoint.recv_nowait()) is not None:
+            held.append(msg)
+        self._answer_at = max((i for i, m in enumerate(held) if m.get_type() in ANSWERS),
+                              default=-1)
+
     async def _answer(self) -> bool:
-        """At a lock point: handle the onboard link's input in arrival order up to the next
-        setpoint, waiting for it within the patience. False: none came (lost), or the vehicle
-        no longer wants one (it left OFFBOARD while the input was handled)."""
+        """At a lock point: handle the onboard link's input in arrival order up to the last
+        setpoint waiting now, or up to the next one to come, waiting for it within the
+        patience. False: none came (lost), or the vehicle no longer wants one (it left
+        OFFBOARD while the input was handled)."""
         assert self.endpoint is not None
         ep, primary = self.endpoint, self.links[0]
         clock = time.perf_counter
         start = clock()
         self._drain_others()
+        self._upto_last_answer()
+        skip = self._answer_at  # setpoints before the last one waiting do not end the wait
         try:
             while True:
-                msg = ep.recv_nowait()
+                msg = self._next_input()
                 if msg is None:
                     self._flush_gcs()
                     remaining = start + self.config.lockstep_patience_s - clock()
@@ -534,8 +565,9 @@ class MockAutopilot:
                         return False
                     if msg is None:  # closed
                         return False
-                if self._take(msg, primary):
+                if self._take(msg, primary) and skip <= 0:
                     return True
+                skip -= 1
                 if not self._lock_wanted():
                     return False
         finally:

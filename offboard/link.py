@@ -31,9 +31,6 @@ from mavio import Endpoint, Px4Mode, decode_px4_mode
 OUR_SYSID, OUR_COMPID = 1, mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 #: Sends of one command (or parameter request) while no answer comes (a lossy radio; see command()).
 COMMAND_SENDS = 5
-#: A command's wait on the autopilot's clock is bounded by this many times as much of ours (its
-#: telemetry stopped: its clock with it).
-COMMAND_WALL_FACTOR = 5.0
 #: TIMESYNC delays kept for the median.
 TIMESYNC_WINDOW = 15
 #: Distinct foreign addresses remembered for the count (a flood of senders must not grow it).
@@ -306,29 +303,34 @@ class AutopilotLink:
 
         The wait is timeout_s of the autopilot's clock once its estimates flow (as right on a
         vehicle, whose clock is ours, and the same against a mock at any speed or in
-        lockstep: the re-send goes out at the same autopilot time), bounded by
-        COMMAND_WALL_FACTOR times as much of ours should its clock stop; before any estimate,
-        timeout_s of ours."""
+        lockstep: the re-send goes out at the same autopilot time), or timeout_s of ours in
+        which its clock did not move (its telemetry stopped, or none yet)."""
+        loop = asyncio.get_running_loop()
         t0 = self.autopilot_time_s
-        wall_s = timeout_s if t0 is None else COMMAND_WALL_FACTOR * timeout_s
-        async with asyncio.timeout(wall_s):
-            while True:
-                if done is not None and done():
-                    return None
-                now = self.autopilot_time_s
-                if t0 is not None and now is not None and now - t0 >= timeout_s:
-                    raise TimeoutError
-                self.heartbeat_event.clear()
-                self.clock_event.clear()
-                beat = asyncio.ensure_future(self.heartbeat_event.wait())
-                tick = asyncio.ensure_future(self.clock_event.wait())
-                try:
-                    await asyncio.wait({fut, beat, tick}, return_when=asyncio.FIRST_COMPLETED)
-                finally:
-                    beat.cancel()
-                    tick.cancel()
-                if fut.done():
-                    return fut.result()
+        wall_end = loop.time() + timeout_s
+        while True:
+            if done is not None and done():
+                return None
+            now = self.autopilot_time_s
+            if t0 is not None and now is not None and now - t0 >= timeout_s:
+                raise TimeoutError
+            remaining = wall_end - loop.time()
+            if remaining <= 0.0:
+                raise TimeoutError
+            self.heartbeat_event.clear()
+            self.clock_event.clear()
+            beat = asyncio.ensure_future(self.heartbeat_event.wait())
+            tick = asyncio.ensure_future(self.clock_event.wait())
+            try:
+                await asyncio.wait({fut, beat, tick}, timeout=remaining,
+                                   return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                beat.cancel()
+                tick.cancel()
+            if fut.done():
+                return fut.result()
+            if t0 is not None and self.autopilot_time_s != now:  # its clock moved: ours waits
+                wall_end = loop.time() + timeout_s
 
     async def set_mode(self, mode: Px4Mode, *, retries: int = 3) -> None:
         """DO_SET_MODE (base_mode custom-enabled, main, sub)."""

@@ -370,8 +370,10 @@ async def test_acks_for_another_client_are_not_ours(tmp_path: Path) -> None:
 async def test_a_burst_of_late_telemetry_is_answered_from_its_newest_estimate(
         tmp_path: Path) -> None:
     """A radio that buffers through a fade, or a companion computer that stalls, hands the app
-    many estimates at once: one setpoint, from the newest, not a queue of stale ones."""
-    async with Harness(tmp_path, trajectory=Helix(), duration_s=10.0) as h:
+    many estimates at once: one setpoint, from the newest, not a queue of stale ones. (The
+    field's free-running clock: a lockstepped one would wait for the held estimates' answer.)"""
+    async with Harness(tmp_path, mock={"lockstep": False, "speed": 5.0}, trajectory=Helix(),
+                       duration_s=10.0) as h:
         await h.until(lambda: h.flight.phase == "track")
         held: list[tuple[bytes, Any]] = []
         odometry_s: list[float] = []  # the held estimates' times

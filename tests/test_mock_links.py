@@ -103,8 +103,6 @@ async def test_a_gcs_and_an_offboard_app_fly_together_each_on_its_link(tmp_path:
                                          source_system=GCS_IDS[0],
                                          source_component=GCS_IDS[1]))
         try:
-            loop = asyncio.get_running_loop()
-            start = loop.time()
             # the GCS asks for the autopilot version on its link, and gets it there
             gcs.ep.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
                                                        M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
@@ -122,22 +120,26 @@ async def test_a_gcs_and_an_offboard_app_fly_together_each_on_its_link(tmp_path:
             for m, hz in PX4_SITL_GCS_RATES_HZ.items():
                 assert gcs_streams.interval_us(m) == round(1e6 / hz), m
             result = await h.result()
-            end = loop.time()
             assert result.ok and result.summary["landed"], result.reason
-            quarter = (end - start) / 4
+            # on the autopilot's clock (lockstepped: ours says how fast the pair went)
+            timed = [(m.time_boot_ms * 1e-3, m) for _, m in gcs.got
+                     if (m.get_srcSystem(), m.get_srcComponent()) == (1, 1)
+                     and hasattr(m, "time_boot_ms")]
+            sim0, sim1 = timed[0][0], timed[-1][0]
+            quarter = (sim1 - sim0) / 4
             for k in range(4):  # the GCS saw the vehicle throughout the flight
-                t0 = start + k * quarter
-                window = [(t, m) for t, m in gcs.got if t0 <= t < t0 + quarter]
-                kinds = {m.get_type() for _, m in window if m.get_srcSystem() == 1
-                         and m.get_srcComponent() == 1}
-                assert {"HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE"} <= kinds, (k, kinds)
+                t0 = sim0 + k * quarter
+                kinds = {m.get_type() for t, m in timed if t0 <= t < t0 + quarter}
+                assert {"LOCAL_POSITION_NED", "ATTITUDE"} <= kinds, (k, kinds)
+            # and its 1 Hz heartbeat (which carries no time) all along
+            assert gcs.seen("HEARTBEAT", src=(1, 1)) >= 0.8 * (sim1 - sim0)
             # forwarding (PX4 -f): the app's heartbeats reach the GCS, the GCS's reach the app
             assert gcs.seen("HEARTBEAT", src=h.app_ids) > 0
             assert h.mock.handlers is not None
             # and the GCS link carried its own rates: ATTITUDE at 50 Hz, not the app's choice
-            span = end - start
-            att = gcs.seen("ATTITUDE", src=(1, 1)) / span
-            assert 25.0 < att / h.mock.config.speed < 75.0
+            att_s = [t for t, m in timed if m.get_type() == "ATTITUDE"]
+            att_hz = (len(att_s) - 1) / (att_s[-1] - att_s[0])
+            assert 40.0 < att_hz < 60.0, att_hz
         finally:
             await gcs.close()
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -351,7 +352,9 @@ def test_bad_flight_file_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 
 class Harness:
-    """An app Flight and an in-process mock on loopback."""
+    """An app Flight and an in-process mock on loopback, lockstepped at full speed unless the
+    test says otherwise (``mock=dict(lockstep=False, speed=...)``: the field's free-running
+    clock)."""
 
     def __init__(self, tmp_path: Path, mock: dict[str, Any] | None = None,
                  app_ids: tuple[int, int] = (1, 191), **config: Any) -> None:
@@ -375,7 +378,8 @@ class Harness:
         port = self.ep.local_address[1]
         self.mock = await MockAutopilot(MockConfig(link=f"udpout:127.0.0.1:{port}",
                                                    lock_peer=True,
-                                                   **{"speed": SPEED, **self.mock_kwargs})).start()
+                                                   **{"speed": math.inf, "lockstep": True,
+                                                      **self.mock_kwargs})).start()
         self.flight = Flight(self.ep, self.config, FlightLog(self.tmp_path / "log"))
         self.task = asyncio.create_task(self.flight.run())
         return self
