@@ -8,6 +8,7 @@ estimate, on loopback UDP; the link's round trip becomes the mock's latency (hal
 from __future__ import annotations
 
 import asyncio
+import math
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -24,7 +25,9 @@ from mock_autopilot.runner import MockAutopilot, MockConfig
 from offboard.app import Flight, FlightConfig
 from offboard.flightlog import FlightLog
 
-VALIDATION_SPEED = 5.0  #: the mock's speed: slow enough that the app's loop keeps up
+#: the mock lockstepped at full speed: its clock waits for each setpoint, so a validation flight
+#: is the same at any load of the machine (docs/mock_autopilot.md, "Lockstep")
+VALIDATION_SPEED = math.inf
 
 
 async def _fly_mavlink(cfg: CampaignConfig, i: int, controller: str, log_dir: Path
@@ -37,6 +40,7 @@ async def _fly_mavlink(cfg: CampaignConfig, i: int, controller: str, log_dir: Pa
     assert ep.local_address is not None
     mock = MockAutopilot(MockConfig(
         link=f"udpout:127.0.0.1:{ep.local_address[1]}", lock_peer=True, speed=VALIDATION_SPEED,
+        lockstep=True,
         scenario=scenario, seed=case.seed, mass_scale=case.mass_scale,
         vehicle=case.plant_vehicle, aero=case.plant_aero,
         autopilot_params=case.autopilot_params))

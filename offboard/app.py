@@ -114,6 +114,8 @@ LEFT_GROUND_SHARE = 0.5
 #: loop.degraded: the share of control periods the app must act on, free-running
 MIN_ACTED_SHARE = 0.95
 LANDING_TIMEOUT_WALL_S = 300.0  #: bound of the disarm wait even if telemetry stops
+#: loop.degraded: the fewest steps measured on the autopilot's clock for their p99 to count
+MIN_STEP_SAMPLES = 20
 HEARTBEAT_PERIOD_S = 1.0  #: the app's heartbeat (autopilot seconds, ours without telemetry)
 #: autopilot seconds between two TIMESYNC requests (each sent with a setpoint: the link's delay)
 TIMESYNC_PERIOD_S = 0.2
@@ -281,6 +283,7 @@ class Flight:
         self._att_target: tuple[tuple[float, ...], AttitudeSetpoint] | None = None
         self._next_timesync_s = -math.inf  #: the autopilot time of the next TIMESYNC request
         self._next_beat_s = -math.inf  #: the autopilot time of the next heartbeat
+        self._step_mark = 0  #: the TIMESYNC request that marked this step's start, if any
         self._beat_wall_s = -math.inf  #: our time of the last heartbeat sent
         #: an identification flight: its excitation is added to the command while tracking
         self._sysid = config.trajectory if isinstance(config.trajectory, Sysid) else None
@@ -522,6 +525,8 @@ class Flight:
         estimate and the safety limits come after it."""
         if not self.streaming:
             return
+        if est.t_s >= self._next_timesync_s and self.phase in FLIGHT_PHASES:
+            self._step_mark = self.link.send_timesync_mark()  # the step on the autopilot's clock
         state = self.link.state
         reference = self.reference
         in_flight = (self.phase in CONTROL_PHASES and state.armed
@@ -638,7 +643,8 @@ class Flight:
         the setpoint for the estimate of t_s: the link's delay (AutopilotLink.send_timesync)."""
         if t_s >= self._next_timesync_s:
             self._next_timesync_s = t_s + TIMESYNC_PERIOD_S
-            self.link.send_timesync(t_s)
+            self.link.send_timesync(t_s, self._step_mark)
+            self._step_mark = 0
 
     def _send_position(self, sp: PositionSetpoint, t_s: float) -> None:
         self._timesync(t_s)
@@ -1053,8 +1059,10 @@ class Flight:
 
     def degraded(self, loop: dict[str, Any]) -> str | None:
         """Why the loop fell behind from take-off to the end of the hold, or None: it acted on
-        fewer than MIN_ACTED_SHARE of the control periods, or its latency p99 is longer than a
-        control period (on the wall clock: the autopilot's period over its clock's rate)."""
+        fewer than MIN_ACTED_SHARE of the control periods, or its step's p99 on the
+        autopilot's clock (TIMESYNC marks, AutopilotLink.steps_s) is longer than a control
+        period: on a vehicle the step's wall time; against a mock, what its world saw of the
+        step (N times the wall time at speed N, nothing in lockstep, where the world waits)."""
         st = self.stats
         if st.flight_t0_s is None or st.flight_t1_s is None:
             return None
@@ -1070,14 +1078,20 @@ class Flight:
                    f"; {st.flight_estimates - st.flight_acted} estimates were skipped")
             reasons.append(f"the app acted on {st.flight_acted} of {periods} control periods "
                            f"at {rate:g} Hz ({100.0 * st.flight_acted / periods:.0f} %){why}")
-        wall_s = st.flight_wall1_s - st.flight_wall0_s
-        p99 = loop.get("latency_us_p99")
-        if p99 is not None and math.isfinite(wall_s) and wall_s > 0.0:
-            period_us = 1e6 / rate * wall_s / span_s  # a control period on the wall clock
-            if p99 > period_us:
-                reasons.append(f"latency p99 {p99:.0f} us exceeds the control period "
-                               f"({period_us:.0f} us on the wall clock)")
+        steps = loop.get("step_autopilot_ms_p99")
+        if steps is not None and steps > 1e3 / rate:
+            reasons.append(f"the step's p99 on the autopilot's clock, {steps:.2f} ms, exceeds "
+                           f"the control period ({1e3 / rate:.2f} ms): the setpoint came after "
+                           "the next estimate")
         return "; ".join(reasons) or None
+
+    def _step_p99_ms(self) -> float | None:
+        """The p99 of the steps measured on the autopilot's clock in flight (ms), or None with
+        fewer than MIN_STEP_SAMPLES of them."""
+        steps = self.link.steps_s
+        if len(steps) < MIN_STEP_SAMPLES:
+            return None
+        return round(float(np.percentile(np.fromiter(steps, float), 99.0)) * 1e3, 3)
 
     def speed_achieved(self) -> float | None:
         """The autopilot's clock over ours from take-off to the end of the hold (1 on a
@@ -1100,6 +1114,7 @@ class Flight:
                                   st.missed, st.stale_skipped),
                 "flight_estimates": st.flight_estimates, "flight_acted": st.flight_acted,
                 "speed_achieved": self.speed_achieved(),
+                "step_autopilot_ms_p99": self._step_p99_ms(),
                 "gc_pauses": self._gc.count,
                 "gc_longest_pause_ms": round(self._gc.longest_ms, 3),
                 "gc_frozen_objects": gc.get_freeze_count()}

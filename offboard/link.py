@@ -31,6 +31,7 @@ from mavio import Endpoint, Px4Mode, decode_px4_mode
 OUR_SYSID, OUR_COMPID = 1, mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 #: Sends of one command (or parameter request) while no answer comes (a lossy radio; see command()).
 COMMAND_SENDS = 5
+STEPS_KEPT = 2000  #: control steps measured on the autopilot's clock kept (loop.degraded)
 #: TIMESYNC delays kept for the median.
 TIMESYNC_WINDOW = 15
 #: Distinct foreign addresses remembered for the count (a flood of senders must not grow it).
@@ -95,11 +96,16 @@ class AutopilotLink:
         #: None before any; clock_event is set at each
         self.autopilot_time_s: float | None = None
         self.clock_event = asyncio.Event()
-        #: TIMESYNC requests unanswered: our request id (ts1) -> the estimate time it goes with
-        self._timesync_sent: dict[int, float] = {}
+        #: TIMESYNC requests unanswered: our request id (ts1) -> (the estimate time it goes
+        #: with, the id of the request that marked its step's start; NaN, -1 for such a mark)
+        self._timesync_sent: dict[int, tuple[float, int]] = {}
         self._timesync_id = 0
         self._delays_s: deque[float] = deque(maxlen=TIMESYNC_WINDOW)
         self._delay_s: float | None = None  #: their median, kept as they come
+        self._step_marks: dict[int, float] = {}  #: a step's start mark answered: id -> tc1 s
+        #: the app's steps on the autopilot's clock (s): from the start mark's answer to the
+        #: setpoint's request's (loop.degraded)
+        self.steps_s: deque[float] = deque(maxlen=STEPS_KEPT)
         #: where the autopilot's datagrams come from: the address a udpout link was opened to
         #: (when it names an IP), else the sender of the autopilot's first HEARTBEAT; None on a
         #: stream link (serial, TCP), which has one peer
@@ -174,17 +180,28 @@ class AutopilotLink:
             if fut3 is not None and not fut3.done():
                 fut3.set_result(int(msg.interval_us))
         elif kind == "TIMESYNC":
-            t_est_s = self._timesync_sent.pop(msg.ts1, None) if msg.tc1 != 0 else None
-            if t_est_s is not None:  # the reply to one of ours: the autopilot's clock at it
-                delay = msg.tc1 * 1e-9 - t_est_s
-                if math.isfinite(delay) and 0.0 <= delay < 60.0:
-                    self._delays_s.append(delay)
-                    self._delay_s = float(statistics.median(self._delays_s))
+            sent = self._timesync_sent.pop(msg.ts1, None) if msg.tc1 != 0 else None
+            if sent is not None:  # the reply to one of ours: the autopilot's clock at it
+                self._timesync_answer(msg.ts1, msg.tc1 * 1e-9, *sent)
         elif kind == "PARAM_VALUE":
             name = str(msg.param_id).rstrip("\x00")
             fut2 = self._params.get(name)
             if fut2 is not None and not fut2.done():
                 fut2.set_result(float(msg.param_value))
+
+    def _timesync_answer(self, ts1: int, tc1_s: float, t_est_s: float, mark: int) -> None:
+        if mark == -1:  # a step's start
+            self._step_marks[ts1] = tc1_s
+            while len(self._step_marks) > TIMESYNC_WINDOW:
+                del self._step_marks[next(iter(self._step_marks))]
+            return
+        delay = tc1_s - t_est_s
+        if math.isfinite(delay) and 0.0 <= delay < 60.0:
+            self._delays_s.append(delay)
+            self._delay_s = float(statistics.median(self._delays_s))
+        start_s = self._step_marks.pop(mark, None)
+        if start_s is not None and 0.0 <= tc1_s - start_s < 60.0:
+            self.steps_s.append(tc1_s - start_s)
 
     def _clock(self, t_s: float) -> None:
         last = self.autopilot_time_s
@@ -224,20 +241,32 @@ class AutopilotLink:
 
     # -- outgoing -----------------------------------------------------------------------------
 
-    def send_timesync(self, t_est_s: float) -> None:
+    def send_timesync_mark(self) -> int:
+        """A TIMESYNC request marking the start of a control step; its id, for the
+        send_timesync that goes with the step's setpoint. The two answers' difference is the
+        step on the autopilot's clock (``steps_s``): our step's wall time on a vehicle, what
+        the world saw of it against a mock at any speed (none in lockstep)."""
+        return self._timesync_request(math.nan, -1)
+
+    def _timesync_request(self, t_est_s: float, mark: int) -> int:
+        self._timesync_id += 1
+        ts1 = self._timesync_id
+        sent = self._timesync_sent
+        sent[ts1] = (t_est_s, mark)
+        while len(sent) > 2 * TIMESYNC_WINDOW:  # unanswered (lost): forget the oldest
+            del sent[next(iter(sent))]
+        self.ep.send(mavlink2.MAVLink_timesync_message(0, ts1))
+        return ts1
+
+    def send_timesync(self, t_est_s: float, mark: int = 0) -> None:
         """A TIMESYNC request sent just before the setpoint computed from the estimate of time
         t_est_s (the autopilot's clock). PX4 answers a request (tc1 = 0) with its boot clock as
         it handles it, in the same receive pass as the setpoint after it: tc1 - t_est_s is the
         delay from the estimate's sample to the setpoint's arrival, all on the autopilot's clock
         (its estimate's age, the link both ways and our step), whatever the speed of that
-        clock against ours. ts1 is our request's id."""
-        self._timesync_id += 1
-        ts1 = self._timesync_id
-        sent = self._timesync_sent
-        sent[ts1] = t_est_s
-        while len(sent) > TIMESYNC_WINDOW:  # unanswered (lost): forget the oldest
-            del sent[next(iter(sent))]
-        self.ep.send(mavlink2.MAVLink_timesync_message(0, ts1))
+        clock against ours. ts1 is our request's id; mark, the step's start mark's
+        (send_timesync_mark), if any."""
+        self._timesync_request(t_est_s, mark)
 
     def forget_delays(self) -> None:
         """Drop the delays measured so far and the requests still unanswered (for a caller whose
@@ -245,6 +274,8 @@ class AutopilotLink:
         self._timesync_sent.clear()
         self._delays_s.clear()
         self._delay_s = None
+        self._step_marks.clear()
+        self.steps_s.clear()
 
     @property
     def delay_s(self) -> float | None:

@@ -5,7 +5,7 @@
 parsers the programs build and fails on an option the table does not name (a new option without
 a test) or on a test that does not exist.
 
-The flights are short (a few seconds of tracking at ``--speed 20``) and one flight serves several
+The flights are short (a few seconds of tracking at ``--speed max``, lockstepped) and one flight serves several
 options whose effects show apart from each other (the summary, the CSV, the tlog the mock wrote,
 what it printed). The mock's own options run the ``mock-autopilot`` program as a process that
 sends to (or listens for) a test client on loopback, all of them at once; the client measures
@@ -50,7 +50,10 @@ from offboard import cli as offboard_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
-SPEED = "10"  #: the embedded mock's speed in the flights (20 loses the loop on a busy machine)
+SPEED = "max"  #: the embedded mock's speed bound in the flights (lockstepped: any load)
+#: a mock started beside the app (its own process): lockstepped too, at a bound that leaves a
+#: shared link's app the wall time it listens to the streams in (free until its first setpoint)
+BESIDE = ["--speed", "10", "--lockstep"]
 PNG = b"\x89PNG\r\n\x1a\n"
 G = 9.81
 HOLD = Px4Mode.HOLD.custom_mode
@@ -610,7 +613,9 @@ def lqr(tmp_path_factory: pytest.TempPathFactory) -> Flown:
 
 def test_embedded_mock_world_options(world: Flown) -> None:
     s = expect_ok(world)
-    assert re.search(rf"PX4 mock sysid 1 on .*, speed {SPEED}x$", world.mock_log, re.M)
+    # --speed max and the embedded mock's lockstep
+    assert re.search(r"PX4 mock sysid 1 on .*, speed max lockstep$", world.mock_log, re.M)
+    assert re.search(r"lockstep: \d+ lock points, \d+ answered, 0 lost", world.mock_log)
     # --mock-params: the app read the mock's own MPC_THR_HOVER
     assert s["config"]["hover_thrust"] == pytest.approx(0.6, abs=1e-6)
     assert s["config"]["hover_thrust_source"] == "MPC_THR_HOVER"
@@ -1245,7 +1250,7 @@ def connected(tmp_path_factory: pytest.TempPathFactory) -> Beside:
     the line on PX4's position controller."""
     base = tmp_path_factory.mktemp("connected")
     params = write(base / "mock.toml", "[autopilot]\nMPC_THR_HOVER = 0.55\n")
-    with beside(["--connect", "udpin:127.0.0.1:0", "--speed", SPEED, "--log",
+    with beside(["--connect", "udpin:127.0.0.1:0", *BESIDE, "--log",
                  str(base / "mock"), "--params", str(params)], base) as mock:
         start = mock.start_line()
         port = mock.port()
@@ -1286,7 +1291,7 @@ def shared(tmp_path_factory: pytest.TempPathFactory) -> Beside:
     base = tmp_path_factory.mktemp("shared")
     vehicle = write(base / "v06.toml", VEHICLE_06)
     port = free_udp_port()
-    with beside(["--udp", str(port), "--speed", SPEED, "--vehicle", str(vehicle)], base) as mock:
+    with beside(["--udp", str(port), *BESIDE, "--vehicle", str(vehicle)], base) as mock:
         start = mock.start_line()
         flight = fly(base, ["--udp", str(port), "--traj", "hover", "--duration", "3",
                             "--vehicle", str(vehicle), "--no-plot"])
@@ -1374,7 +1379,7 @@ def test_connect_serial_with_baud_and_check(tmp_path: Path) -> None:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     moved = [0, 0]
     try:
-        with beside(["--connect", "udpin:127.0.0.1:0", "--speed", SPEED], tmp_path) as mock:
+        with beside(["--connect", "udpin:127.0.0.1:0", *BESIDE], tmp_path) as mock:
             sock.connect(("127.0.0.1", mock.port()))
             relay = threading.Thread(target=_relay, args=(master, sock, stop_r, moved),
                                      daemon=True)

@@ -59,7 +59,7 @@ async def test_the_baseline_flies_on_the_autopilots_position_controller(tmp_path
 def test_compare_flies_each_controller_in_the_same_world(tmp_path: Path) -> None:
     out = tmp_path / "cmp"
     proc = run_cli(["compare", "--traj", "helix", "--scenario", "gusty", "--controllers",
-                    "lqi,position", "--duration", "10", "--speed", "5", "--seed", "3",
+                    "lqi,position", "--duration", "10", "--speed", "max", "--seed", "3",
                     "--out", str(out)], timeout_s=300.0)
     assert proc.returncode == 0, proc.stderr
     data = json.loads((out / "compare.json").read_text())
@@ -111,7 +111,7 @@ def test_in_process_flight_agrees_with_the_mavlink_one(tmp_path: Path, controlle
     from campaign.inprocess import CaseConfig, fly_case
     from quadmodel import default_vehicle
     summary = tmp_path / "s.json"
-    proc = run_cli(["--traj", "helix", "--duration", "15", "--speed", "5", "--mass-scale", "1.15",
+    proc = run_cli(["--traj", "helix", "--duration", "15", "--speed", "max", "--mass-scale", "1.15",
                     "--hover-thrust", "0.5", *flag, "--summary", str(summary), "--log",
                     str(tmp_path / "log"), "--no-plot"])
     assert proc.returncode == 0, proc.stderr

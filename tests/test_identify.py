@@ -359,7 +359,7 @@ def test_sysid_flight_identify_and_fly_round_trip(tmp_path: Path) -> None:
     world = tmp_path / "world.toml"
     world.write_text(WORLD)
     proc = run(["--traj", "sysid", "--mock-params", str(params), "--mass-scale", str(MASS_SCALE),
-                "--scenario", str(world), "--seed", "3", "--speed", "8", "--log",
+                "--scenario", str(world), "--seed", "3", "--speed", "max", "--log",
                 str(tmp_path / "sysid"), "--no-plot", "--summary", str(tmp_path / "s.json")])
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads((tmp_path / "s.json").read_text())["ok"]
@@ -385,7 +385,7 @@ def test_sysid_flight_identify_and_fly_round_trip(tmp_path: Path) -> None:
     for name, extra in (("shipped", []), ("identified", ["--vehicle", str(vehicle)])):
         summary = tmp_path / f"{name}.json"
         proc = run(["--traj", "helix", "--duration", "20", "--mock-params", str(params),
-                    "--mass-scale", str(MASS_SCALE), "--speed", "10", "--no-plot", "--log",
+                    "--mass-scale", str(MASS_SCALE), "--speed", "max", "--no-plot", "--log",
                     str(tmp_path / name), "--summary", str(summary), *extra])
         assert proc.returncode == 0, proc.stderr[-2000:]
         s = json.loads(summary.read_text())

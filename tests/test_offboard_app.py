@@ -31,7 +31,10 @@ from offboard.flightlog import FlightLog
 from quadmodel import default_vehicle
 from trajectories import Helix, Hover
 
-SPEED = 5.0
+SPEED = 5.0  #: a flight a test interrupts while it tracks (Ctrl-C, SIGTERM): time to see it
+#: the embedded mock's speed bound in a flight a test only reads the outcome of: lockstepped, the
+#: same flight at any speed, as fast as the pair goes
+FAST = "max"
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -48,12 +51,12 @@ def run_cli(args: list[str], timeout_s: float = 240.0) -> subprocess.CompletedPr
 @pytest.mark.slow
 def test_embedded_helix_flight_lands_and_tracks(tmp_path: Path) -> None:
     summary = tmp_path / "s.json"
-    proc = run_cli(["--traj", "helix", "--duration", "15", "--speed", str(SPEED),
+    proc = run_cli(["--traj", "helix", "--duration", "15", "--speed", FAST,
                     "--summary", str(summary), "--log", str(tmp_path / "log"), "--no-plot"])
     assert proc.returncode == 0, proc.stderr
     s = json.loads(summary.read_text())
     assert s["ok"] and s["landed"]
-    assert s["rmse_m"] <= 0.06  # docs/controller.md: 0.030 m at speed 10 (2x for CPU load)
+    assert s["rmse_m"] <= 0.009  # 0.00285 m measured (lockstepped: the same at any load), x3
     assert s["setpoints_sent"] > 1000 and s["telemetry_received"] > 1000
     assert 0.0 < s["loop"]["latency_us_p50"] < 5000.0  # a control step, well under a period
     # the start-up heap was frozen before the flight; the collector's pauses were measured
@@ -74,12 +77,12 @@ def test_the_same_flight_on_uvloop(tmp_path: Path) -> None:
     embedded mock the same way."""
     pytest.importorskip("uvloop")
     summary = tmp_path / "s.json"
-    proc = run_cli(["--traj", "helix", "--duration", "8", "--speed", str(SPEED),
+    proc = run_cli(["--traj", "helix", "--duration", "8", "--speed", FAST,
                     "--event-loop", "uvloop", "--summary", str(summary),
                     "--log", str(tmp_path / "log"), "--no-plot"])
     assert proc.returncode == 0, proc.stderr
     s = json.loads(summary.read_text())
-    assert s["ok"] and s["landed"] and s["rmse_m"] <= 0.06
+    assert s["ok"] and s["landed"] and s["rmse_m"] <= 0.011  # 0.0036 m measured on asyncio, x3
     assert 0.0 < s["loop"]["latency_us_p50"] < 5000.0
 
 
@@ -183,9 +186,11 @@ async def test_the_links_delay_is_measured_afresh_once_the_streams_are_set() -> 
 def test_a_fast_mock_is_tracked_from_the_start(tmp_path: Path) -> None:
     """At --speed 40 take-off and the start of tracking take 0.2 s of wall time, inside the
     window where start-up's burst made the link's delay look 20-50 times longer (a thrust limit
-    cycle with errors of 0.08-0.29 m); measured afresh, the error stays that of the track."""
+    cycle with errors of 0.08-0.29 m); measured afresh, the error stays that of the track.
+    The field's free-running clock (--no-lockstep): a mock that does not wait for the app."""
     summary = tmp_path / "s.json"
     proc = run_cli(["--traj", "helix", "--duration", "20", "--speed", "40", "--climb-rate", "0",
+                    "--no-lockstep",
                     "--summary", str(summary), "--log", str(tmp_path / "log"), "--no-plot"])
     assert proc.returncode == 0, proc.stderr
     s = json.loads(summary.read_text())

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
 from test_field_safety import FORCE_DISARM, command, second_client
@@ -212,23 +213,52 @@ def test_degraded_names_the_share_of_periods_acted_on() -> None:
     st.flight_t0_s, st.flight_t1_s = 10.0, 39.99  # 3000 periods at 100 Hz
     st.flight_wall0_s, st.flight_wall1_s = 0.0, 3.0  # a mock at 10x
     st.flight_estimates, st.flight_acted = 3000, 690
-    reason = f.degraded({"latency_us_p99": 300.0})
+    reason = f.degraded({"step_autopilot_ms_p99": 3.0})
     assert reason is not None and "acted on 690 of 3000 control periods" in reason, reason
     assert "2310 estimates were skipped" in reason
-    st.flight_acted = 2900  # 96.7 %: fine, but a p99 longer than the 1 ms wall period is not
-    assert f.degraded({"latency_us_p99": 300.0}) is None
-    reason = f.degraded({"latency_us_p99": 1200.0})
-    assert reason is not None and "latency p99 1200 us exceeds the control period" in reason
+    st.flight_acted = 2900  # 96.7 %: fine, but a step longer than the 10 ms period is not
+    assert f.degraded({"step_autopilot_ms_p99": 3.0}) is None
+    assert f.degraded({"step_autopilot_ms_p99": None}) is None  # too few steps measured
+    # a wall-clock p99 beyond the wall period is no harm where the world waited (lockstep)
+    assert f.degraded({"latency_us_p99": 5000.0, "step_autopilot_ms_p99": 0.0}) is None
+    reason = f.degraded({"step_autopilot_ms_p99": 12.0})
+    assert reason is not None and "12.00 ms, exceeds the control period (10.00 ms)" in reason
     st.flight_estimates = st.flight_acted = 2800  # 93 %: the estimate itself was missing
-    reason = f.degraded({"latency_us_p99": 300.0})
+    reason = f.degraded({"step_autopilot_ms_p99": 3.0})
     assert reason is not None and "the estimate itself came for 2800" in reason, reason
+
+
+def test_the_step_is_measured_on_the_autopilots_clock() -> None:
+    """A TIMESYNC mark at the step's start and the request with its setpoint: the difference
+    of the autopilot's answers is the step as the autopilot's clock saw it; p99 over 20 or
+    more."""
+    f = flight_without_link()
+    link = f.link
+    link.state.sysid, link.state.compid = 1, 1
+
+    def answer(ts1: int, tc1_s: float) -> None:
+        msg = M.MAVLink_timesync_message(int(round(tc1_s * 1e9)), ts1)
+        msg._header.srcSystem, msg._header.srcComponent = 1, 1
+        link.feed(msg)
+
+    for k in range(30):
+        t = 10.0 + 0.2 * k
+        mark = link.send_timesync_mark()
+        link.send_timesync(t, mark)
+        answer(mark, t + 0.004)
+        answer(mark + 1, t + 0.004 + (0.015 if k == 29 else 0.002))  # one 15 ms step in 30
+    assert len(link.steps_s) == 30
+    assert f._step_p99_ms() == pytest.approx(
+        float(np.percentile([2.0] * 29 + [15.0], 99.0)), abs=1e-6)
+    assert link.delay_s == pytest.approx(0.006)  # the setpoint's request: 6 ms after its estimate
 
 
 @pytest.mark.asyncio
 async def test_a_loop_that_acts_on_a_quarter_of_the_periods_says_so(tmp_path: Path) -> None:
     """Estimates handed over four at a time (a stalling companion computer): the app acts on
-    the newest of each burst, and the summary says the loop was degraded, with the share."""
-    async with Harness(tmp_path, duration_s=4.0) as h:
+    the newest of each burst, and the summary says the loop was degraded, with the share.
+    (The field's free-running clock: a lockstepped world would wait for the held ones.)"""
+    async with Harness(tmp_path, mock={"lockstep": False, "speed": 5.0}, duration_s=4.0) as h:
         held: list[tuple[bytes, Any]] = []
         parser = M.MAVLink(None)
         deliver = h.ep._datagram
