@@ -284,6 +284,8 @@ class Flight:
         self._next_timesync_s = -math.inf  #: the autopilot time of the next TIMESYNC request
         self._next_beat_s = -math.inf  #: the autopilot time of the next heartbeat
         self._step_mark = 0  #: the TIMESYNC request that marked this step's start, if any
+        #: estimator resets (ENU jump, heading jump) since the flight plan was placed
+        self._plan_shifts: list[tuple[tuple[float, ...], float]] = []
         self._beat_wall_s = -math.inf  #: our time of the last heartbeat sent
         #: an identification flight: its excitation is added to the command while tracking
         self._sysid = config.trajectory if isinstance(config.trajectory, Sysid) else None
@@ -614,9 +616,10 @@ class Flight:
         jump_m, jump_psi = est.reset
         self.origin_enu_m = self.origin_enu_m + jump_m
         self._ground_ref_m += float(jump_m[2])  # a landing's window moves with it too
+        shift = (tuple(float(v) for v in jump_m), jump_psi)
+        self._plan_shifts.append(shift)  # the plan's later references move with it too
         if self.reference is not None:
-            self.reference = Shifted(self.reference, tuple(float(v) for v in jump_m), 0.0,
-                                     jump_psi)
+            self.reference = Shifted(self.reference, shift[0], 0.0, shift[1])
         self.resets.append({"t_s": est.t_s, "jump_enu_m": [round(float(v), 4) for v in jump_m],
                             "jump_psi_rad": round(jump_psi, 4)})
         if self.verbose:
@@ -899,10 +902,14 @@ class Flight:
         self.origin_enu_m = est.x[S.POS].copy()
         plan = self.plan(self.origin_enu_m, float(est.x[S.PSI]), est.t_s)
         self.reference = plan.takeoff
+        self._plan_shifts = []  # the estimator resets since the plan was placed
         self.controller.reset()
         self._enter_phase("takeoff")
         await self._until(lambda: self._t() >= plan.track_start_s, "take-off")
-        self.reference = plan.track
+        track: Any = plan.track  # moved by every reset during the take-off, as the take-off was
+        for offset, psi in self._plan_shifts:
+            track = Shifted(track, offset, 0.0, psi)
+        self.reference = track
         self._track_start_s = plan.track_start_s
         self._enter_phase("track")
         await self._until(lambda: self._t() >= plan.track.stop_s, "the trajectory's end")

@@ -582,7 +582,7 @@ MOCK_PARAMS = "[autopilot]\nMPC_THR_HOVER = 0.6\n"
 RESETS = 'description = "an rtk estimate that resets its position every 3 s"\n[estimator]\n' \
          'preset = "rtk"\nevents = [\n' + ",\n".join(
              f'  {{ t_s = {t}.0, kind = "position_reset", delta_ned_m = [0.3, -0.2, 0.0] }}'
-             for t in range(10, 240, 3)) + "\n]\n"
+             for t in range(1, 240, 3)) + "\n]\n"
 
 
 def world_inputs(base: Path) -> tuple[Path, Path]:
@@ -655,12 +655,9 @@ def test_no_integral_sags_and_max_error_ends_the_flight(lqr: Flown, world: Flown
     assert lqi["ss_error"]["z"] < 0.06  # the integrator carries the weight
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "offboard/app.py Flight.run: an estimator reset during the take-off shifts only the "
-    "take-off's reference (_reanchor); the track then starts on plan.track, placed from the "
-    "take-off point before the reset, so the jump reaches the LQI as a step of the reference "
-    "when tracking begins (docs/field.md: no step reaches the LQI or its integrators)"))
 def test_a_reset_during_the_takeoff_moves_the_track_too(world: Flown) -> None:
+    """docs/field.md: no step of an estimator reset reaches the LQI, also when the reset comes
+    during the take-off and tracking starts after it (the track is moved as the take-off was)."""
     s = expect_ok(world)
     takeoff = world.col("t_s", "takeoff")
     track0 = world.col("t_s", "track")[0]
