@@ -648,8 +648,8 @@ class MockAutopilot:
         frame = ep.encode(msg)
         if ep.tlog is not None:
             ep.tlog.write(frame)
-        if self._lockstep and ep is self.endpoint and self._down is None:
-            self._estimate_out(frame)
+        if self._lockstep and ep is self.endpoint and (self._down is None or self._holding):
+            self._estimate_out(frame)  # (the boot hold's snapshot bypasses the radio)
         if self._down is not None and ep is self.endpoint and not self._holding:  # the radio
             self._down.push(frame, self.vehicle.t_s)
             if self._down.next_release_s <= self.vehicle.t_s:
