@@ -64,6 +64,9 @@ ANSWERS = frozenset({"SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED",
                      "SET_POSITION_TARGET_GLOBAL_INT"})
 _ODOMETRY_ID = 331
 _LOCAL_POSITION_NED_ID = 32
+#: lockstep out of OFFBOARD while the peer still answers (trailing): wall seconds to wait for
+#: the setpoint before letting go (the peer stops once it sees the mode change)
+LOCKSTEP_TRAIL_S = 0.25
 #: lockstep at --speed max with no lock point due: steps per batch (the next estimate ends it)
 LOCKSTEP_BATCH_STEPS = 1000
 #: lockstep: messages that keep the boot hold (a client setting up); a heartbeat or a TIMESYNC
@@ -243,6 +246,7 @@ class MockAutopilot:
         self._last_stamp_s = -math.inf  #: the newest estimate sent on the onboard link
         self._lock_open = False  #: a lock point's datagram is being filled
         self._armed_once = False
+        self._trailing = False  #: lockstepped when the vehicle left OFFBOARD: still locked
         self._holding = False  #: lockstep's boot hold: the radio's impairment waits too
         #: lockstep: onboard input read at a lock point but left for the next one
         self._held_input: deque[Any] = deque()
@@ -479,12 +483,23 @@ class MockAutopilot:
 
     def _lock_wanted(self) -> bool:
         """The peer owes a setpoint for each estimate: the vehicle in OFFBOARD, or disarmed
-        before its first arming (the prestream PX4 asks for before OFFBOARD)."""
+        before its first arming (the prestream PX4 asks for before OFFBOARD), or out of
+        OFFBOARD for as long as the peer, lockstepped when it left, still answers (it streams
+        until it sees the mode change: trailing, with LOCKSTEP_TRAIL_S of patience), so that
+        what it sends until then does not follow the machine's timing either."""
         v = self.vehicle
         if v.armed:
             self._armed_once = True
-            return v.nav_state == Px4Mode.OFFBOARD
+            if v.nav_state == Px4Mode.OFFBOARD:
+                self._trailing = self._engaged
+                return True
+            return self._trailing
         return not self._armed_once
+
+    def _trailing_now(self) -> bool:
+        """Lockstepped out of OFFBOARD: a peer that stops answering is no lost answer."""
+        v = self.vehicle
+        return self._trailing and v.armed and v.nav_state != Px4Mode.OFFBOARD
 
     def _estimate_out(self, frame: bytes) -> None:
         """A frame queued on the onboard link: an estimate newer than any sent before makes
@@ -551,12 +566,15 @@ class MockAutopilot:
         self._drain_others()
         self._upto_last_answer()
         skip = self._answer_at  # setpoints before the last one waiting do not end the wait
+        patience = self.config.lockstep_patience_s
+        if self.vehicle.armed and self.vehicle.nav_state != Px4Mode.OFFBOARD:
+            patience = min(patience, LOCKSTEP_TRAIL_S)  # trailing: the peer is about to stop
         try:
             while True:
                 msg = self._next_input()
                 if msg is None:
                     self._flush_gcs()
-                    remaining = start + self.config.lockstep_patience_s - clock()
+                    remaining = start + patience - clock()
                     if remaining <= 0.0:
                         return False
                     try:
@@ -723,17 +741,17 @@ class MockAutopilot:
             if vehicle.armed:
                 self._armed_once = True
             if self._engaged and not self._lock_wanted():  # out of OFFBOARD: nothing owed
-                self._engaged = False
+                self._engaged = self._trailing = False
                 lock_due.clear()
             locked = self._engaged  # lockstep, and the peer streams setpoints
             if locked and lock_due and vehicle.t_s >= lock_due[0] - 1e-9:
                 del lock_due[0]
                 if await self._answer():
                     stats.answers += 1
-                else:  # lost, or the vehicle left OFFBOARD meanwhile: let go
-                    if self._lock_wanted():
+                else:  # lost, or the peer stopped once out of OFFBOARD: let go
+                    if self._lock_wanted() and not self._trailing_now():
                         stats.lost_answers += 1
-                    self._engaged = False
+                    self._engaged = self._trailing = False
                     lock_due.clear()
             elif not locked:
                 if self._drain_input() and self._lockstep and self._lock_wanted():
@@ -769,8 +787,10 @@ class MockAutopilot:
             while k < n or lock_due:
                 vehicle.step(STEP_S)
                 k += 1
-                if vehicle.outbox:
+                if vehicle.outbox or vehicle.mission_events:  # at the step they happen in
                     self._send_all(tel.statustexts())
+                if vehicle.t_s >= tel.mission_status_due_s:  # (not where a batch ended)
+                    self._send_all(tel.mission_status())
                 if vehicle.t_s >= next_due():
                     self._send_streams(vehicle.t_s)
                 if up is not None and up.next_release_s <= vehicle.t_s:
@@ -779,7 +799,15 @@ class MockAutopilot:
                     self._deliver_down()
                 if lock_due and vehicle.t_s >= lock_due[0] - 1e-9:
                     break  # a lock point: its estimate and the replies go out together
-            self._flush()
+            if self._engaged:  # the onboard link's frames leave only with a lock point's
+                # estimate: what the peer reads between two of them never depends on where
+                # a batch ended (on the speed bound, or on the machine)
+                for link in links[1:]:
+                    self._flush_link(link)
+                if lock_due:
+                    self._flush_link(links[0])
+            else:
+                self._flush()
             stats.physics_wall_s += clock() - t0
             stats.steps += k
             stats.batches += 1

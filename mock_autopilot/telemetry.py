@@ -291,6 +291,11 @@ class Telemetry:
                        self._mission_current_of(seq))
         return out
 
+    @property
+    def mission_status_due_s(self) -> float:
+        """The sim time of the next mission_status() message."""
+        return self._mission_status_due_s
+
     def mission_status(self) -> list[Any]:
         """What PX4's mission manager sends at its slow rate, for every link: MISSION_CURRENT
         every second, and the last item reached again, ten times."""

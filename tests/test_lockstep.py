@@ -189,5 +189,7 @@ async def test_a_lost_command_is_sent_again_a_second_of_the_autopilots_clock_lat
         result = await h.result()
     assert result.ok, result.reason
     assert len(heard_s) >= 2, heard_s
-    # 1 s of the world's clock, to the estimate period (50 Hz) and the lock point's latency
-    assert heard_s[1] - heard_s[0] == pytest.approx(1.0, abs=0.03), heard_s
+    # 1 s of the world's clock after the newest estimate the app had when it sent the first
+    # (up to a period behind the world), seen at an estimate and heard at the next lock point:
+    # 1 s and up to three 20 ms periods (a re-send timed on our clock came 10-30 s later)
+    assert 1.0 <= heard_s[1] - heard_s[0] <= 1.0 + 3 * 0.02 + 1e-6, heard_s

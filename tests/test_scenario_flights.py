@@ -1,7 +1,6 @@
 """The LQI app flies every shipped scenario end to end over MAVLink: the real command line with
-its embedded mock (two processes), as a user runs it. Bounds sit about twice above the figures
-measured with these seeds (docs/mock_autopilot.md quotes them), so a regression fails and noise
-does not. Bad scenarios are refused with exit code 2 by both programs, naming the field.
+its embedded mock (two processes), as a user runs it. Bounds sit about 2.5 times above the
+figures these lockstepped flights measure, so a regression fails. Bad scenarios are refused with exit code 2 by both programs, naming the field.
 """
 
 from __future__ import annotations
@@ -16,14 +15,18 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: scenario -> (rmse_m bound, max_error_m bound, |z ss error| bound)
+#: scenario -> (rmse_m bound, max_error_m bound, |z ss error| bound): about 2.5 times what these
+#: flights measure (lockstepped, the same on any machine at any load; helix 25 s, seed 0):
+#: calm 0.0028 / 0.0069 / 0.0002, battery-sag 0.0120 / 0.0142 / 0.0106, motor-degraded
+#: 0.0431 / 0.1557 / 0.0003, ekf-reset 0.0257 / 0.0724 / 0.0166, gusty 0.334 / 0.748 / 0.030,
+#: field-gps 0.411 / 0.989 / 0.077 (a z figure below 0.4 mm is bounded at 1 mm)
 BOUNDS = {
-    "calm": (0.08, 0.1, 0.01),
-    "battery-sag": (0.08, 0.1, 0.03),
-    "motor-degraded": (0.12, 0.4, 0.01),
-    "ekf-reset": (0.15, 0.3, 0.05),
-    "gusty": (0.8, 2.0, 0.1),
-    "field-gps": (1.0, 3.0, 0.3),
+    "calm": (0.007, 0.018, 0.001),
+    "battery-sag": (0.03, 0.036, 0.027),
+    "motor-degraded": (0.11, 0.39, 0.001),
+    "ekf-reset": (0.065, 0.18, 0.042),
+    "gusty": (0.84, 1.9, 0.075),
+    "field-gps": (1.03, 2.5, 0.19),
 }
 
 
@@ -38,13 +41,10 @@ def run(module: str, args: list[str], timeout_s: float = 300.0) -> subprocess.Co
 @pytest.mark.parametrize("scenario", list(BOUNDS))
 def test_lqi_flies_every_shipped_scenario(tmp_path: Path, scenario: str) -> None:
     summary = tmp_path / "s.json"
-    # field-gps has a 50 ms radio, which the app compensates from the measured round trip; at
-    # --speed 10 the app's own wall-clock latency (about 1 ms on a slow 2-core machine) is 10 ms
-    # of simulated delay, ten times the field's, and its RMSE measured the machine (0.76-1.45 m).
-    # At --speed 5 that part is halved; the world and the bounds are the same.
-    speed = "5" if scenario == "field-gps" else "10"
+    # lockstepped (the embedded mock's default): the app's step costs the world 2 ms whatever
+    # the machine, so the figures are the flight's, not the machine's
     proc = run("offboard", ["--scenario", scenario, "--traj", "helix", "--duration", "25",
-                            "--speed", speed, "--seed", "0", "--summary", str(summary),
+                            "--speed", "max", "--seed", "0", "--summary", str(summary),
                             "--log", str(tmp_path / "log"), "--no-plot"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     s = json.loads(summary.read_text())
