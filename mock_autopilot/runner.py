@@ -250,6 +250,9 @@ class MockAutopilot:
         self._holding = False  #: lockstep's boot hold: the radio's impairment waits too
         #: lockstep: onboard input read at a lock point but left for the next one
         self._held_input: deque[Any] = deque()
+        self._between_batches = False  #: handling direct input between two free batches
+        self._pace0 = (0.0, 0.0)  #: the pacing's origin (wall s, sim s)
+        self._arrival_ns = 0  #: perf_counter_ns of the message being handled between batches
         self._answer_at = -1
         self._datagram_max = LOCKSTEP_DATAGRAM_MAX_BYTES if cfg.lockstep else DATAGRAM_MAX_BYTES
 
@@ -279,6 +282,7 @@ class MockAutopilot:
             if not self.links and tlog is not None:
                 tlog.close()
             raise
+        self.telemetry.clock_s = self._clock_now
         self.handlers = Handlers(self.vehicle, self.params, self.telemetry, cfg.home,
                                  sysid=self.sysid, compid=self.compid, send=self._send,
                                  setup_signing=self._setup_signing, lint=cfg.lint)
@@ -412,12 +416,25 @@ class MockAutopilot:
 
     # -- the loop -----------------------------------------------------------------------------
 
+    def _clock_now(self) -> float:
+        """The world's clock as a message is handled: its time; between two batches of a
+        paced, free-running world, the time the pacing gives our clock now (input waits for
+        the batch's end: PX4 stamps a TIMESYNC as it arrives), never behind the world's time
+        nor past the next batch: the message's arrival on our clock, mapped)."""
+        t_s = self.vehicle.t_s
+        if not self._between_batches:
+            return t_s
+        wall0, sim0 = self._pace0
+        paced = sim0 + (self._arrival_ns * 1e-9 - wall0) * self.config.speed
+        return min(max(t_s, paced), t_s + MAX_BATCH_STEPS * STEP_S)
+
     def _drain_input(self) -> bool:
         """Handle everything waiting on every link; True if a setpoint came on the onboard
         link (lockstep engages on it)."""
         assert self.endpoint is not None and self.handlers is not None
         up = self._up
         setpoint = False
+        self._between_batches = math.isfinite(self.config.speed)  # (direct input: _clock_now)
         for link in self.links:
             ep = link.endpoint
             while (msg := (self._next_input() if ep is self.endpoint
@@ -428,7 +445,9 @@ class MockAutopilot:
                 if up is not None and ep is self.endpoint:  # the radio: lost, late, doubled
                     up.push(msg, self.vehicle.t_s)  # or reordered on the way in
                     continue
+                self._arrival_ns = getattr(msg, "arrival_ns", time.perf_counter_ns())
                 self._handle(msg, link)
+        self._between_batches = False
         if up is not None:
             self._deliver_up()
         return setpoint
@@ -736,6 +755,7 @@ class MockAutopilot:
         if self._lockstep:
             await self._hold()
         wall0, sim0 = clock(), vehicle.t_s  #: the pacing's origin
+        self._pace0 = (wall0, sim0)
         lock_due = self._lock_due
         while True:
             if vehicle.armed:
@@ -771,6 +791,7 @@ class MockAutopilot:
                     if not self._lockstep:
                         stats.slips += 1
                     wall0, sim0 = now, vehicle.t_s
+                    self._pace0 = (wall0, sim0)
                     behind_s = STEP_S
                 n = min(int(behind_s / STEP_S + 1e-9), MAX_BATCH_STEPS)
             else:

@@ -187,6 +187,8 @@ class Telemetry:
     def __init__(self, vehicle: Vehicle, origin: GeoOrigin, *, mav_type: int,
                  sysid: int, rates_hz: dict[int, float] | None = None) -> None:
         self.vehicle = vehicle
+        #: the world's clock as a message is handled, if not its time (MockAutopilot)
+        self.clock_s: Callable[[], float] | None = None
         self.origin = origin
         self.mav_type = mav_type
         self.sysid = sysid
@@ -427,7 +429,10 @@ class Telemetry:
         return M.MAVLink_timesync_message(0, _ns(t))
 
     def timesync_reply(self, ts1: int) -> Any:
-        return M.MAVLink_timesync_message(_ns(self.vehicle.t_s), ts1)
+        """tc1: the boot clock as the request is handled (PX4 stamps it on arrival; the
+        runner's clock_s gives the time between two batches of a free-running world)."""
+        t_s = self.vehicle.t_s if self.clock_s is None else self.clock_s()
+        return M.MAVLink_timesync_message(_ns(t_s), ts1)
 
     def _altitude(self, s: FlightState, t: float) -> Any:
         z = self._floats_of_state(s)[0][2]

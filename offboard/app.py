@@ -114,8 +114,10 @@ LEFT_GROUND_SHARE = 0.5
 #: loop.degraded: the share of control periods the app must act on, free-running
 MIN_ACTED_SHARE = 0.95
 LANDING_TIMEOUT_WALL_S = 300.0  #: bound of the disarm wait even if telemetry stops
-#: loop.degraded: the fewest steps measured on the autopilot's clock for their p99 to count
+#: loop.degraded: the fewest steps measured on the autopilot's clock for their median to count,
+#: and the share of a control period under which that median says its clock waited for the step
 MIN_STEP_SAMPLES = 20
+WAITED_SHARE = 0.01
 HEARTBEAT_PERIOD_S = 1.0  #: the app's heartbeat (autopilot seconds, ours without telemetry)
 #: autopilot seconds between two TIMESYNC requests (each sent with a setpoint: the link's delay)
 TIMESYNC_PERIOD_S = 0.2
@@ -1066,10 +1068,9 @@ class Flight:
 
     def degraded(self, loop: dict[str, Any]) -> str | None:
         """Why the loop fell behind from take-off to the end of the hold, or None: it acted on
-        fewer than MIN_ACTED_SHARE of the control periods, or its step's p99 on the
-        autopilot's clock (TIMESYNC marks, AutopilotLink.steps_s) is longer than a control
-        period: on a vehicle the step's wall time; against a mock, what its world saw of the
-        step (N times the wall time at speed N, nothing in lockstep, where the world waits)."""
+        fewer than MIN_ACTED_SHARE of the control periods, or its latency p99 is longer than a
+        control period (on the wall clock: the autopilot's period over its clock's rate),
+        unless the autopilot's clock waited for the step (_world_waited: lockstep)."""
         st = self.stats
         if st.flight_t0_s is None or st.flight_t1_s is None:
             return None
@@ -1085,20 +1086,31 @@ class Flight:
                    f"; {st.flight_estimates - st.flight_acted} estimates were skipped")
             reasons.append(f"the app acted on {st.flight_acted} of {periods} control periods "
                            f"at {rate:g} Hz ({100.0 * st.flight_acted / periods:.0f} %){why}")
-        steps = loop.get("step_autopilot_ms_p99")
-        if steps is not None and steps > 1e3 / rate:
-            reasons.append(f"the step's p99 on the autopilot's clock, {steps:.2f} ms, exceeds "
-                           f"the control period ({1e3 / rate:.2f} ms): the setpoint came after "
-                           "the next estimate")
+        wall_s = st.flight_wall1_s - st.flight_wall0_s
+        p99 = loop.get("latency_us_p99")
+        if (p99 is not None and math.isfinite(wall_s) and wall_s > 0.0
+                and not self._world_waited(loop)):
+            period_us = 1e6 / rate * wall_s / span_s  # a control period on the wall clock
+            if p99 > period_us:
+                reasons.append(f"latency p99 {p99:.0f} us exceeds the control period "
+                               f"({period_us:.0f} us on the wall clock)")
         return "; ".join(reasons) or None
 
-    def _step_p99_ms(self) -> float | None:
-        """The p99 of the steps measured on the autopilot's clock in flight (ms), or None with
-        fewer than MIN_STEP_SAMPLES of them."""
+    def _world_waited(self, loop: dict[str, Any]) -> bool:
+        """The autopilot's clock stood still while the app stepped (a lockstepped mock): the
+        median step on its clock (TIMESYNC marks, AutopilotLink.steps_s) is at most
+        WAITED_SHARE of a control period. Its step then cost the flight nothing, however long
+        on the wall clock. (The median: a radio's jitter on the two requests cancels in it.)"""
+        median_ms = loop.get("step_autopilot_ms_p50")
+        return median_ms is not None and median_ms <= WAITED_SHARE * 1e3 / self.telemetry_rate_hz
+
+    def _step_ms(self, percentile: float) -> float | None:
+        """A percentile of the steps measured on the autopilot's clock in flight (ms), or None
+        with fewer than MIN_STEP_SAMPLES of them."""
         steps = self.link.steps_s
         if len(steps) < MIN_STEP_SAMPLES:
             return None
-        return round(float(np.percentile(np.fromiter(steps, float), 99.0)) * 1e3, 3)
+        return round(float(np.percentile(np.fromiter(steps, float), percentile)) * 1e3, 3)
 
     def speed_achieved(self) -> float | None:
         """The autopilot's clock over ours from take-off to the end of the hold (1 on a
@@ -1121,7 +1133,7 @@ class Flight:
                                   st.missed, st.stale_skipped),
                 "flight_estimates": st.flight_estimates, "flight_acted": st.flight_acted,
                 "speed_achieved": self.speed_achieved(),
-                "step_autopilot_ms_p99": self._step_p99_ms(),
+                "step_autopilot_ms_p50": self._step_ms(50.0),
                 "gc_pauses": self._gc.count,
                 "gc_longest_pause_ms": round(self._gc.longest_ms, 3),
                 "gc_frozen_objects": gc.get_freeze_count()}

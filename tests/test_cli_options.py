@@ -1050,11 +1050,15 @@ def test_mock_scenario_resets_the_estimate(mocks: MockRuns) -> None:
 
 
 def test_seed_sets_the_embedded_mocks_world(world: Flown, mocks: MockRuns) -> None:
-    """The embedded mock's estimate before the app speaks is a function of --seed: the same
-    as mock-autopilot's with that seed in that world, unlike the next seed's."""
-    first_app = next(i for i, m in enumerate(world.mock_tlog)
-                     if (m.get_srcSystem(), m.get_srcComponent()) == (1, 191))
-    embedded = {m.time_usec: (m.x, m.y, m.z) for m in world.mock_tlog[:first_app]
+    """The embedded mock's estimate on the ground, before the app arms, is a function of
+    --seed: the same as mock-autopilot's with that seed in that world, unlike the next seed's.
+    (Lockstepped, its clock stood at 0 until the app's first setpoint: the estimate up to the
+    arming, at the stamps both sent, is the comparison.)"""
+    arming = next(i for i, m in enumerate(world.mock_tlog)
+                  if (m.get_srcSystem(), m.get_srcComponent()) == (1, 191)
+                  and m.get_type() == "COMMAND_LONG"
+                  and m.command == M.MAV_CMD_COMPONENT_ARM_DISARM)
+    embedded = {m.time_usec: (m.x, m.y, m.z) for m in world.mock_tlog[:arming]
                 if m.get_type() == "ODOMETRY"}
     assert all(same_at_common_stamps(embedded, stamped(mocks["world seed 5"], "ODOMETRY", *POS)))
     assert not any(same_at_common_stamps(embedded,

@@ -358,8 +358,11 @@ def test_sysid_flight_identify_and_fly_round_trip(tmp_path: Path) -> None:
     params.write_text(MOCK_PARAMS)
     world = tmp_path / "world.toml"
     world.write_text(WORLD)
+    # seed 4: lockstepped, seed 3's radio draws hold a downlink fade of more than a second at
+    # 52 s, and PX4's offboard-loss failsafe ends that excitation in Hold (as on a vehicle: the
+    # app answers estimates, none came); the identification needs a whole excitation
     proc = run(["--traj", "sysid", "--mock-params", str(params), "--mass-scale", str(MASS_SCALE),
-                "--scenario", str(world), "--seed", "3", "--speed", "max", "--log",
+                "--scenario", str(world), "--seed", "4", "--speed", "max", "--log",
                 str(tmp_path / "sysid"), "--no-plot", "--summary", str(tmp_path / "s.json")])
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads((tmp_path / "s.json").read_text())["ok"]

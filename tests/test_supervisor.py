@@ -213,18 +213,21 @@ def test_degraded_names_the_share_of_periods_acted_on() -> None:
     st.flight_t0_s, st.flight_t1_s = 10.0, 39.99  # 3000 periods at 100 Hz
     st.flight_wall0_s, st.flight_wall1_s = 0.0, 3.0  # a mock at 10x
     st.flight_estimates, st.flight_acted = 3000, 690
-    reason = f.degraded({"step_autopilot_ms_p99": 3.0})
+    reason = f.degraded({"latency_us_p99": 300.0})
     assert reason is not None and "acted on 690 of 3000 control periods" in reason, reason
     assert "2310 estimates were skipped" in reason
-    st.flight_acted = 2900  # 96.7 %: fine, but a step longer than the 10 ms period is not
-    assert f.degraded({"step_autopilot_ms_p99": 3.0}) is None
-    assert f.degraded({"step_autopilot_ms_p99": None}) is None  # too few steps measured
-    # a wall-clock p99 beyond the wall period is no harm where the world waited (lockstep)
-    assert f.degraded({"latency_us_p99": 5000.0, "step_autopilot_ms_p99": 0.0}) is None
-    reason = f.degraded({"step_autopilot_ms_p99": 12.0})
-    assert reason is not None and "12.00 ms, exceeds the control period (10.00 ms)" in reason
+    st.flight_acted = 2900  # 96.7 %: fine, but a p99 longer than the 1 ms wall period is not
+    assert f.degraded({"latency_us_p99": 300.0}) is None
+    running = {"latency_us_p99": 1200.0, "latency_us_p50": 400.0, "speed_achieved": 10.0}
+    reason = f.degraded({**running, "step_autopilot_ms_p50": 4.0})  # the clock ran on: 10 x
+    assert reason is not None and "latency p99 1200 us exceeds the control period" in reason
+    assert f.degraded({**running, "step_autopilot_ms_p50": 0.11}) is not None
+    # ... unless the autopilot's clock stood still while the app stepped (lockstep): no harm
+    assert f.degraded({**running, "step_autopilot_ms_p50": 0.0}) is None
+    assert f.degraded({**running, "step_autopilot_ms_p50": 0.1}) is None  # 1 % of 10 ms
+    assert f.degraded({**running, "step_autopilot_ms_p50": None}) is not None  # unmeasured
     st.flight_estimates = st.flight_acted = 2800  # 93 %: the estimate itself was missing
-    reason = f.degraded({"step_autopilot_ms_p99": 3.0})
+    reason = f.degraded({"latency_us_p99": 300.0})
     assert reason is not None and "the estimate itself came for 2800" in reason, reason
 
 
@@ -248,8 +251,9 @@ def test_the_step_is_measured_on_the_autopilots_clock() -> None:
         answer(mark, t + 0.004)
         answer(mark + 1, t + 0.004 + (0.015 if k == 29 else 0.002))  # one 15 ms step in 30
     assert len(link.steps_s) == 30
-    assert f._step_p99_ms() == pytest.approx(
+    assert f._step_ms(99.0) == pytest.approx(
         float(np.percentile([2.0] * 29 + [15.0], 99.0)), abs=1e-6)
+    assert f._step_ms(50.0) == pytest.approx(2.0)
     assert link.delay_s == pytest.approx(0.006)  # the setpoint's request: 6 ms after its estimate
 
 
