@@ -932,7 +932,7 @@ class MockRuns:
 
 @pytest.fixture(scope="module")
 def mocks(tmp_path_factory: pytest.TempPathFactory) -> MockRuns:
-    """Every standalone mock-autopilot run of this file, several at a time."""
+    """Every standalone mock-autopilot run of this file, a few at a time."""
     base = tmp_path_factory.mktemp("mocks")
     params, resets = world_inputs(base)
     key = write(base / "key", KEY_HEX)
@@ -967,7 +967,10 @@ def mocks(tmp_path_factory: pytest.TempPathFactory) -> MockRuns:
     }
 
     async def all_runs() -> dict[str, Heard | BaseException]:
-        gate = asyncio.Semaphore(16)
+        # as many at once as there are cores: each free-running mock needs its share of one
+        # to keep its speed, and its client the rest (16 at once lost messages and heartbeats
+        # on a loaded 2-core machine)
+        gate = asyncio.Semaphore(max(2, os.cpu_count() or 2))
 
         async def one(run: Callable[[], Awaitable[Heard]]) -> Heard:
             async with gate:
