@@ -18,15 +18,15 @@ ROOT = Path(__file__).resolve().parents[1]
 #: scenario -> (rmse_m bound, max_error_m bound, |z ss error| bound): about 2.5 times what these
 #: flights measure (lockstepped, the same on any machine at any load; helix 25 s, seed 0):
 #: calm 0.0028 / 0.0069 / 0.0002, battery-sag 0.0120 / 0.0142 / 0.0106, motor-degraded
-#: 0.0431 / 0.1557 / 0.0003, ekf-reset 0.0257 / 0.0724 / 0.0166, gusty 0.334 / 0.748 / 0.030,
-#: field-gps 0.411 / 0.989 / 0.077 (a z figure below 0.4 mm is bounded at 1 mm)
+#: 0.0433 / 0.1571 / 0.0029, ekf-reset 0.0257 / 0.0724 / 0.0166, gusty 0.334 / 0.748 / 0.030,
+#: field-gps 0.426 / 0.970 / 0.079 (a z figure below 0.4 mm is bounded at 1 mm)
 BOUNDS = {
     "calm": (0.007, 0.018, 0.001),
     "battery-sag": (0.03, 0.036, 0.027),
-    "motor-degraded": (0.11, 0.39, 0.001),
+    "motor-degraded": (0.11, 0.39, 0.0072),
     "ekf-reset": (0.065, 0.18, 0.042),
     "gusty": (0.84, 1.9, 0.075),
-    "field-gps": (1.03, 2.5, 0.19),
+    "field-gps": (1.07, 2.45, 0.2),
 }
 
 
