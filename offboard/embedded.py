@@ -16,6 +16,11 @@ from pathlib import Path
 from typing import Any
 
 
+#: the embedded mock's lockstep patience (wall s): its boot hold waits this long after the
+#: app's last request for its first setpoint
+LOCKSTEP_PATIENCE_S = 10.0
+
+
 class EmbeddedMock:
     """Start and stop a mock-autopilot subprocess sending to 127.0.0.1:port."""
 
@@ -31,8 +36,10 @@ class EmbeddedMock:
         self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
                      "--speed", "max" if math.isinf(speed) else f"{speed:g}",
                      "--mass-scale", f"{mass_scale:g}", "--seed", str(seed)]
-        if lockstep:  # its clock waits for each setpoint: the same flight at any load
-            self.args.append("--lockstep")
+        if lockstep:  # its clock waits for each setpoint: the same flight at any load; the
+            # boot hold outlasts the app's start-up on a loaded machine (its first setpoint
+            # comes after the pre-flight check), and a stopped app is seen by its watchdog
+            self.args += ["--lockstep", "--lockstep-patience", f"{LOCKSTEP_PATIENCE_S:g}"]
         if wind_enu_m_s is not None:
             self.args += ["--wind", ",".join(f"{w:g}" for w in wind_enu_m_s)]
         if log_dir is not None:

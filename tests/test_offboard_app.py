@@ -187,10 +187,10 @@ def test_a_fast_mock_is_tracked_from_the_start(tmp_path: Path) -> None:
     """At --speed 40 take-off and the start of tracking take 0.2 s of wall time, inside the
     window where start-up's burst made the link's delay look 20-50 times longer (a thrust limit
     cycle with errors of 0.08-0.29 m); measured afresh, the error stays that of the track.
-    The field's free-running clock (--no-lockstep): a mock that does not wait for the app."""
+    (Lockstepped, as the embedded mock is by default: free-running at 40x, the figure measured
+    the machine's load, 0.52 m beside another test run.)"""
     summary = tmp_path / "s.json"
     proc = run_cli(["--traj", "helix", "--duration", "20", "--speed", "40", "--climb-rate", "0",
-                    "--no-lockstep",
                     "--summary", str(summary), "--log", str(tmp_path / "log"), "--no-plot"])
     assert proc.returncode == 0, proc.stderr
     s = json.loads(summary.read_text())

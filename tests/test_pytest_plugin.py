@@ -149,7 +149,9 @@ def test_the_same_seed_flies_the_same_truth(mock_autopilot_factory: MockFactory)
     """In lockstep the same client meets the same world at the same simulated times: the same
     seed gives the same truth sample for sample, another seed another gust."""
     def fly(seed: int) -> Truth:
-        mock = mock_autopilot_factory(scenario="gusty", seed=seed)
+        # a patience that outlasts this client's start-up on a loaded machine: the boot hold
+        # lets go only at its first setpoint (after 2 s without one it would run free)
+        mock = mock_autopilot_factory(scenario="gusty", seed=seed, lockstep_patience_s=30.0)
         client = Pymavlink(mock)
         try:
             client.setpoint = (0.0, 0.0, -2.0)
