@@ -46,10 +46,15 @@ REPO = HERE.parent
 #: it (the endpoint's _feed: its peer bits).
 SCOPE: dict[str, tuple[str, dict[str, str | None]]] = {
     "app": ("offboard/app.py", {
-        f"Flight.{name}": None for name in (
+        **{f"Flight.{name}": None for name in (
             "_on_heartbeat", "_judge_landing", "_on_ground", "_release", "_check_safety",
-            "_check_flown", "_set_mode", "_recover", "_land", "_watchdog", "degraded", "_send",
-            "_connect", "_signing_hint")}),
+            "_check_stale", "_check_flown", "_set_mode", "_recover", "_land", "_watchdog",
+            "degraded", "_world_waited", "_send", "_send_position", "_timesync", "_beat",
+            "_heartbeat", "_reanchor", "_connect", "_signing_hint")},
+        # of the estimate's bookkeeping, the lines of the watchdog's clock, the heartbeat on the
+        # autopilot's clock, the height flown, the landing window and the re-anchoring
+        "Flight._on_estimate": (r"_last_est_wall = time|beat|CONTROL_PHASES|_max_height_m|"
+                                r"origin_enu_m|\"land\"|_ground_window|_wake|est\.reset")}),
     "preflight": ("offboard/preflight.py", {"*": None}),
     "signing": ("mavio/signing.py", {"*": None}),
     "endpoint": ("mavio/endpoint.py", {
@@ -110,6 +115,14 @@ EDITS: list[tuple[str, str, str, str, str]] = [
      "LANDED_MAX_VZ_M_S = 0.5", "LANDED_MAX_VZ_M_S = 1.0"),
     ("LEFT_GROUND_SHARE zero", "app", "offboard/app.py",
      "LEFT_GROUND_SHARE = 0.5", "LEFT_GROUND_SHARE = 0.0"),
+    ("HEARTBEAT_PERIOD_S doubled", "app", "offboard/app.py",
+     "HEARTBEAT_PERIOD_S = 1.0", "HEARTBEAT_PERIOD_S = 2.0"),
+    ("TIMESYNC_PERIOD_S ten times", "app", "offboard/app.py",
+     "TIMESYNC_PERIOD_S = 0.2", "TIMESYNC_PERIOD_S = 2.0"),
+    ("the land detector's ON_GROUND read as IN_AIR", "app", "offboard/app.py",
+     "MAV_LANDED_STATE_ON_GROUND = 1", "MAV_LANDED_STATE_ON_GROUND = 2"),
+    ("the land detector's IN_AIR read as ON_GROUND", "app", "offboard/app.py",
+     "MAV_LANDED_STATE_IN_AIR = 2", "MAV_LANDED_STATE_IN_AIR = 1"),
     ("LAND not a control phase", "app", "offboard/app.py",
      'CONTROL_PHASES = FLIGHT_PHASES + ("land",)', "CONTROL_PHASES = FLIGHT_PHASES"),
     ("the take-off not a flight phase", "app", "offboard/app.py",
@@ -419,7 +432,9 @@ def run_table(tree: Path, workdir: Path, python: Path, table: list[TableMutant],
         f.write_text(text.replace(t.old, t.new))
         patterns = next(v for k, v in select.items() if k.startswith(SCOPE[t.scope][0][:-3]
                                                                         .replace("/", ".")))
-        files = sorted({p.split("::")[0] for p in patterns})
+        # in TESTS' order, the fast unit tests first (pytest collects the files in this order,
+        # and without mutmut's stats every test has the same duration)
+        files = list(dict.fromkeys(p.split("::")[0] for p in patterns))
         env["MUTATION_PATTERNS"] = json.dumps(patterns)
         t0 = time.monotonic()
         try:
@@ -466,7 +481,7 @@ def report(mutants: list[Mutant], table: list[TableMutant], figures: dict[str, o
                      + f" | {len(table) - sum(counts)} |")
     lines += ["", "### Not killed", ""]
     for m in mutants:
-        if m.status not in ("killed", "message text"):
+        if m.status not in ("killed", "message text", "not run"):
             lines += [f"- `{m.name}` ({m.status}, {m.path}:{m.line}, {m.function})", "",
                       "  ```diff", *("  " + d for d in m.diff.splitlines()), "  ```"]
     for t in table:
@@ -474,6 +489,22 @@ def report(mutants: list[Mutant], table: list[TableMutant], figures: dict[str, o
             lines += [f"- table: {t.name} ({t.status}, {t.path})", "", "  ```diff",
                       f"  - {t.old.strip()}", f"  + {t.new.strip()}", "  ```"]
     return "\n".join(lines) + "\n"
+
+
+def what_is_tested(rev: str, tree: Path | None) -> str:
+    """The commit exported (``rev`` resolved), or what the checkout ``tree`` holds: its commit
+    and whether it has changes, or that it is no git checkout."""
+    def git(where: Path, *argv: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["git", "-C", str(where), *argv], capture_output=True, text=True)
+
+    if tree is None:
+        return git(REPO, "rev-parse", rev).stdout.strip() or rev
+    head = git(tree, "rev-parse", "HEAD")
+    if head.returncode != 0 or git(tree, "rev-parse", "--show-toplevel").stdout.strip() != str(
+            tree.resolve()):
+        return f"the tree {tree} (not a git checkout)"
+    dirty = git(tree, "status", "--porcelain", "--untracked-files=no").stdout.strip()
+    return head.stdout.strip() + (" with uncommitted changes" if dirty else "")
 
 
 def main() -> int:
@@ -505,8 +536,11 @@ def main() -> int:
     if not args.tree and not tree.exists():
         export_tree(args.rev, tree)
     python = args.python or make_venv(tree, workdir / "venv")
-    if Path(sys.executable).resolve() != Path(python).resolve() and not os.environ.get(
-            "MUTATION_BENCH_INNER"):
+    if not os.environ.get("MUTATION_BENCH_INNER"):
+        os.environ["MUTATION_BENCH_COMMIT"] = what_is_tested(args.rev, args.tree)
+    # always once through ``python`` (a venv's interpreter resolves to its base's binary, so
+    # comparing executables cannot tell whether this one has the venv's packages)
+    if not os.environ.get("MUTATION_BENCH_INNER"):
         os.environ["MUTATION_BENCH_INNER"] = "1"
         argv = [str(python), __file__, *sys.argv[1:], "--workdir", str(workdir), "--tree",
                 str(tree), "--python", str(python)]
@@ -553,10 +587,8 @@ def main() -> int:
         t0 = time.monotonic()
         run_table(tree, workdir, Path(python), table, args.table_timeout)
         table_s = time.monotonic() - t0
-    commit = subprocess.run(["git", "-C", str(tree if args.tree else REPO), "rev-parse",
-                             "HEAD" if args.tree else args.rev], capture_output=True,
-                            text=True).stdout.strip()
-    figures = {"commit": commit or args.rev, "scope": ",".join(scopes),
+    figures = {"commit": os.environ.get("MUTATION_BENCH_COMMIT") or args.rev,
+               "scope": ",".join(scopes),
                "mutmut workers": args.max_children,
                "deselected (failing unmutated, or reading the source)":
                    ", ".join(deselected) or "none",

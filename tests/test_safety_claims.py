@@ -44,24 +44,47 @@ class FakeCommands:
     """Stands in for the link's commands: records the modes and arming asked for; a LAND
     request can run a scripted landing (a list of heartbeats and estimates)."""
 
-    def __init__(self, f: Flight) -> None:
+    def __init__(self, f: Flight, *, forbid: bool = False,
+                 refuse: tuple[Px4Mode, ...] = ()) -> None:
         self.f = f
         self.modes: list[tuple[Px4Mode, int]] = []
         self.on_land: list[Any] = []
+        self.forbid = forbid  #: any mode command fails the test at once (never a hang)
+        self.refuse = refuse  #: modes the autopilot denies (FlightError, as the link raises)
         f.link.set_mode = self.set_mode  # type: ignore[method-assign]
 
     async def set_mode(self, mode: Px4Mode, *, retries: int = 3) -> None:
+        assert isinstance(mode, Px4Mode), mode
+        assert not self.forbid, f"{mode.name} commanded where no mode may be"
         self.modes.append((mode, retries))
+        if mode in self.refuse:
+            raise FlightError(f"{mode.name} denied")
         self.f.link.state.mode = mode
-        if mode == Px4Mode.LAND and self.on_land:
+        if mode == Px4Mode.LAND:
             asyncio.get_running_loop().call_soon(self._step, 0)
 
     def _step(self, i: int) -> None:
         """Step i of the landing, then the next one loop turn later: the supervisor, woken by
-        each step, judges it before the next."""
-        self.on_land[i]()
-        if i + 1 < len(self.on_land):
-            asyncio.get_running_loop().call_soon(self._step, i + 1)
+        each step, judges it before the next. After the last, a guard: a supervisor still
+        waiting GUARD_TURNS loop turns later would wait for ever (the flight is aborted, so
+        that the test fails at once rather than hang)."""
+        if i >= len(self.on_land):
+            self._guard(self.GUARD_TURNS)
+            return
+        try:
+            self.on_land[i]()
+        except Exception as exc:  # the flight's code raised in a step: fail, never hang
+            self.f.abort(f"scripted step {i} raised {exc!r}")
+            return
+        asyncio.get_running_loop().call_soon(self._step, i + 1)
+
+    GUARD_TURNS = 50
+
+    def _guard(self, turns: int) -> None:
+        if turns:
+            asyncio.get_running_loop().call_soon(self._guard, turns - 1)
+        else:
+            self.f.abort("the supervisor was still waiting after the landing's last step")
 
 
 def estimate(t_s: float = 1.0, z: float = 0.0, vz: float = 0.0, phi: float = 0.0,
@@ -100,9 +123,10 @@ def released(f: Flight, *needles: str) -> None:
     reason = f._abort
     assert reason is not None and all(n in reason for n in needles), (needles, reason)
     assert not f.streaming
-    cmds = FakeCommands(f)
+    cmds = FakeCommands(f, forbid=True)
     assert asyncio.run(f._recover()) is (not f.link.state.armed)
     assert cmds.modes == [], cmds.modes
+    cmds.forbid = False
     with pytest.raises(FlightError) as info:
         asyncio.run(f._set_mode(Px4Mode.HOLD))
     assert str(info.value) == reason
@@ -243,7 +267,7 @@ def test_a_disarm_high_or_after_a_climb_in_land_is_a_failure() -> None:
     f.origin_enu_m = np.array([0.0, 0.0, 50.0])
     landing(f, [5.0, 5.0], detector=2)
     assert not f._landed_seen
-    released(f, "disarmed during LAND", "5.0 m above the take-off point")
+    released(f, "disarmed during LAND", ", 5.0 m above the take-off point")
     g = airborne("track")  # on the ground at the armed heartbeat, then 3 m up before the disarm
     landing(g, [0.0, 3.0, 0.0])
     assert not g._landed_seen
@@ -352,7 +376,7 @@ def test_a_hold_recovery_sends_hold_only() -> None:
 @pytest.mark.parametrize("state", ["disarmed", "never connected", "hands off"])
 def test_recovery_sends_nothing_on_the_ground_unconnected_or_hands_off(state: str) -> None:
     f = airborne("track")
-    cmds = FakeCommands(f)
+    cmds = FakeCommands(f, forbid=True)
     if state == "disarmed":
         f.link.state.armed = False
     elif state == "never connected":
@@ -362,6 +386,43 @@ def test_recovery_sends_nothing_on_the_ground_unconnected_or_hands_off(state: st
     f.abort("test")
     assert asyncio.run(f._recover()) is (state == "disarmed")
     assert cmds.modes == []
+
+
+def test_a_recovery_whose_landing_fails_or_is_interrupted_again_ends_without_raising() -> None:
+    """The recovery is the last thing a failed flight does: a landing that fails (disarmed
+    high) or a second Ctrl-C during it ends the recovery, never the program's summary."""
+    f = airborne("track")
+    f.tracker.last = estimate(3.0, z=2.0)
+    cmds = FakeCommands(f)
+    scripted_landing(f, cmds, end_height_m=4.0)  # the disarm is not a landing
+    f.abort("tracking lost: test")
+    assert asyncio.run(f._recover()) is True  # disarmed: on the ground or not, it is over
+    assert [m for m, _ in cmds.modes] == [Px4Mode.HOLD, Px4Mode.LAND]
+    assert not f._landed_seen
+    g = airborne("track")
+    g.tracker.last = estimate(3.0, z=2.0)
+    cmds = FakeCommands(g)
+    cmds.on_land = [g.interrupt]  # Ctrl-C again while it lands
+    g.abort("tracking lost: test")
+
+    async def recover() -> bool | str:
+        try:
+            return await g._recover()
+        except KeyboardInterrupt:  # caught here: it must never reach the loop (or pytest)
+            return "raised"
+
+    assert asyncio.run(recover()) is False  # still armed, landing: said so, not raised
+    assert [m for m, _ in cmds.modes] == [Px4Mode.HOLD, Px4Mode.LAND]
+
+
+def test_a_refused_hold_does_not_stop_the_recovery_from_landing() -> None:
+    f = airborne("track")
+    f.tracker.last = estimate(3.0, z=2.0)
+    cmds = FakeCommands(f, refuse=(Px4Mode.HOLD,))
+    scripted_landing(f, cmds)
+    f.abort("tracking lost: test")
+    assert asyncio.run(f._recover()) is True
+    assert [m for m, _ in cmds.modes] == [Px4Mode.HOLD, Px4Mode.LAND] and f._landed_seen
 
 
 def test_land_asks_for_land_stops_the_setpoints_and_sees_the_landing() -> None:
@@ -409,6 +470,83 @@ def test_land_waits_height_over_0_3_m_s_plus_20_s_of_autopilot_time(late_s: floa
     else:
         asyncio.run(f._land())
         assert f._landed_seen
+
+
+def test_a_disarm_before_any_armed_heartbeat_in_land_is_not_a_landing() -> None:
+    """LAND starts with no window: a disarm at its first heartbeat (a kill switch as LAND was
+    commanded) is a failure, even after an earlier LAND's window was on the ground."""
+    f = airborne("hold")
+    f.tracker.last = estimate(10.0, z=0.0)
+    f._ground_window = f._detector_on_ground = True  # as an earlier LAND left them
+    cmds = FakeCommands(f)
+    cmds.on_land = [lambda: beat(f, armed=False, mode=Px4Mode.LAND, landed_state=1)]
+    with pytest.raises(FlightError, match="disarmed during LAND"):
+        asyncio.run(f._land())
+    assert not f._landed_seen
+
+
+@pytest.mark.parametrize("late_s, fails", [(19.9, False), (20.1, True)])
+def test_land_from_the_ground_waits_20_s_of_autopilot_time(late_s: float, fails: bool) -> None:
+    f = airborne("hold")
+    f.origin_enu_m = np.array([0.0, 0.0, 7.0])
+    f.tracker.last = estimate(10.0, z=6.5)  # below the take-off point: a height of 0
+    cmds = FakeCommands(f)
+
+    def late() -> None:
+        e = estimate(10.0 + late_s, z=7.0)
+        f.tracker.last = e
+        f._on_estimate(e)
+
+    def disarm() -> None:
+        beat(f, armed=True, mode=Px4Mode.LAND)
+        beat(f, armed=False, mode=Px4Mode.LAND, landed_state=1)
+
+    cmds.on_land = [late, disarm]
+    if fails:
+        with pytest.raises(FlightError, match="not disarmed 20 s"):
+            asyncio.run(f._land())
+    else:
+        asyncio.run(f._land())
+        assert f._landed_seen
+
+
+def test_land_without_any_estimate_still_waits_for_the_disarm() -> None:
+    """A recovery can land a vehicle whose estimate never came (armed by someone else, no
+    stream): no height to wait on, the disarm is judged all the same."""
+    f = flight()
+    f.link.state.armed, f._armed_last = True, True
+    cmds = FakeCommands(f)
+    cmds.on_land = [lambda: beat(f, armed=False, mode=Px4Mode.LAND, landed_state=1)]
+    with pytest.raises(FlightError, match="disarmed during LAND at t -inf s, nan m above"):
+        asyncio.run(f._land())
+
+
+def test_the_wait_for_the_disarm_is_bounded_on_our_clock_when_telemetry_stops(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """No estimate comes after LAND (the autopilot's clock stopped): the wait ends on ours
+    (LANDING_TIMEOUT_WALL_S, here 0 s), never hangs."""
+    import offboard.app as app
+    monkeypatch.setattr(app, "LANDING_TIMEOUT_WALL_S", 0.0)
+    f = airborne("hold")
+    f.tracker.last = estimate(10.0, z=2.0)
+    FakeCommands(f)  # nothing comes after LAND (its guard fails a wait without a bound)
+    with pytest.raises(FlightError, match="^timed out after 0 s waiting for landing and "
+                       "disarm$"):
+        asyncio.run(f._land())
+
+
+def test_a_disarm_the_heartbeat_did_not_judge_is_not_a_landing() -> None:
+    f = airborne("hold")
+    f.tracker.last = estimate(10.0, z=2.0)
+    cmds = FakeCommands(f)
+
+    def disarmed() -> None:  # the state says disarmed, no heartbeat judged it a landing
+        f.link.state.armed = False
+        f._wake.set()
+
+    cmds.on_land = [disarmed]
+    with pytest.raises(FlightError, match="^disarmed during LAND, not seen on the ground$"):
+        asyncio.run(f._land())
 
 
 def test_a_plan_flown_on_the_ground_or_without_tracking_fails() -> None:
@@ -467,6 +605,10 @@ def test_the_geofence_is_from_the_take_off_point_and_its_faces_are_inside() -> N
             assert (f._abort is None) is inside, (axis, bound, f._abort)
             if not inside:
                 assert f._abort is not None and f._abort.startswith("geofence: position")
+    f = flight(geofence_min_enu_m=lo, geofence_max_enu_m=hi, max_error_m=1e9)
+    f._check_safety([30.0123, -0.4567, 2.0] + [0.0] * 9, [0.0] * 12)
+    assert f._abort == ("geofence: position [30.01, -0.46, 2.0] m from take-off is outside "
+                        "[-10.0, -20.0, -1.0]..[30.0, 40.0, 50.0]")
 
 
 @pytest.mark.parametrize("phi_deg, theta_deg", [(50.5, 0.0), (0.0, 50.5), (-50.5, 0.0),
@@ -507,10 +649,13 @@ def test_the_watchdog_ends_a_flight_whose_estimate_is_stale(
 
     async def run() -> None:
         task = asyncio.create_task(f._watchdog())
+        await asyncio.sleep(0)
+        assert not task.done()  # it watches as long as the flight lasts
         await clock.periods(3)
         task.cancel()
 
     asyncio.run(run())
+    assert clock.durations and max(clock.durations) <= 0.05  # it looks every 50 ms
     if stale:
         assert f._abort is not None and f._abort.startswith(
             "state estimate stale for more than 0.5 s"), f._abort
@@ -525,13 +670,15 @@ class FakeClock:
 
     def __init__(self, now: float) -> None:
         self.now, self.slept = now, 0
+        self.durations: list[float] = []  #: what each sleep asked for
         self._woke: asyncio.Event | None = None
 
     def monotonic(self) -> float:
         return self.now
 
-    async def sleep(self, _s: float) -> None:
+    async def sleep(self, s: float) -> None:
         self.slept += 1
+        self.durations.append(s)
         if self._woke is not None:
             self._woke.set()
         await asyncio.sleep(0)
@@ -621,7 +768,7 @@ def connect(f: Flight, *, autopilot: int = 12, hover: float = 0.5,
     return did
 
 
-def test_connect_sets_the_streams_on_a_dedicated_link_and_reads_the_hover_thrust() -> None:
+def test_connect_sets_the_streams_on_a_dedicated_link_and_reads_mpc_thr_hover() -> None:
     f = flight(dedicated_link=True, heartbeat_timeout_s=7.0)
     assert connect(f, hover=0.31) == ["wait 7", "set streams", "read MPC_THR_HOVER"]
     assert f.hover_thrust == 0.31
@@ -631,7 +778,7 @@ def test_connect_sets_the_streams_on_a_dedicated_link_and_reads_the_hover_thrust
 
 
 @pytest.mark.parametrize("value", [0.05, 0.95, 0.0, 1.0, math.nan, math.inf])
-def test_an_unusable_hover_thrust_is_refused(value: float) -> None:
+def test_an_unusable_mpc_thr_hover_is_refused(value: float) -> None:
     with pytest.raises(FlightError, match="is not a usable hover thrust"):
         connect(flight(), hover=value)
 
@@ -646,6 +793,9 @@ def test_only_px4_is_flown(autopilot: int, needle: str) -> None:
 
 
 def test_no_heartbeat_on_a_signed_link_says_what_signing_rejected() -> None:
+    with pytest.raises(FlightError) as info:
+        connect(flight(), fail_heartbeat=True)  # an unsigned link: nothing to add
+    assert str(info.value) == "no autopilot HEARTBEAT"
     f = flight()
     f.ep.enable_signing(bytes(range(32)))
     c = f.ep.signing.counters  # type: ignore[union-attr]
@@ -1271,3 +1421,535 @@ def test_a_send_the_socket_refuses_is_dropped_not_raised(error: type[Exception],
     sock.fail = error
     assert ep.send(heartbeat_msg())  # UDP: handed over, whatever became of it
     assert ep.stats.dropped_send_full == counted and ep.stats.sent == 1
+
+
+# -- signing: the clock, the arguments, the timestamp file, the hint -----------------------------
+
+import mavio.signing as signing_module  # noqa: E402
+from mavio.signing import EPOCH_2015_S, Signing, load_key  # noqa: E402
+
+
+class FakeTime:
+    """The signing module's ``time``: a wall clock and a monotonic clock set by the test."""
+
+    def __init__(self, wall_s: float, mono_s: float = 100.0) -> None:
+        self.wall_s, self.mono_s = wall_s, mono_s
+
+    def time(self) -> float:
+        return self.wall_s
+
+    def monotonic(self) -> float:
+        return self.mono_s
+
+
+def test_the_signing_clock_is_10_us_units_since_2015(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A clock that ran fast would put this link's timestamps ahead of the autopilot's, and its
+    new stream would then look more than a minute old: every frame a replay."""
+    clock = FakeTime(EPOCH_2015_S + 3.5e8)  # eleven years after the epoch
+    monkeypatch.setattr(signing_module, "time", clock)
+    assert now_timestamp() == 35_000_000_000_000
+    clock.wall_s = EPOCH_2015_S + 0.00001
+    assert now_timestamp() == 1
+
+
+def test_a_key_a_link_id_and_an_initial_timestamp_out_of_range_are_refused() -> None:
+    def make(**kw: Any) -> Signing:
+        return Signing(M.MAVLink(None, 1, 191), kw.pop("key", KEY), **kw)
+
+    assert make(link_id=255).mav.signing.link_id == 255  # a link id is one byte
+    with pytest.raises(SigningError, match=r"^signing link id must be 0-255, got 256$"):
+        make(link_id=256)
+    with pytest.raises(SigningError, match=r"^signing link id must be 0-255, got -1$"):
+        make(link_id=-1)
+    with pytest.raises(SigningError, match=r"^a signing key is 32 bytes, got 31$"):
+        make(key=KEY[:31])
+    last = make(initial_timestamp=TIMESTAMP_LIMIT - 1)  # the last a signature carries
+    assert last.mav.signing.timestamp == TIMESTAMP_LIMIT - 1
+    with pytest.raises(SigningError, match=rf"^initial signing timestamp {TIMESTAMP_LIMIT} is "
+                       r"outside the 48 bits a signature carries \(0 to 2\^48 - 1\)$"):
+        make(initial_timestamp=TIMESTAMP_LIMIT)
+    with pytest.raises(SigningError, match="outside the 48 bits"):
+        make(initial_timestamp=-1)
+    ahead = now_timestamp() + 10**9  # SETUP_SIGNING's timestamp, ahead of the clock: kept
+    assert make(initial_timestamp=ahead).mav.signing.timestamp == ahead
+
+
+def test_the_timestamp_is_stored_every_save_period_of_sending(
+        tmp_path: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every SAVE_EVERY_S (the monotonic clock) while sending, not at each frame and never
+    stopping; a killed run so leaves a timestamp at most SAVE_EVERY_S old (STORED_MARGIN)."""
+    clock = FakeTime(EPOCH_2015_S + 3.5e8, mono_s=100.0)
+    monkeypatch.setattr(signing_module, "time", clock)
+    stored = tmp_path / "key.timestamp"
+    mav = M.MAVLink(None, 1, 191)
+    sg = Signing(mav, KEY, timestamp_file=stored)
+
+    def frame() -> int:
+        sg.before_send()
+        mav.signing.timestamp += 1  # pymavlink: one per frame
+        return mav.signing.timestamp - 1
+
+    clock.mono_s = 100.0 + SAVE_EVERY_S - 0.1
+    frame()
+    assert not stored.exists()  # not due yet
+    clock.mono_s = 100.0 + SAVE_EVERY_S
+    first = frame()
+    assert int(stored.read_text()) == first  # due: stored before the frame went out
+    clock.mono_s = 100.0 + 2 * SAVE_EVERY_S - 0.1
+    frame()
+    assert int(stored.read_text()) == first  # the next is SAVE_EVERY_S later
+    clock.mono_s = 100.0 + 2 * SAVE_EVERY_S
+    third = frame()
+    assert int(stored.read_text()) == third and third > first
+
+
+def test_an_unreadable_or_corrupt_timestamp_file_is_reported_and_the_clock_used(
+        tmp_path: Any, caplog: pytest.LogCaptureFixture,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(signing_module, "time", FakeTime(EPOCH_2015_S + 3.5e8))
+
+    def start(content: bytes | None, *, directory: bool = False) -> Signing:
+        path = tmp_path / "key.timestamp"
+        if path.is_dir():
+            path.rmdir()
+        path.unlink(missing_ok=True)
+        if directory:
+            path.mkdir()
+        elif content is not None:
+            path.write_bytes(content)
+        sg = Signing(M.MAVLink(None, 1, 191), KEY, timestamp_file=path)
+        assert sg.mav.signing.timestamp == now_timestamp() == 35_000_000_000_000
+        return sg
+
+    path = tmp_path / "key.timestamp"
+    caplog.set_level("WARNING", logger="mavio.signing")
+    assert start(b"0\n").warnings == []  # a stored 0 is a timestamp, not a corrupt file
+    assert start(None).warnings == []  # the first run with this key
+    assert start(b"", directory=True).warnings == [
+        f"signing timestamp file {path}: cannot read (Is a directory); timestamps start from "
+        "the clock"]
+    assert start("12\u00e9".encode()).warnings == [
+        f"signing timestamp file {path}: cannot read (not text); timestamps start from the "
+        "clock"]
+    text = "x" * 50
+    assert start(text.encode()).warnings == [
+        f"signing timestamp file {path} is corrupt ({text[:40]!r} is not a timestamp); "
+        "timestamps start from the clock"]
+    assert start(b"-5").warnings[0].startswith(f"signing timestamp file {path} is corrupt")
+    assert [r.getMessage() for r in caplog.records][-1].startswith(
+        f"warning: signing timestamp file {path} is corrupt ('-5'")
+
+
+def test_a_key_file_that_cannot_be_read_is_named(tmp_path: Any) -> None:
+    missing = tmp_path / "no.key"
+    with pytest.raises(SigningError, match=r"^signing key .*no\.key: cannot read \(No such "
+                       r"file or directory\)$"):
+        load_key(missing)
+
+
+def test_the_replay_hint_says_whose_clock_to_check(tmp_path: Any) -> None:
+    """Every signed frame rejected as a replay: the autopilot's clock is behind ours (or the
+    stored timestamp ahead); with rejected unsigned frames too, both are said."""
+    sg = Signing(M.MAVLink(None, 1, 191), KEY)
+    sg.counters.replay = 4
+    assert sg.rejection_hint() == (
+        " (4 messages were rejected as replays: the autopilot's signing timestamps are more "
+        "than a minute older than this link's (this computer's clock); is the autopilot's "
+        "clock behind?)")
+    stored = tmp_path / "key.timestamp"
+    filed = Signing(M.MAVLink(None, 1, 191), KEY, timestamp_file=stored)
+    filed.counters.replay, filed.counters.unsigned_rejected = 2, 3
+    assert filed.rejection_hint() == (
+        " (3 unsigned and 0 badly signed messages were rejected: does the autopilot sign, with "
+        "this key?; 2 messages were rejected as replays: the autopilot's signing timestamps are "
+        "more than a minute older than this link's (the later of this computer's clock and "
+        f"{stored}); is the autopilot's clock behind, or key.timestamp ahead?)")
+    filed.counters.signed_accepted = 1  # some got through: the replays are replays
+    assert "replays" not in filed.rejection_hint()
+
+
+# -- the heartbeat and TIMESYNC on the autopilot's clock, superseded estimates, resets ---------
+
+from offboard.app import HEARTBEAT_PERIOD_S, TIMESYNC_PERIOD_S  # noqa: E402
+from offboard.setpoints import PositionSetpoint  # noqa: E402
+
+
+def test_the_heartbeat_goes_out_each_second_of_the_autopilots_clock(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the estimate that reaches each second of the autopilot's clock, whatever the speed
+    of that clock against ours; and the watchdog's clock is ours at each estimate."""
+    import offboard.app as app
+    clock = FakeClock(500.0)
+    monkeypatch.setattr(app, "time", clock)
+    f = flight()
+    beats: list[float] = []
+    f.link.send_heartbeat = lambda: beats.append(t)  # type: ignore[method-assign]
+    assert HEARTBEAT_PERIOD_S == 1.0
+    for t in (10.0, 10.5, 10.99, 11.0, 11.5, 12.2, 13.1, 13.2):
+        clock.now += 0.001
+        f._on_estimate(estimate(t))
+        assert f._last_est_wall == clock.now
+    assert beats == [10.0, 11.0, 12.2, 13.2]
+    assert f._beat_wall_s == clock.now  # the fallback counts from the last beat sent
+
+
+def test_without_telemetry_the_heartbeat_goes_out_each_second_of_ours(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import offboard.app as app
+    clock = FakeClock(1000.0)
+    monkeypatch.setattr(app, "time", clock)
+    monkeypatch.setattr(app, "asyncio", clock)
+    f = flight()
+    beats: list[float] = []
+    f.link.send_heartbeat = lambda: beats.append(clock.now)  # type: ignore[method-assign]
+
+    async def run() -> None:
+        task = asyncio.create_task(f._heartbeat())
+        await asyncio.sleep(0)
+        assert not task.done()  # it beats as long as the flight lasts
+        await clock.periods(2)  # at once: the first beat
+        clock.now = 1000.0 + HEARTBEAT_PERIOD_S - 0.01
+        await clock.periods(4)
+        clock.now = 1000.0 + HEARTBEAT_PERIOD_S
+        await clock.periods(6)
+        f._on_estimate(estimate(50.0))  # telemetry again: its clock's beat resets ours
+        clock.now = 1000.0 + 2 * HEARTBEAT_PERIOD_S - 0.01
+        await clock.periods(8)
+        assert not task.done()
+        task.cancel()
+
+    asyncio.run(run())
+    assert beats == [1000.0, 1001.0, 1001.0]
+    assert max(clock.durations) <= 0.25  # a beat at most a quarter second late
+
+
+def test_a_timesync_request_goes_with_a_setpoint_each_period_of_the_autopilots_clock() -> None:
+    f = flight()
+    sent: list[tuple[float, int]] = []
+    f.link.send_timesync = (  # type: ignore[method-assign]
+        lambda t_s, mark=0: sent.append((t_s, mark)))
+    f._step_mark = 7  # the step's start was marked: the request names it, once
+    t0 = 20.0
+    for t in (t0, t0 + 0.1, t0 + TIMESYNC_PERIOD_S, t0 + TIMESYNC_PERIOD_S + 0.05, t0 + 0.5):
+        f._timesync(t)
+    assert sent == [(t0, 7), (t0 + TIMESYNC_PERIOD_S, 0), (t0 + 0.5, 0)]
+    assert f._step_mark == 0
+
+
+def test_a_position_setpoint_goes_out_whole_after_its_timesync() -> None:
+    f = flight(setpoint="position")
+    f.link.state.sysid, f.link.state.compid = 7, 9
+    sent = Sent(f)
+    sp = PositionSetpoint(np.array([1.0, 2.0, -3.0]), np.array([0.1, -0.2, 0.3]),
+                          np.array([0.01, 0.02, -0.03]), 0.7, -0.4)
+    f._send_position(sp, 4294967.2961)
+    sync, m = sent.msgs
+    assert sync.get_type() == "TIMESYNC" and sync.tc1 == 0
+    assert m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert (m.target_system, m.target_component, m.coordinate_frame, m.type_mask) == (
+        7, 9, M.MAV_FRAME_LOCAL_NED, 0)
+    assert m.time_boot_ms == 0  # wraps at 2^32 ms
+    assert [m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate] == (
+        pytest.approx(sp.values))
+    assert f.stats.setpoints_sent == 1
+    f._send_position(sp, 4294967.3)  # within TIMESYNC_PERIOD_S: the setpoint alone
+    assert [x.get_type() for x in sent.msgs[2:]] == ["SET_POSITION_TARGET_LOCAL_NED"]
+    assert f.stats.setpoints_sent == 2
+
+
+def reference_flight(phase: str) -> Flight:
+    f = airborne(phase)
+    f.reference = Hover((0.0, 0.0, 2.0))
+    f.origin_enu_m = np.array([0.0, 0.0, 0.0])
+    return f
+
+
+@pytest.mark.parametrize("phase", ["takeoff", "track", "hold", "land"])
+def test_a_superseded_estimate_is_still_judged_by_the_limits(phase: str) -> None:
+    """An estimate a newer one came with in the same burst: no control step, but its tilt or
+    its excursion ends the flight all the same."""
+    f = reference_flight(phase)
+    f._check_stale(estimate(1.0, z=2.0, phi=math.radians(70.0)))
+    f._check_stale(estimate(1.01, z=2.0))
+    assert f.stats.stale_skipped == 2
+    assert f._abort is not None and f._abort.startswith("tilt 70 deg"), f._abort
+    g = reference_flight(phase)
+    g._check_stale(estimate(1.0, z=2.0, xy=(60.0, 0.0)))
+    assert g._abort is not None and "geofence" in g._abort or "tracking lost" in g._abort
+
+
+@pytest.mark.parametrize("case", ["not streaming", "on the ground", "not in OFFBOARD",
+                                  "disarmed", "no reference"])
+def test_a_superseded_estimate_is_not_judged_outside_the_controlled_flight(case: str) -> None:
+    f = reference_flight("track")
+    if case == "not streaming":
+        f.streaming = False
+    elif case == "on the ground":
+        f.phase = "prestream"
+    elif case == "not in OFFBOARD":
+        f.link.state.mode = Px4Mode.HOLD
+    elif case == "disarmed":
+        f.link.state.armed = False
+    else:
+        f.reference = None
+    f._check_stale(estimate(1.0, z=2.0, phi=math.radians(70.0)))
+    assert f._abort is None
+    assert f.stats.stale_skipped == (0 if case == "not streaming" else 1)
+
+
+def test_the_height_flown_is_the_highest_estimate_above_the_take_off_point() -> None:
+    f = reference_flight("takeoff")
+    f.origin_enu_m = np.array([1.0, 2.0, 100.0])
+    for z in (100.5, 102.0, 101.0):
+        f._on_estimate(estimate(1.0, z=z))
+    assert f._max_height_m == pytest.approx(2.0)
+    f.phase = "land"
+    f._on_estimate(estimate(2.0, z=103.0))  # LAND is still flown by the controller
+    assert f._max_height_m == pytest.approx(3.0)
+    g = reference_flight("prestream")  # on the ground, before the take-off: not counted
+    g._on_estimate(estimate(1.0, z=5.0))
+    assert g._max_height_m == 0.0
+
+
+def test_an_estimator_reset_moves_the_reference_the_take_off_point_and_the_landing_window(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The jump moves everything the estimate is judged against, at the same time of the
+    reference (no step of the reference), and is said in the summary and with --verbose."""
+    f = reference_flight("land")
+    f.verbose = True
+    f.reference = base = Helix()  # a reference that moves: a shift in time would show
+    f.origin_enu_m = np.array([1.0, 2.0, 100.0])
+    f._ground_ref_m = 100.0
+    jump = np.array([0.123456, -1.0, 2.0])
+    est = Estimate(3.0, estimate(3.0).x, (1.0, 0.0, 0.0, 0.0), (jump, 0.123456),
+                   estimate(3.0).xs)
+    f._on_estimate(est)
+    assert f.origin_enu_m == pytest.approx([1.123456, 1.0, 102.0])
+    assert f._ground_ref_m == pytest.approx(102.0)
+    assert f.reference is not None
+    for t in (1.0, 7.5):
+        p, b = f.reference.point(t), base.point(t)
+        assert p.pos_enu_m == pytest.approx(tuple(np.add(b.pos_enu_m, jump)))
+        assert p.vel_enu_m_s == pytest.approx(b.vel_enu_m_s)
+        assert p.yaw_rad == pytest.approx(b.yaw_rad + 0.123456)
+    assert f._plan_shifts == [((0.123456, -1.0, 2.0), 0.123456)]
+    assert f.resets == [{"t_s": 3.0, "jump_enu_m": [0.1235, -1.0, 2.0], "jump_psi_rad": 0.1235}]
+    assert capsys.readouterr().err == (
+        "\noffboard: estimator reset at t 3.00 s: position jump [0.123, -1.0, 2.0] m, heading "
+        "jump 0.123 rad; reference re-anchored\n")
+    g = reference_flight("land")  # not streaming: nothing is flown, nothing moves
+    g.streaming = False
+    g._on_estimate(est)
+    assert g.resets == [] and g.origin_enu_m == pytest.approx([0.0, 0.0, 0.0])
+    h = reference_flight("track")  # streaming, no reset: nothing moves
+    h._on_estimate(estimate(3.0))
+    assert h.resets == [] and h._plan_shifts == []
+
+
+# -- the pre-flight check: what each row tells its reader ----------------------------------------
+
+
+def test_each_row_of_the_check_says_its_unit_and_where_its_limit_comes_from() -> None:
+    """What a refused plan's reader is told to change (offboard --check's table, the exit-2
+    message): each row's unit and the parameter or option its limit comes from."""
+    sysid = Sysid(pos_enu_m=(0.0, 0.0, 2.0))
+    cfg = config(sysid, duration_s=sysid.duration_s)
+    rows = rows_of(cfg, REPORTED, excitation=sysid)
+    got = {name: (r.unit, r.source, r.low) for name, r in rows.items()}
+    want = {
+        "horizontal acceleration": ("m/s^2", "(g + a_z) tan(tilt limit)", False),
+        "tilt": ("deg", "max_tilt_deg, MPC_TILTMAX_AIR", False),
+        "collective thrust": ("N", "thrust_margin x 4 rotor_force_max_n", False),
+        "thrust command": ("", "MPC_THR_MAX (hover thrust x norm(a + g) / g)", False),
+        "horizontal speed": ("m/s", "MPC_XY_VEL_MAX", False),
+        "climb speed": ("m/s", "MPC_Z_VEL_MAX_UP", False),
+        "descent speed": ("m/s", "MPC_Z_VEL_MAX_DN", False),
+        "yaw rate": ("deg/s", "MC_YAWRATE_MAX", False),
+        "height above take-off": ("m", "min_height_m", True),
+        **{f"geofence {a} max": ("m", "geofence_max_enu_m", False) for a in "ENU"},
+        **{f"geofence {a} min": ("m", "geofence_min_enu_m", True) for a in "ENU"},
+        "excitation tilt": ("deg", "half of max_tilt_deg, MPC_TILTMAX_AIR", False),
+        "excitation thrust command": ("", "MPC_THR_MAX", False),
+        "excitation horizontal excursion": ("m", "geofence room around the hover point", False),
+        "excitation height": ("m", "min_height_m (hover height - vertical excursion)", True),
+        "excitation top": ("m", "geofence_max_enu_m (hover height + excursion)", False),
+    }
+    assert got == want
+    assert all(rows[n].t_s == 0.0 for n in want if n.startswith("excitation"))  # the whole
+    assert {r.where for r in rows.values()} == {""}  # a trajectory with no time words of its own
+    assert table([rows["tilt"]]).splitlines()[-1].endswith(" | yes |")
+
+
+def test_the_excitations_room_is_to_the_nearest_face_of_the_fence_low_or_high() -> None:
+    """The excursion an identification flight may make is bounded by the nearest geofence face,
+    a lower one (west, south) as much as an upper one."""
+    sysid = Sysid(pos_enu_m=(0.0, 0.0, 2.0))
+    for lo, hi, room in (((-1.5, -2.5, -1.0), (50.0, 50.0, 30.0), 1.5),  # west is nearest
+                         ((-50.0, -2.5, -1.0), (50.0, 50.0, 30.0), 2.5),  # south
+                         ((-50.0, -50.0, -1.0), (50.0, 3.5, 30.0), 3.5)):  # north
+        cfg = config(sysid, duration_s=sysid.duration_s, geofence_min_enu_m=lo,
+                     geofence_max_enu_m=hi)
+        row = rows_of(cfg, {}, (1.0, 2.0, 50.0), excitation=sysid)[
+            "excitation horizontal excursion"]
+        assert row.limit == pytest.approx(room), (lo, hi, row)
+
+
+def test_the_take_offs_turn_is_in_the_checked_samples_and_the_track_goes_on_from_it() -> None:
+    """The take-off turns from the take-off heading to the trajectory's; the check's samples
+    (FlightPlan.sample) carry that turn's yaw rate, and the track starts at the heading the
+    take-off ended at, its stop ramp the configured one."""
+    origin = np.array([4.0, -3.0, 100.0])
+    cfg = config(Helix(yaw0_rad=1.0, yaw_rate_rad_s=0.0), takeoff_alt_m=5.0,
+                 takeoff_speed_m_s=0.5, ramp_s=1.5)
+    plan = plan_of(cfg, origin, yaw0=3.0, t0=20.0)
+    mid = 20.0 + 5.0  # half-way up the 10 s climb, turning
+    s = plan.sample(np.array([mid, plan.track_start_s + 2.0]))
+    assert list(s.t_s) == [mid, plan.track_start_s + 2.0]
+    p = plan.point(mid)
+    assert abs(p.yaw_rate_rad_s) > 0.05  # the turn from 3.0 rad to 1.0 rad
+    assert float(s.yaw_rad[0]) == pytest.approx(p.yaw_rad)
+    assert float(s.yaw_rate_rad_s[0]) == pytest.approx(p.yaw_rate_rad_s)
+    top = plan.point(plan.track_start_s - 0.5)
+    assert top.yaw_rad == pytest.approx(1.0)
+    assert plan.point(plan.track_start_s).yaw_rad == pytest.approx(top.yaw_rad)
+    assert plan.point(plan.track_start_s + 2.0).yaw_rad == pytest.approx(top.yaw_rad)
+    assert plan.track.ramp_s == 1.5
+    # a trajectory heading more than half a turn from the take-off heading: the take-off turns
+    # the short way, and the track goes on from where it ended (the same heading unwrapped),
+    # never a full turn back to its own unwrapped value
+    far = plan_of(config(Helix(yaw0_rad=-3.0, yaw_rate_rad_s=0.0), takeoff_alt_m=2.0), origin,
+                  yaw0=3.0, t0=0.0)
+    end = far.point(far.track_start_s - 0.5).yaw_rad
+    assert end == pytest.approx(-3.0 + 2.0 * math.pi)
+    assert far.point(far.track_start_s + 1.0).yaw_rad == pytest.approx(end)
+    assert plan.track.rest_s == pytest.approx(plan.track_start_s + cfg.duration_s + 1.5, abs=0.5)
+
+
+def test_a_non_finite_reference_is_refused_by_a_row_of_its_own() -> None:
+    from dataclasses import dataclass
+    from dataclasses import replace as replaced
+
+    @dataclass(frozen=True)
+    class Broken(Helix):  # a trajectory whose positions are NaN after 2 s of its own time
+        def sample(self, t_s: Any) -> Any:
+            s = super().sample(t_s)
+            pos = np.array(s.pos_enu_m, dtype=float)
+            pos[np.asarray(s.t_s) > 2.0] = math.nan
+            return replaced(s, pos_enu_m=pos)
+
+    cfg = config(Broken(), duration_s=5.0)
+    rows = rows_of(cfg, {})
+    row = rows["finite reference"]
+    assert (row.value, row.limit, row.unit, row.t_s, row.source, row.low) == (
+        0.0, 1.0, "", 0.0, "the trajectory", True)
+    assert not row.ok and row in violations(list(rows.values()))
+    assert "finite reference" not in rows_of(config(Helix(), duration_s=5.0), {})
+
+
+def test_a_value_at_its_limit_is_within_it_for_a_ceiling_and_a_floor() -> None:
+    assert CheckRow("tilt", 35.0, 35.0, "deg", 0.0, "x").ok
+    assert CheckRow("height", 0.5, 0.5, "m", 0.0, "x", low=True).ok
+    assert not CheckRow("tilt", 35.0 + 1e-9, 35.0, "deg", 0.0, "x").ok
+    assert not CheckRow("height", 0.5 - 1e-9, 0.5, "m", 0.0, "x", low=True).ok
+
+
+# -- the endpoint: the peer table, IPv6 senders, TCP and serial sends ----------------------------
+
+
+def test_a_peer_heard_again_in_a_full_table_moves_to_the_end_and_evicts_nobody() -> None:
+    from mavio.endpoint import PEERS_MAX
+    ep, _ = udp("udpin:127.0.0.1:0")
+    addrs = [("127.0.0.1", 43000 + i) for i in range(PEERS_MAX)]
+    for a in addrs:
+        ep._datagram(signed(status(), None), a)
+    ep._datagram(signed(status(), None, sysid=42), addrs[5])
+    assert len(ep.peers) == PEERS_MAX and addrs[0] in ep.peers
+    assert list(ep.peers)[-1] == addrs[5] and ep.peers[addrs[5]] == 42
+
+
+def test_an_ipv6_sender_is_its_host_and_port() -> None:
+    """A datagram's IPv6 address comes as (host, port, flowinfo, scope id): the peer, the table
+    and the message's source are (host, port), as the link's own address is."""
+    ep, _ = udp("udpin:127.0.0.1:0")
+    ep._datagram(signed(status(), None), ("::1", 41001, 0, 0))
+    assert ep.peer == ("::1", 41001) and ep.peers == {("::1", 41001): 1}
+    assert ep.recv_nowait().source_addr == ("::1", 41001)
+
+
+def test_a_full_socket_buffer_counts_each_dropped_send() -> None:
+    ep, sock = udp("udpin:127.0.0.1:0")
+    ep._datagram(signed(status(), None), A)
+    sock.fail = BlockingIOError
+    for _ in range(3):
+        assert ep.send(heartbeat_msg())
+    assert ep.stats.dropped_send_full == 3
+
+
+def test_a_tcp_link_writes_each_frame_whole() -> None:
+    class Writer:
+        def __init__(self) -> None:
+            self.data: list[bytes] = []
+
+        def write(self, data: bytes) -> None:
+            self.data.append(data)
+
+    ep = Endpoint(parse_url("tcp:127.0.0.1:5760"), source_system=1, source_component=191)
+    ep._writer = writer = Writer()  # type: ignore[assignment]
+    msg = heartbeat_msg()
+    assert ep.send(msg) and ep.stats.sent == 1 and ep.stats.send_without_peer == 0
+    assert len(writer.data) == 1 and type(writer.data[0]) is bytes
+    assert M.MAVLink(None).parse_char(writer.data[0]).get_type() == "HEARTBEAT"
+    closed = Endpoint(parse_url("tcp:127.0.0.1:5760"), source_system=1, source_component=191)
+    assert not closed.send(msg) and closed.stats.send_without_peer == 1  # nowhere to send
+
+
+def test_a_serial_link_writes_at_once_and_drops_frames_past_its_buffer() -> None:
+    import os
+
+    from mavio.endpoint import _SERIAL_BUFFER_MAX
+    r, w = os.pipe()
+    os.set_blocking(r, False)
+    os.set_blocking(w, False)
+    ep = Endpoint(parse_url("/dev/ttyUSB0"), source_system=1, source_component=191)
+    ep._serial_fd = w
+    frame = len(ep.encode(heartbeat_msg()))
+
+    async def run() -> None:
+        assert ep.send(heartbeat_msg())  # nothing pending: written at once
+        data = os.read(r, 4096)
+        assert M.MAVLink(None).parse_char(data).get_type() == "HEARTBEAT"
+        assert not ep._serial_out
+        ep._serial_out = bytearray(_SERIAL_BUFFER_MAX - frame)  # the port is behind
+        assert ep.send(heartbeat_msg())  # exactly fills the buffer: queued
+        assert len(ep._serial_out) == _SERIAL_BUFFER_MAX
+        for n in (1, 2):
+            assert not ep.send(heartbeat_msg())  # past it: dropped, whole
+            assert ep.stats.dropped_serial_full == n
+        assert len(ep._serial_out) == _SERIAL_BUFFER_MAX
+        asyncio.get_running_loop().remove_writer(w)
+
+    try:
+        asyncio.run(run())
+    finally:
+        os.close(r)
+        os.close(w)
+    assert ep.stats.sent == 2 and ep.stats.send_without_peer == 2
+
+
+def test_a_foreign_mode_names_the_last_of_the_apps_modes_it_left() -> None:
+    """The reason says which of the app's modes was left (the last one the heartbeat showed)
+    and the one it is in now."""
+    f = airborne("track")
+    beat(f, armed=True, mode=Px4Mode.POSCTL)
+    released(f, "the autopilot left OFFBOARD (now POSCTL) at t ", "(track)",
+             "the pilot, another client or a failsafe took over; the app stopped commanding")
+    g = airborne("land")
+    g._modes_requested.add(Px4Mode.LAND)
+    beat(g, armed=True, mode=Px4Mode.LAND)
+    beat(g, armed=True, mode=Px4Mode.ALTCTL)
+    released(g, "the autopilot left LAND (now ALTCTL)", "(land)")
+    h = flight()  # OFFBOARD asked for, never shown by the heartbeat: no mode is the app's yet
+    h._modes_requested.add(Px4Mode.OFFBOARD)
+    h.phase = "offboard"
+    beat(h, armed=False, mode=Px4Mode.POSCTL)
+    assert h._mode_last is None and h._abort is None
