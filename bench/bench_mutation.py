@@ -10,7 +10,7 @@ constants and properties), one source edit at a time, each run like a mutmut wor
 
 From a fresh clone::
 
-    python bench/bench_mutation.py                      # everything, ~1 h on one core
+    python bench/bench_mutation.py                      # everything: over an hour on one core
     python bench/bench_mutation.py --scope app          # app, preflight, signing, endpoint
     python bench/bench_mutation.py --list               # the mutants in scope, nothing run
 

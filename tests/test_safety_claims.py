@@ -671,7 +671,6 @@ class FakeClock:
     def __init__(self, now: float) -> None:
         self.now, self.slept = now, 0
         self.durations: list[float] = []  #: what each sleep asked for
-        self._woke: asyncio.Event | None = None
 
     def monotonic(self) -> float:
         return self.now
@@ -679,15 +678,16 @@ class FakeClock:
     async def sleep(self, s: float) -> None:
         self.slept += 1
         self.durations.append(s)
-        if self._woke is not None:
-            self._woke.set()
         await asyncio.sleep(0)
 
     async def periods(self, n: int) -> None:
-        self._woke = asyncio.Event()
-        while self.slept <= n:
-            self._woke.clear()
-            await self._woke.wait()
+        """Until the task under test has slept n times; a task that stopped sleeping (it died)
+        fails the test within a bounded number of loop turns instead of hanging it."""
+        for _ in range(10_000):
+            if self.slept > n:
+                return
+            await asyncio.sleep(0)
+        raise AssertionError(f"the task slept {self.slept} times, not {n + 1}: it stopped")
 
     def __getattr__(self, name: str) -> Any:
         import time
