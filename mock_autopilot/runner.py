@@ -750,9 +750,15 @@ class MockAutopilot:
                 return min(link.streams.next_due_s for link in links)
         self._wall_start = clock()
         self._sim_start = vehicle.t_s
-        self._send_streams(vehicle.t_s)  # PX4 streams from boot
-        self._flush()
-        if self._lockstep:
+        if not self._lockstep:
+            self._send_streams(vehicle.t_s)  # PX4 streams from boot
+            self._flush()
+        else:  # the schedules start at boot, but the hold's first contact gets the boot
+            # instant's messages: a peer known already (udpout, a quick client) would read the
+            # same estimate twice, and a client answering both would run one answer ahead
+            if not self._awaiting_contact:
+                for link in links:
+                    link.streams.due(vehicle.t_s)
             await self._hold()
         wall0, sim0 = clock(), vehicle.t_s  #: the pacing's origin
         self._pace0 = (wall0, sim0)

@@ -30,9 +30,10 @@ class EmbeddedMock:
                  vehicle: Path | None = None, scenario: str | None = None,
                  signing_key: Path | None = None, params: Path | None = None,
                  event_loop: str = "asyncio") -> None:
-        # it streams from boot, as PX4 SITL does: the app reads through what was sent while it
-        # designed (mock-autopilot --streams-on-contact would spare that, but a real autopilot
-        # does not)
+        # free-running it streams from boot, as PX4 SITL does: the app reads through what was
+        # sent while it designed (mock-autopilot --streams-on-contact would spare that, but a
+        # real autopilot does not); lockstepped, its boot hold sends the heartbeat, and the
+        # streams once at the app's first message
         self.args = [sys.executable, "-m", "mock_autopilot", "--udp", str(port),
                      "--speed", "max" if math.isinf(speed) else f"{speed:g}",
                      "--mass-scale", f"{mass_scale:g}", "--seed", str(seed)]

@@ -106,7 +106,10 @@ def read_log(path: str | Path) -> FlightData:
     target: list[tuple[float, ...]] = []
     sent: list[tuple[float, ...]] = []  #: stamped with the log's wall time, mapped below
     clock: list[tuple[float, ...]] = []  #: (log wall time, autopilot time) of the estimates
-    landed: list[tuple[float, ...]] = []  #: (log wall time, MAV_LANDED_STATE)
+    #: (autopilot time of the newest estimate before it in the log, MAV_LANDED_STATE):
+    #: EXTENDED_SYS_STATE has no time of its own
+    landed: list[tuple[float, ...]] = []
+    newest_s = -math.inf
     resets: list[tuple[float, ...]] = []  #: (autopilot time, ODOMETRY reset_counter)
     for msg in messages:
         kind = msg.get_type()
@@ -124,13 +127,15 @@ def read_log(path: str | Path) -> FlightData:
                 vel = rot_from_quat(q / np.linalg.norm(q)) @ vel
             t = msg.time_usec * 1e-6
             clock.append((msg._timestamp, t))
+            newest_s = max(newest_s, t)
             resets.append((t, float(msg.reset_counter)))
             odom.append((t, msg.x, msg.y, msg.z, *vel, *q, msg.rollspeed, msg.pitchspeed,
                          msg.yawspeed))
         elif kind == "EXTENDED_SYS_STATE":
-            landed.append((msg._timestamp, float(msg.landed_state)))
+            landed.append((newest_s, float(msg.landed_state)))
         elif kind == "LOCAL_POSITION_NED":
             clock.append((msg._timestamp, msg.time_boot_ms * 1e-3))
+            newest_s = max(newest_s, msg.time_boot_ms * 1e-3)
             lpn.append((msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
         elif kind == "ATTITUDE_QUATERNION" and _quat_ok((msg.q1, msg.q2, msg.q3, msg.q4)):
             attq.append((msg.time_boot_ms * 1e-3, msg.q1, msg.q2, msg.q3, msg.q4,
@@ -157,7 +162,7 @@ def read_log(path: str | Path) -> FlightData:
     q = sp_rows[:, 1:5]
     euler = euler_enu_from_quat_ned_frd_batch(q / np.linalg.norm(q, axis=1, keepdims=True))
     euler[:, 2] = np.unwrap(euler[:, 2])
-    in_air = _in_air(t_s, x, clock_rows, _rows(landed))
+    in_air = _in_air(t_s, x, _rows(landed))
     r = _rows(resets)
     reset_t = r[1:, 0][np.diff(r[:, 1]) != 0] if len(r) > 1 else np.empty(0)
     return FlightData(where, t_s, x, sp_rows[:, 0], euler, sp_rows[:, 5], sp_source,
@@ -229,15 +234,13 @@ def _estimate(where: str, odom: FloatArray, lpn: FloatArray, attq: FloatArray,
     return t, x, source
 
 
-def _in_air(t_s: FloatArray, x: FloatArray, clock: FloatArray,
-            landed: FloatArray) -> NDArray[np.bool_]:
-    """In the air by the autopilot's land detector (EXTENDED_SYS_STATE, whose log stamps are
-    mapped to the autopilot's clock by a line through the estimates' (log, autopilot) times);
-    without it, 0.3 m above the flight's lowest estimate."""
-    if len(landed) >= 2 and len(clock) >= 2 and np.ptp(clock[:, 0]) > 0.0:
-        rate, offset = np.polyfit(clock[:, 0], clock[:, 1], 1)
-        t_landed = offset + rate * landed[:, 0]
-        i = np.searchsorted(t_landed, t_s, side="right") - 1
+def _in_air(t_s: FloatArray, x: FloatArray, landed: FloatArray) -> NDArray[np.bool_]:
+    """In the air by the autopilot's land detector (EXTENDED_SYS_STATE, each at the time of
+    the newest estimate before it in the log: its place among the autopilot's messages, not
+    the log's wall clock, which a lockstepped or loaded simulation does not run in proportion
+    to); without it, 0.3 m above the flight's lowest estimate."""
+    if len(landed) >= 2:
+        i = np.searchsorted(landed[:, 0], t_s, side="right") - 1
         state = np.where(i >= 0, landed[np.clip(i, 0, None), 1], 0.0)
         return np.asarray(state == MAV_LANDED_STATE_IN_AIR)
     z = x[:, 2]

@@ -172,11 +172,14 @@ V_NED = np.array([1.0, -0.5, 0.0])  #: the synthetic flight's velocity, sent in 
 
 def write_tlog(path: Path, *, target_hz: float = 100.0, odometry: bool = True,
                excite: tuple[str, ...] = ("roll", "pitch", "yaw"), thrust: float = 0.5,
-               reboot: bool = False) -> None:
+               reboot: bool = False, lockstepped: bool = False) -> None:
     """A PX4-like .tlog of a flight whose attitude follows the design model (ka 5.5, kr 25, no
     delay on roll and pitch; 3.2, 4.7 on yaw) at 100 Hz: ODOMETRY with its velocity in body
     axes (PX4 <= 1.13), ATTITUDE_TARGET at ``target_hz``, the land detector on the ground for
-    the first 2 s, then in the air; a zero quaternion now and then (to be rejected)."""
+    the first 2 s, then in the air; a zero quaternion now and then (to be rejected).
+    ``lockstepped``: the log's wall clock as a lockstepped simulation's, not in proportion to
+    the autopilot's: held at 0 for 30 wall seconds of boot hold (the land detector says on the
+    ground meanwhile), then 20 times as fast for 10 s and twice as fast after."""
     mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
     w = TlogWriter(path)
     sysid = Sysid(drag_m=0.0)
@@ -200,8 +203,15 @@ def write_tlog(path: Path, *, target_hz: float = 100.0, odometry: bool = True,
     w.write(mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 129, 393216,
                                  4).pack(mav), wall0)
     every = max(1, round(1.0 / (target_hz * DT)))
+    if lockstepped:
+        for k in range(30):  # the boot hold: the autopilot's clock stands at 0
+            w.write(mav.extended_sys_state_encode(0, 1).pack(mav), wall0 + k)
+        wall0 += 30.0
     for k, tk in enumerate(t):
-        wall = wall0 + tk
+        if not lockstepped:
+            wall = wall0 + tk
+        else:
+            wall = wall0 + (tk / 20.0 if tk < 10.0 else 0.5 + (tk - 10.0) / 2.0)
         stamp = tk - (30.0 if reboot and tk > 40.0 else 0.0)  # a reboot: the clock runs back
         q = quat_ned_frd_from_euler_enu(*meas[k])
         v_body = rot_from_quat(q).T @ V_NED
@@ -220,9 +230,12 @@ def write_tlog(path: Path, *, target_hz: float = 100.0, odometry: bool = True,
     w.close()
 
 
-def test_a_synthetic_tlog_is_read_and_identified(tmp_path: Path) -> None:
+@pytest.mark.parametrize("lockstepped", [False, True])
+def test_a_synthetic_tlog_is_read_and_identified(tmp_path: Path, lockstepped: bool) -> None:
+    """Lockstepped, the land detector's messages (which carry no time) are placed on the
+    autopilot's clock by their place in the log, not by the log's wall clock."""
     log = tmp_path / "f.tlog"
-    write_tlog(log)
+    write_tlog(log, lockstepped=lockstepped)
     data = read_log(log)
     assert data.sp_source == "ATTITUDE_TARGET" and data.estimate_source == "ODOMETRY"
     assert not data.in_air[data.t_s < 1.9].any() and data.in_air[data.t_s > 2.1].all()
@@ -394,7 +407,7 @@ def test_sysid_flight_identify_and_fly_round_trip(tmp_path: Path) -> None:
         s = json.loads(summary.read_text())
         assert s["ok"], s["reason"]
         rmse[name] = s["rmse_m"]
-    print(f"helix rmse: shipped {rmse['shipped']:.4f} m, identified {rmse['identified']:.4f} m")
+    print(f"helix rmse: shipped {rmse['shipped']:.6f} m, identified {rmse['identified']:.6f} m")
     assert rmse["identified"] <= rmse["shipped"]
 
 

@@ -80,6 +80,32 @@ async def test_the_boot_hold_keeps_the_clock_until_the_first_setpoint() -> None:
 
 
 @pytest.mark.asyncio
+async def test_a_peer_known_at_boot_reads_each_estimate_once() -> None:
+    """A link whose peer is known before the boot (udpout, or a client quicker than the mock's
+    start) gets the boot hold's first estimate once: the streams of the boot instant are not
+    sent ahead of the hold's snapshot. A client that answers every ODOMETRY it reads would
+    otherwise answer the same estimate twice and run one answer ahead of the lock points, its
+    commands handled at a lock point that depends on the machine's timing."""
+    mock, client = await lockstepped(lockstep_patience_s=30.0)
+    client.keep.add("ODOMETRY")
+    try:
+        await client.heartbeat(timeout_s=10.0)
+        client.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID,
+                                                0, 0, 0, 3))
+        first = await client.wait_type("ODOMETRY", timeout_s=10.0)
+        assert first.time_usec == 0 and mock.vehicle.t_s == 0.0
+        client.send(attitude_target(0.0))  # the answer: the clock starts
+        later = await client.wait_type("ODOMETRY", lambda m: m.time_usec > 0, timeout_s=10.0)
+        stamps = [m.time_usec for m in client.history["ODOMETRY"]]
+        assert stamps == [0, later.time_usec], stamps
+        c = mock.counters()["lockstep"]
+        assert c["lock_points"] == 1 and c["lost_answers"] == 0, c
+    finally:
+        await mock.stop()
+        await client.close()
+
+
+@pytest.mark.asyncio
 async def test_each_estimate_waits_for_its_answer_and_a_lost_one_lets_go_to_the_failsafe(
         ) -> None:
     """A client that answers every estimate: each is a lock point, each answered. It stops
