@@ -1953,3 +1953,45 @@ def test_a_foreign_mode_names_the_last_of_the_apps_modes_it_left() -> None:
     h.phase = "offboard"
     beat(h, armed=False, mode=Px4Mode.POSCTL)
     assert h._mode_last is None and h._abort is None
+
+
+# -- loop.degraded --------------------------------------------------------------------------------
+
+
+def judged(acted: int, estimates: int, wall_s: tuple[float, float] = (100.0, 103.0),
+           t1_s: float | None = 39.99) -> Flight:
+    """A flight of 3000 control periods at 100 Hz (10 s to 39.99 s of the autopilot's clock),
+    flown in the given wall span (100 s to 103 s: a mock at 10x, a 1 ms period on the wall)."""
+    f = flight()
+    st = f.stats
+    st.flight_t0_s, st.flight_t1_s = 10.0, t1_s
+    st.flight_wall0_s, st.flight_wall1_s = wall_s
+    st.flight_estimates, st.flight_acted = estimates, acted
+    return f
+
+
+def test_degraded_gives_the_share_acted_on_and_at_95_percent_is_not() -> None:
+    assert judged(2850, 2850).degraded({}) is None  # "fewer than 95 %": 95 % is enough
+    reason = judged(2700, 3000).degraded({})
+    assert reason == ("the app acted on 2700 of 3000 control periods at 100 Hz (90 %); "
+                      "300 estimates were skipped"), reason
+    reason = judged(2000, 2850).degraded({})  # the estimate came for 95 %: the app skipped
+    assert reason is not None and reason.endswith("; 850 estimates were skipped"), reason
+    reason = judged(2000, 2849).degraded({})
+    assert reason is not None and reason.endswith("the estimate itself came for 2849 of them")
+
+
+def test_degraded_judges_the_p99_against_the_wall_period_of_the_flight() -> None:
+    """The wall period is the autopilot's over the wall span's rate (3 s for 29.99 s: 1 ms);
+    both reasons are given, joined; a flight with no wall span, or no end, is not judged."""
+    slow = {"latency_us_p99": 1200.0, "step_autopilot_ms_p50": None}
+    reason = judged(2700, 3000).degraded(slow)
+    assert reason is not None and reason.endswith(
+        "(90 %); 300 estimates were skipped; latency p99 1200 us exceeds the control period "
+        "(1000 us on the wall clock)"), reason
+    assert judged(3000, 3000).degraded({**slow, "latency_us_p99": 900.0}) is None
+    short = judged(3000, 3000, wall_s=(100.0, 100.5))  # 60x: a 167 us period on the wall
+    assert short.degraded({**slow, "latency_us_p99": 300.0}) == (
+        "latency p99 300 us exceeds the control period (167 us on the wall clock)")
+    assert judged(3000, 3000, wall_s=(100.0, 100.0)).degraded(slow) is None  # no wall span
+    assert judged(2000, 3000, t1_s=None).degraded(slow) is None  # the flight never ended
