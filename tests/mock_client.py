@@ -80,6 +80,8 @@ class Client:
             for hook in self.hooks:
                 hook(msg)
             ms = getattr(msg, "time_boot_ms", None)
+            if ms is None and name == "ODOMETRY":  # the estimate (a lock point): its time too
+                ms = msg.time_usec // 1000
             if ms is not None and msg.get_srcComponent() == 1:
                 self.sim_ms = max(self.sim_ms, int(ms))
                 if self.setpoint is not None and self.sim_ms >= self._next_sp_ms:

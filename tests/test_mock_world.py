@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 import pytest_asyncio
-from mock_client import Client
+from mock_client import Client, attitude_target
 from pymavlink.dialects.v20 import common as M
 
 from mavio import Px4Mode, open_endpoint
@@ -31,18 +31,26 @@ Start = Callable[..., Awaitable[tuple[Client, MockAutopilot]]]
 
 @pytest_asyncio.fixture
 async def start() -> AsyncIterator[Start]:
-    """start(scenario, speed=...) -> (client, mock), connected."""
+    """start(scenario, speed=..., lockstep=False) -> (client, mock), connected. Lockstepped,
+    the client answers every message that carries the autopilot's time with an idle attitude
+    setpoint (each estimate a lock point, answered: the world waits for the client) until the
+    test gives it a setpoint of its own."""
     opened: list[tuple[Client, MockAutopilot]] = []
 
-    async def _start(scenario: Scenario, **kwargs: Any) -> tuple[Client, MockAutopilot]:
+    async def _start(scenario: Scenario, *, lockstep: bool = False,
+                     **kwargs: Any) -> tuple[Client, MockAutopilot]:
         client = await Client.listen()
         mock = MockAutopilot(MockConfig(link=f"udpout:127.0.0.1:{client.port}", lock_peer=True,
                                         speed=kwargs.pop("speed", SPEED), scenario=scenario,
-                                        **kwargs))
+                                        lockstep=lockstep, **kwargs))
         opened.append((client, mock))
         await mock.start()
         await client.heartbeat(timeout_s=20.0)
+        if lockstep:
+            client.setpoint, client.setpoint_period_ms = lambda: attitude_target(0.0), 1
         client.send(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+        if lockstep:
+            client.send(attitude_target(0.0))  # the boot hold's answer: the clock starts
         return client, mock
 
     yield _start
@@ -151,8 +159,13 @@ async def test_battery_telemetry_reports_the_sag(start: Start) -> None:
 
 @pytest.mark.asyncio
 async def test_link_loss_and_latency_match_the_settings(start: Start) -> None:
+    """Lockstepped (the delays are read on the mock's clock as the client handles each
+    message: free-running, a loaded machine's scheduling would add to them), with ODOMETRY,
+    the lock point, at 250 Hz: a reply the radio releases leaves with the next estimate, at
+    most 4 ms later."""
     link = ImpairmentParams(loss=0.2, latency_s=0.05)
-    client, mock = await start(Scenario(link_up=link, link_down=link), speed=2.0)
+    client, mock = await start(Scenario(link_up=link, link_down=link), speed=2.0, lockstep=True)
+    await stream(client, "ODOMETRY", 250.0)
     sent: dict[int, float] = {}  # TIMESYNC ts1 -> the mock's clock when sent
     up: list[float] = []
     down: list[float] = []
@@ -189,9 +202,10 @@ async def test_link_loss_and_latency_match_the_settings(start: Start) -> None:
 async def helix_rmse_with_px4_position_control(start: Start, scenario: Scenario) -> float:
     """Take off, then stream the helix as SET_POSITION_TARGET_LOCAL_NED with velocity and
     acceleration feed-forward (what MAVSDK offboard users send); RMSE of LOCAL_POSITION_NED."""
-    # speed 5: the setpoint follows the client's view of the clock, so a faster clock would
-    # measure this process's scheduling more than the controller
-    client, _ = await start(scenario, speed=5.0)
+    # lockstepped: the setpoint follows the client's view of the clock, which a free-running
+    # clock would run ahead of by this process's scheduling (the world runs free in take-off
+    # and Hold, where the lock is not wanted, and waits for each setpoint in OFFBOARD)
+    client, _ = await start(scenario, speed=5.0, lockstep=True)
     assert await client.arm() == 0
     assert await client.command(M.MAV_CMD_NAV_TAKEOFF) == 0
     await client.heartbeat(lambda m: m.custom_mode == Px4Mode.HOLD.custom_mode, timeout_s=30)
@@ -227,8 +241,9 @@ async def test_wind_matters_to_px4s_position_controller(start: Start) -> None:
     calm = await helix_rmse_with_px4_position_control(start, load_scenario("calm"))
     gusty = await helix_rmse_with_px4_position_control(start, load_scenario("gusty"))
     print(f"PX4 position control, helix RMSE: calm {calm:.3f} m, gusty {gusty:.3f} m")
-    # measured 0.44 and 0.82 m: PX4's cascade has no drag feed-forward, so the rotor drag of
-    # the helix's 1.5 m/s already costs it in calm air; the wind costs it as much again
+    # measured 0.485 and 0.737 m lockstepped (a setpoint with each estimate, 30 Hz): PX4's
+    # cascade has no drag feed-forward, so the rotor drag of the helix's 1.5 m/s already costs
+    # it in calm air; the wind costs it half as much again
     assert 0.1 < calm < 0.6
     assert gusty > 1.5 * calm
 
