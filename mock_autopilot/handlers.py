@@ -1,8 +1,9 @@
 """Incoming MAVLink: commands with PX4's ACKs, setpoints, parameters, PING and TIMESYNC.
 
 Implements PX4's receiver rules (notes/px4-offboard.md sections 1.4, 3.1, 3.3, 4, 5, 7.5):
-targets are checked (commands for another system get no ACK), COMMAND_LONG and COMMAND_INT share
-one dispatcher, unused NaN params are tolerated, unhandled commands are ACKed UNSUPPORTED.
+targets are checked (a command for another system is answered FAILED), COMMAND_LONG and
+COMMAND_INT share one dispatcher, unused NaN params are tolerated, unhandled commands are ACKed
+UNSUPPORTED.
 SET_ATTITUDE_TARGET and SET_POSITION_TARGET_LOCAL_NED are decoded with PX4's type_mask and frame
 semantics; a valid one is the offboard keep-alive. Unlike PX4, non-finite or out-of-range values
 in a used field reject the whole message (counted), so they never reach the flight core.
@@ -26,8 +27,8 @@ from mock_autopilot.flight import AttitudeTarget, PositionTarget, yaw_of
 from mock_autopilot.geofence import fence_from_items, fence_upload_result
 from mock_autopilot.mission import FENCE, MISSION, MissionStore
 from mock_autopilot.telemetry import GeoOrigin, Telemetry
-from mock_autopilot.vehicle import (ACCEPTED, DENIED, FLAG_AUTO, FLAG_CUSTOM, FLAG_GUIDED,
-                                    DO_CHANGE_SPEED, FLAG_MANUAL, FLAG_STABILIZE, FORCE_MAGIC,
+from mock_autopilot.vehicle import (ACCEPTED, DENIED, FAILED, FLAG_AUTO, FLAG_CUSTOM,
+                                    FLAG_GUIDED, DO_CHANGE_SPEED, FLAG_MANUAL, FLAG_STABILIZE, FORCE_MAGIC,
                                     NAV_WAYPOINT,
                                     SEV_CRITICAL, SEV_INFO, SEV_WARNING, TEMPORARILY_REJECTED,
                                     UNSUPPORTED,
@@ -240,12 +241,17 @@ class Handlers:
         self._command(msg, p, looks_like_int=(msg.x == NAN_BITS_INT and msg.y == NAN_BITS_INT))
 
     def _command(self, msg: Any, p: list[float], *, looks_like_int: bool) -> None:
+        """A command (PX4 MavlinkReceiver::handle_message_command_both): one for another
+        system or component (evaluate_target_ok) is answered FAILED, not ignored."""
         cmd = msg.command
         if cmd in (M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, M.MAV_CMD_REQUEST_PROTOCOL_VERSION):
-            if msg.target_system not in (0, self.sysid):
+            target_ok = msg.target_system in (0, self.sysid)  # broadcast, any component
+            if not target_ok:
                 self.stats.count("foreign_target", msg.get_type())
-                return
-        elif not self._for_me(msg):
+        else:
+            target_ok = self._for_me(msg)
+        if not target_ok:
+            self._ack(msg, cmd, FAILED)
             return
         if looks_like_int:
             result = DENIED

@@ -856,9 +856,10 @@ class Flight:
         self._stream_rate_known(rate)
 
     async def _restore_streams(self) -> None:
-        """Give back every stream rate the app changed, as it was (PX4 does not restore a
-        rate on interval 0, so the interval read before the change is sent). From here the
-        estimate slows to the autopilot's rate: no more missed cycles are counted."""
+        """Give back every stream rate the app changed, as it was: the interval read before
+        the change is sent, not 0 (PX4's set_message_interval maps 0 to the stream's default,
+        which is not the rate it had where the link's mode or another client set one). From
+        here the estimate slows to the autopilot's rate: no more missed cycles are counted."""
         self._missed_period_s = None
         for message_id, interval_us in list(self._changed_streams.items()):
             with contextlib.suppress(FlightError):

@@ -354,15 +354,19 @@ async def test_set_message_interval_changes_a_rate(start: Start) -> None:
 # -- commands -----------------------------------------------------------------------------------
 
 @pytest.mark.asyncio
-async def test_commands_for_others_get_no_ack_and_command_int_works(start: Start) -> None:
+async def test_commands_for_others_are_answered_failed_and_command_int_works(
+        start: Start) -> None:
+    """A command for another system or component, or for every system (target 0), is
+    answered FAILED and not acted on (PX4 MavlinkReceiver::evaluate_target_ok); a request for
+    the autopilot's capabilities may be broadcast."""
     client, _ = await start()
-    n = len(client.acks)
-    client.send(M.MAVLink_command_long_message(2, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1,
-                                               *[NAN] * 6))
-    client.send(M.MAVLink_command_long_message(1, 7, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1,
-                                               *[NAN] * 6))
-    await client.wait_sim(1.0)
-    assert len(client.acks) == n
+    for target in ((2, 1), (1, 7), (0, 0)):
+        assert await client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1,
+                                    target=target) == M.MAV_RESULT_FAILED, target
+    assert await client.command(M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1,
+                                target=(0, 0)) == M.MAV_RESULT_ACCEPTED
+    assert await client.command(M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1,
+                                target=(2, 0)) == M.MAV_RESULT_FAILED
     assert not (await client.heartbeat()).base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
 
     assert await client.command(M.MAV_CMD_DO_SET_SERVO, 1, 1500) == M.MAV_RESULT_UNSUPPORTED
@@ -391,11 +395,8 @@ async def test_sysid_option_changes_identity_and_targets(start: Start) -> None:
     hb = await client.heartbeat()
     assert hb.get_srcSystem() == 7
     assert as_int32((await read_param(client, "MAV_SYS_ID", sysid=7)).param_value) == 7
-    n = len(client.acks)
-    client.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
-                                               M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, *[NAN] * 6))
-    await client.wait_sim(0.5)
-    assert len(client.acks) == n
+    assert await client.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                target=(1, 1)) == M.MAV_RESULT_FAILED  # not system 1 now
     assert await client.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
                                 target=(7, 1)) == M.MAV_RESULT_ACCEPTED
 
