@@ -286,6 +286,24 @@ class Handlers:
                          local[2] if math.isfinite(alt_amsl) else math.nan])
         return self.vehicle.reposition(goal, p[0] if math.isfinite(p[0]) else math.nan)
 
+    def _mission_start(self, first: float) -> int:
+        """MISSION_START (PX4 Commander::handle_command, VEHICLE_CMD_MISSION_START): DENIED
+        without a valid mission or with a first item outside it (-1 up to its last); else
+        AUTO.MISSION and the arming, TEMPORARILY_REJECTED if either is refused. The navigator
+        starts at ``first`` where it is an item (-1: where the mission stands)."""
+        v = self.vehicle
+        if not v.legs:
+            v.say(SEV_CRITICAL, "Mission start denied! No valid mission")
+            return DENIED
+        if not (math.isfinite(first) and -1 <= first < len(v.legs)):
+            return DENIED
+        if first >= 0:  # the navigator's part (Navigator::run), whatever the commander's
+            v.set_mission_current(int(first))
+        if v.set_mode(Px4Mode.MISSION) != ACCEPTED or v.arm(True) != ACCEPTED:
+            v.say(SEV_CRITICAL, "Mission start denied")
+            return TEMPORARILY_REJECTED
+        return ACCEPTED
+
     def _ack(self, msg: Any, cmd: int, result: int) -> None:
         """COMMAND_ACK to the requester, after the STATUSTEXT explaining it."""
         for text in self.telemetry.statustexts():
@@ -313,10 +331,7 @@ class Handlers:
         if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return v.set_mode(Px4Mode.RTL)
         if cmd == M.MAV_CMD_MISSION_START:
-            first = int(p[0]) if math.isfinite(p[0]) else 0
-            if 0 < first < len(v.legs):
-                v.set_mission_current(first)
-            return v.set_mode(Px4Mode.MISSION)
+            return self._mission_start(p[0])
         if cmd == M.MAV_CMD_REQUEST_MESSAGE:
             return self._send_message(p[0])
         if cmd == M.MAV_CMD_GET_HOME_POSITION:

@@ -122,6 +122,33 @@ async def test_mission_fence_and_rally_lists_upload_download_and_clear() -> None
 
 
 @pytest.mark.asyncio
+async def test_mission_start_arms_and_starts_a_valid_mission_only() -> None:
+    """MISSION_START as PX4's Commander takes it: DENIED with no mission ("No valid mission")
+    or a first item outside it; with one, AUTO.MISSION and the arming, from the disarmed
+    vehicle, at the first item asked for."""
+    async with MockAutopilot(MockConfig(speed=5.0)) as mock:
+        c = Client(await open_endpoint(mock.url, source_system=255, source_component=190))
+        try:
+            await until(lambda: mock.vehicle.state.heading_valid)
+            assert await command(c, M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_DENIED
+            assert any(m.get_type() == "STATUSTEXT" and "No valid mission" in m.text
+                       for _, m in c.got)
+            assert not mock.vehicle.armed and mock.vehicle.nav_state != Px4Mode.MISSION
+            wps = waypoints()
+            assert await upload(c, [item(k, *w) for k, w in enumerate(wps)]) == \
+                M.MAV_MISSION_ACCEPTED
+            for first in (4, -2, math.nan):  # 4 items: 0 to 3 (or -1, where it stands)
+                assert await command(c, M.MAV_CMD_MISSION_START, first) == \
+                    M.MAV_RESULT_DENIED, first
+            assert not mock.vehicle.armed
+            assert await command(c, M.MAV_CMD_MISSION_START, 2) == M.MAV_RESULT_ACCEPTED
+            assert mock.vehicle.armed and mock.vehicle.nav_state == Px4Mode.MISSION
+            assert mock.vehicle.mission_current == 2
+        finally:
+            await c.close()
+
+
+@pytest.mark.asyncio
 async def test_a_mission_is_flown_to_the_end_then_rtl_lands_home_and_disarms() -> None:
     params = {"RTL_RETURN_ALT": 12.0, "MPC_XY_CRUISE": 5.0}
     async with MockAutopilot(MockConfig(speed=10.0, autopilot_params=params)) as mock:
