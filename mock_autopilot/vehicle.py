@@ -299,15 +299,24 @@ class Vehicle:
         return c if math.isfinite(c) else self.params.getf("MPC_XY_CRUISE")
 
     def takeoff(self, altitude_amsl_m: float | None, home_alt_amsl_m: float) -> int:
-        """NAV_TAKEOFF: AUTO TAKEOFF to param7 (AMSL) if given, else MIS_TAKEOFF_ALT."""
+        """NAV_TAKEOFF: AUTO TAKEOFF to param7 (AMSL) if given, at least MIS_TAKEOFF_ALT above
+        home, and never below the height the vehicle is at (PX4 Takeoff::set_takeoff_position:
+        a lower altitude is raised, and said, not refused)."""
+        min_m = self.params.getf("MIS_TAKEOFF_ALT")
         if altitude_amsl_m is not None:
             rel = altitude_amsl_m - home_alt_amsl_m
-            if not 0.0 < rel <= 1000.0:
-                self.say(SEV_CRITICAL, "Takeoff denied: altitude below home or too high")
-                return DENIED
-            self._takeoff_alt_m = rel
+            if rel < min_m:
+                if rel < min_m - 0.1:  # PX4 is silent within 10 cm
+                    self.say(SEV_CRITICAL, f"Using minimum takeoff altitude: {min_m:.2f} m")
+                rel = min_m
         else:
-            self._takeoff_alt_m = None
+            rel = min_m
+            self.say(SEV_INFO, f"Using minimum takeoff altitude: {min_m:.2f} m")
+        height_m = float(self.home_pos_ned_m[2]) - float(self.core.state.pos_ned_m[2])
+        if rel < height_m:
+            rel = height_m
+            self.say(SEV_CRITICAL, "Already higher than takeoff altitude")
+        self._takeoff_alt_m = rel
         result = self.set_mode(Px4Mode.TAKEOFF)
         if result == ACCEPTED and self.nav_state == Px4Mode.TAKEOFF:
             self._enter(Px4Mode.TAKEOFF)  # a new altitude restarts the climb

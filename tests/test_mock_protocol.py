@@ -271,6 +271,33 @@ async def test_hold_keeps_position_for_10_s(start: Start) -> None:
 
 
 @pytest.mark.asyncio
+async def test_a_takeoff_altitude_below_the_minimum_is_raised_and_said(start: Start) -> None:
+    """NAV_TAKEOFF to an altitude below home + MIS_TAKEOFF_ALT is flown to MIS_TAKEOFF_ALT
+    (PX4 Takeoff::set_takeoff_position), with the critical "Using minimum takeoff altitude";
+    one above it is flown as asked; one below the vehicle's height keeps the height."""
+    client, mock = await start()
+    home_amsl_m = mock.telemetry.origin.alt_amsl_m  # disarmed on the ground at home
+    assert await client.arm() == M.MAV_RESULT_ACCEPTED
+    assert await client.command(M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6,
+                                home_amsl_m - 5.0) == M.MAV_RESULT_ACCEPTED
+    await client.heartbeat(lambda m: m.custom_mode == HOLD, timeout_s=20)
+    await client.wait_sim(1.0)
+    assert pos_of(client)[2] == pytest.approx(-2.5, abs=0.3)
+    assert "Using minimum takeoff altitude: 2.50 m" in client.texts
+    assert await client.command(M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6,
+                                home_amsl_m + 4.0) == M.MAV_RESULT_ACCEPTED
+    await client.heartbeat(lambda m: m.custom_mode == HOLD, timeout_s=20)
+    await client.wait_sim(1.0)
+    assert pos_of(client)[2] == pytest.approx(-4.0, abs=0.3)
+    assert await client.command(M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6,
+                                home_amsl_m + 3.0) == M.MAV_RESULT_ACCEPTED
+    await client.wait_for(lambda m: "Already higher than takeoff altitude" in client.texts, 5)
+    await client.heartbeat(lambda m: m.custom_mode == HOLD, timeout_s=20)
+    await client.wait_sim(1.0)
+    assert pos_of(client)[2] == pytest.approx(-4.0, abs=0.3)  # not down to 3 m
+
+
+@pytest.mark.asyncio
 async def test_land_reaches_ground_and_disarms(start: Start) -> None:
     client, _ = await start()
     await take_off(client)
