@@ -265,7 +265,12 @@ class Handlers:
 
     def _reposition(self, msg: Any, p: list[float]) -> int:
         """DO_REPOSITION (MAVSDK goto_location): COMMAND_INT in its frame (degE7, AMSL or
-        relative altitude), COMMAND_LONG with degrees and AMSL; NaN keeps a coordinate."""
+        relative altitude), COMMAND_LONG with degrees and AMSL; NaN keeps a coordinate.
+        param2 must be MAV_DO_REPOSITION_FLAGS_CHANGE_MODE and no other bit, else UNSUPPORTED
+        (PX4 Commander::handle_command)."""
+        flags = int(p[1]) if math.isfinite(p[1]) and 0.0 <= p[1] < 2.0 ** 32 else 0
+        if flags & 1 == 0 or flags & ~1:
+            return UNSUPPORTED
         if msg.get_type() == "COMMAND_INT":
             frame = int(msg.frame)
             if frame not in GLOBAL_FRAMES:

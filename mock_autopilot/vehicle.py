@@ -269,8 +269,12 @@ class Vehicle:
 
     def reposition(self, goal_ned_m: np.ndarray, speed_m_s: float) -> int:
         """DO_REPOSITION: HOLD, flying to goal (NaN: keep that coordinate) at speed (NaN: the
-        cruise speed), then holding there."""
-        if not self.armed or self.core.landed:
+        cruise speed), then holding there. Disarmed, the mode changes and the point is not
+        taken (PX4's Commander switches to AUTO.LOITER; its navigator repositions only an armed
+        vehicle)."""
+        if not self.armed:
+            return self.set_mode(Px4Mode.HOLD)
+        if self.core.landed:
             self.say(SEV_CRITICAL, "Reposition denied: not in the air")
             return TEMPORARILY_REJECTED
         pos = self._pos_ned_m()

@@ -192,6 +192,31 @@ async def test_a_mission_is_flown_to_the_end_then_rtl_lands_home_and_disarms() -
 
 
 @pytest.mark.asyncio
+async def test_reposition_needs_the_change_mode_flag_and_is_taken_disarmed() -> None:
+    """DO_REPOSITION as PX4's Commander takes it: UNSUPPORTED without param2's
+    MAV_DO_REPOSITION_FLAGS_CHANGE_MODE or with any other bit; disarmed, ACCEPTED as a switch
+    to HOLD, the point not taken (the navigator repositions only an armed vehicle)."""
+    async with MockAutopilot(MockConfig(speed=5.0)) as mock:
+        c = Client(await open_endpoint(mock.url, source_system=255, source_component=190))
+        try:
+            await until(lambda: mock.vehicle.state.heading_valid)
+            assert await command(c, M.MAV_CMD_DO_SET_MODE, 1, 3, 0) == M.MAV_RESULT_ACCEPTED
+            assert mock.vehicle.nav_state == Px4Mode.POSCTL
+            lat, lon, alt = waypoints(1)[0]
+            for flags in (0.0, 2.0, 3.0, math.nan):
+                assert await command(c, M.MAV_CMD_DO_REPOSITION, -1, flags, 0, math.nan, lat,
+                                     lon, HOME.alt_amsl_m + alt) == M.MAV_RESULT_UNSUPPORTED
+            assert mock.vehicle.nav_state == Px4Mode.POSCTL
+            assert await command(c, M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon,
+                                 HOME.alt_amsl_m + alt) == M.MAV_RESULT_ACCEPTED
+            assert mock.vehicle.nav_state == Px4Mode.HOLD and not mock.vehicle.armed
+            await until(lambda: mock.vehicle.t_s > 2.0)
+            assert np.linalg.norm(mock.vehicle.state.pos_ned_m) < 0.1  # still at home
+        finally:
+            await c.close()
+
+
+@pytest.mark.asyncio
 async def test_reposition_change_speed_and_global_setpoints() -> None:
     """MAVSDK's goto_location (DO_REPOSITION as COMMAND_INT, relative altitude) after
     DO_CHANGE_SPEED, then SET_POSITION_TARGET_GLOBAL_INT in OFFBOARD."""
