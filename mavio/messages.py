@@ -3,6 +3,9 @@ classes registered in its map, so the same codec packs, signs and decodes them.
 
 PROTOCOL_VERSION (300, minimal.xml, CRC extra 217): the answer to
 MAV_CMD_REQUEST_PROTOCOL_VERSION, which QGroundControl sends first on every new link.
+
+SET_ATTITUDE_TARGET's ``thrust_body`` extension (common.xml; pymavlink's dialect ends the
+message at ``thrust``): read from the frame as it arrived (``set_attitude_thrust_body``).
 """
 
 from __future__ import annotations
@@ -55,3 +58,22 @@ class MAVLink_protocol_version_message(M.MAVLink_message):  # noqa: N801 (pymavl
 
 
 M.mavlink_map.setdefault(MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_version_message)
+
+
+#: SET_ATTITUDE_TARGET's base payload: time_boot_ms, q, three rates, thrust (4 + 16 + 12 + 4),
+#: target system and component, type_mask; thrust_body (3 floats) follows as its extension
+_SET_ATTITUDE_BASE_BYTES = 39
+_THRUST_BODY = struct.Struct("<3f")
+
+
+def set_attitude_thrust_body(msg: Any) -> tuple[float, float, float]:
+    """The thrust_body extension of a received SET_ATTITUDE_TARGET (body FRD, normalized),
+    from its MAVLink 2 frame; zeros where the sender left it out (MAVLink 2 drops trailing
+    zero bytes; a MAVLink 1 frame has no extensions)."""
+    buf = bytes(msg.get_msgbuf())
+    if len(buf) < 10 or buf[0] != 0xFD:
+        return (0.0, 0.0, 0.0)
+    payload = buf[10:10 + buf[1]]
+    ext = payload[_SET_ATTITUDE_BASE_BYTES:_SET_ATTITUDE_BASE_BYTES + _THRUST_BODY.size]
+    x, y, z = _THRUST_BODY.unpack(ext.ljust(_THRUST_BODY.size, b"\0"))
+    return (x, y, z)

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavio.messages import MAVLINK_MSG_ID_PROTOCOL_VERSION
+from mavio.messages import MAVLINK_MSG_ID_PROTOCOL_VERSION, set_attitude_thrust_body
 from mavio.px4 import MAIN_AUTO, SUB_AUTO_MISSION, Px4Mode, decode_px4_mode
 from mock_autopilot import params as pm
 from mock_autopilot.flight import AttitudeTarget, PositionTarget, yaw_of
@@ -415,12 +415,12 @@ class Handlers:
         if not use_att and not use_rates:
             self.stats.count("ignored_setpoints", "SET_ATTITUDE_TARGET: no attitude or rates")
             return
-        if mask & ATT_THRUST_BODY_SET:
-            # the codec has no thrust_body extension to read it from
-            self._reject("SET_ATTITUDE_TARGET: thrust_body not supported")
-            return
         thrust = float(msg.thrust)
-        if mask & ATT_THROTTLE_IGNORE:  # PX4 v1.14-1.16: a keep-alive all the same, thrust 0
+        if use_att and mask & ATT_THRUST_BODY_SET:
+            # PX4 copies thrust_body into the attitude setpoint; a multicopter flies its z
+            # (body FRD: up is negative). With rates alone PX4 takes the scalar thrust.
+            thrust = -set_attitude_thrust_body(msg)[2]
+        elif mask & ATT_THROTTLE_IGNORE:  # PX4 v1.14-1.16: a keep-alive all the same, thrust 0
             self.lint("throttle_ignore", "SET_ATTITUDE_TARGET ignores thrust (bit 64): PX4 "
                       "v1.14-1.16 flies thrust 0")
             thrust = 0.0

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from typing import Any
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
+from pymavlink.generator.mavcrc import x25crc
 
 from mavio import Px4Mode
 from mock_autopilot import params as pm
@@ -198,13 +200,12 @@ def test_set_attitude_target_decoding() -> None:
     assert isinstance(req, AttitudeTarget) and req.q_ned_frd is not None
     assert req.rates_frd_rad_s.tolist() == pytest.approx([0.0, 0.0, 0.3])
     stats = rig.handlers.stats
-    rig.feed(att(0.4, mask=7 | 32))  # thrust_body: not decodable here
     rig.feed(att(0.4, mask=128 | 1 | 2))  # neither attitude nor rates
     rig.feed(att(0.4, target=2))
-    assert (stats.rejected_setpoints, stats.ignored_setpoints, stats.foreign_target) == (1, 1, 1)
+    assert (stats.rejected_setpoints, stats.ignored_setpoints, stats.foreign_target) == (0, 1, 1)
     rig.feed(att(0.4, q=(0.0, 0.0, 0.0, 0.0)))  # cannot be normalized
     rig.feed(att(math.nan))
-    assert stats.rejected_setpoints == 3
+    assert stats.rejected_setpoints == 2
     # what PX4 v1.14-1.16 accepts: flown as PX4 flies it
     rig.feed(att(0.4, mask=7 | 64))  # thrust ignored: a keep-alive, thrust 0
     req = rig.vehicle.offboard_request
@@ -216,7 +217,38 @@ def test_set_attitude_target_decoding() -> None:
     req = rig.vehicle.offboard_request
     assert isinstance(req, AttitudeTarget) and req.q_ned_frd is not None
     assert req.q_ned_frd.tolist() == pytest.approx([1.0, 0.0, 0.0, 0.0])
-    assert stats.rejected_setpoints == 3
+    assert stats.rejected_setpoints == 2
+
+
+def with_thrust_body(msg: Any, mav: Any, thrust_body: tuple[float, float, float]) -> bytes:
+    """msg packed as a MAVLink 2 frame with SET_ATTITUDE_TARGET's thrust_body extension (which
+    pymavlink's dialect does not pack): the 39-byte base payload, then three floats."""
+    buf = bytearray(msg.pack(mav))
+    payload = bytes(buf[10:10 + buf[1]]).ljust(39, b"\0") + struct.pack("<3f", *thrust_body)
+    header = bytearray(buf[:10])
+    header[1] = len(payload)
+    crc = x25crc(bytes(header[1:]) + payload)
+    crc.accumulate(bytes([msg.crc_extra]))
+    return bytes(header) + payload + struct.pack("<H", crc.crc)
+
+
+def test_thrust_body_is_flown_with_an_attitude_and_not_with_rates() -> None:
+    """Bit 32 (ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET), as PX4's receiver takes it: with an
+    attitude the thrust is thrust_body's (a multicopter flies -z, body FRD), the scalar thrust
+    unused; with body rates alone PX4 takes the scalar thrust."""
+    rig = Rig()
+    frame = with_thrust_body(att(0.1, mask=7 | 32), rig.mav, (0.0, 0.0, -0.55))
+    rig.handlers.handle(rig.mav.decode(bytearray(frame)))
+    req = rig.vehicle.offboard_request
+    assert isinstance(req, AttitudeTarget) and req.q_ned_frd is not None
+    assert req.thrust_norm == pytest.approx(0.55)
+    rates = with_thrust_body(att(0.3, mask=128 | 32, rates=(0.1, 0.0, 0.0)), rig.mav,
+                             (0.0, 0.0, -0.9))
+    rig.handlers.handle(rig.mav.decode(bytearray(rates)))
+    req = rig.vehicle.offboard_request
+    assert isinstance(req, AttitudeTarget) and req.q_ned_frd is None
+    assert req.thrust_norm == pytest.approx(0.3)
+    assert rig.handlers.stats.rejected_setpoints == 0
 
 
 def test_set_position_target_frames() -> None:
