@@ -45,6 +45,7 @@ from pymavlink.dialects.v20 import common as M
 
 from mavio import Px4Mode, open_endpoint
 from mock_autopilot import cli as mock_cli
+from mock_autopilot.runner import MAX_BATCH_STEPS, STEP_S
 from mock_client import Client, attitude_target
 from offboard import cli as offboard_cli
 
@@ -1093,7 +1094,11 @@ def test_mock_streams_on_contact(mocks: MockRuns) -> None:
     assert set(h.extra["before"]) <= {"HEARTBEAT", "MISSION_CURRENT", "STATUSTEXT"}
     first = h.extra["first_odometry"].time_usec * 1e-6
     assert h.extra["contact_s"] >= 2.0  # three heartbeats went by without a stream
-    assert -0.01 < first - h.extra["contact_s"] < 0.5  # the streams start at the contact
+    # the streams start at the contact, at the world's time when it was handled; the TIMESYNC
+    # is stamped with its arrival on the paced clock, ahead of that by at most the batch it
+    # waited for (runner._clock_now)
+    batch_s = MAX_BATCH_STEPS * STEP_S
+    assert -batch_s - 1e-3 < first - h.extra["contact_s"] < 0.5
 
 
 def rate_hz(messages: list[Any]) -> float:
