@@ -1,8 +1,10 @@
 """Power and actuators of the field's world: the battery pack and its voltage sag, motor faults.
 
 The pack is a LiPo with an open-circuit voltage curve over the state of charge and an internal
-resistance (the usual equivalent-circuit model: V = n OCV(SoC) - I R). Its current follows the
-rotor forces by momentum theory (rotor power ~ F^1.5), calibrated by the pack current at hover.
+resistance (the usual equivalent-circuit model: V = n OCV(SoC) - I R). The power it gives follows
+the rotor forces by momentum theory (rotor power ~ F^1.5), calibrated by the pack current at
+hover at the reference voltage; the current is that power over the terminal voltage
+(I = P / (n OCV - I R)), so a sagging pack draws more current for the same thrust.
 A motor's speed at a fixed throttle scales with the voltage its ESC is given, and its thrust
 with the speed squared: with ``thrust_from_voltage`` every rotor gives (V / V_ref)^2 of its
 commanded force, so a sagging pack lowers the thrust at a given throttle (PX4's optional
@@ -44,8 +46,9 @@ class BatteryParams:
     capacity_mah: float = 5000.0
     initial_soc: float = 1.0  #: state of charge at start, (0, 1]
     internal_resistance_ohm: float = 0.05  #: whole pack
-    hover_current_a: float = 8.0  #: pack current when the rotors hold the vehicle's weight
-    idle_current_a: float = 0.5  #: avionics, rotors stopped
+    #: pack current when the rotors hold the vehicle's weight, at ref_cell_v per cell
+    hover_current_a: float = 8.0
+    idle_current_a: float = 0.5  #: avionics, rotors stopped (at ref_cell_v per cell)
     thrust_from_voltage: bool = False  #: rotor thrust scales with (V / V_ref)^2
     ref_cell_v: float = 3.8  #: cell voltage (loaded) at which the vehicle's rotor_force_max_n holds
 
@@ -131,9 +134,10 @@ class Battery:
         self.params = params
         self._hover_force_n = hover_force_n
         self.consumed_mah = params.capacity_mah * (1.0 - params.initial_soc)
-        self.current_a = params.idle_current_a
-        self.voltage_v = self._terminal_v(self.current_a)
         self._ref_v = params.cells * params.ref_cell_v
+        self.power_w = params.idle_current_a * self._ref_v
+        self.current_a = self._current_a(self.power_w)
+        self.voltage_v = self._terminal_v(self.current_a)
 
     @property
     def soc(self) -> float:
@@ -151,12 +155,24 @@ class Battery:
         p = self.params
         return max(p.cells * cell_ocv_v(self.soc) - current_a * p.internal_resistance_ohm, 0.0)
 
+    def _current_a(self, power_w: float) -> float:
+        """The current that gives power_w at the terminal: R I^2 - OCV I + P = 0, the smaller
+        root; past the pack's largest power (OCV^2 / 4R) the current of that largest power."""
+        ocv = self.params.cells * cell_ocv_v(self.soc)
+        r = self.params.internal_resistance_ohm
+        if r <= 0.0:
+            return power_w / ocv if ocv > 0.0 else 0.0
+        disc = ocv * ocv - 4.0 * r * power_w
+        return (ocv - math.sqrt(disc)) / (2.0 * r) if disc > 0.0 else ocv / (2.0 * r)
+
     def step(self, dt_s: float, forces_n: list[float] | tuple[float, ...]) -> None:
-        """Draw the current of the rotor forces for dt_s; update the voltage."""
+        """Give the power of the rotor forces for dt_s; update the current and voltage."""
         p = self.params
         k = 0.25 * p.hover_current_a
         h = self._hover_force_n
-        current = p.idle_current_a + sum(k * (f / h) ** 1.5 for f in forces_n if f > 0.0)
+        amps_at_ref = p.idle_current_a + sum(k * (f / h) ** 1.5 for f in forces_n if f > 0.0)
+        self.power_w = amps_at_ref * self._ref_v
+        current = self._current_a(self.power_w)
         self.current_a = current
+        self.voltage_v = self._terminal_v(current)  # at the charge the current was drawn at
         self.consumed_mah += current * dt_s / 3.6
-        self.voltage_v = self._terminal_v(current)

@@ -35,6 +35,9 @@ class Client:
         self.sim_ms = 0
         self.setpoint: Callable[[], Any] | None = None
         self.setpoint_period_ms = 50
+        #: answer only messages of this type (the lock point's estimate: one answer per lock
+        #: point), or every message that carries the autopilot's time (None)
+        self.answer_to: str | None = None
         self.setpoints_sent = 0
         self._next_sp_ms = 0
         self._waiters: list[tuple[Callable[[Any], bool], asyncio.Future[Any]]] = []
@@ -84,7 +87,8 @@ class Client:
                 ms = msg.time_usec // 1000
             if ms is not None and msg.get_srcComponent() == 1:
                 self.sim_ms = max(self.sim_ms, int(ms))
-                if self.setpoint is not None and self.sim_ms >= self._next_sp_ms:
+                if (self.setpoint is not None and self.sim_ms >= self._next_sp_ms
+                        and self.answer_to in (None, name)):
                     self._next_sp_ms = self.sim_ms + self.setpoint_period_ms
                     self.send(self.setpoint())
                     self.setpoints_sent += 1

@@ -200,36 +200,57 @@ async def test_link_loss_and_latency_match_the_settings(start: Start) -> None:
 
 
 async def helix_rmse_with_px4_position_control(start: Start, scenario: Scenario) -> float:
-    """Take off, then stream the helix as SET_POSITION_TARGET_LOCAL_NED with velocity and
-    acceleration feed-forward (what MAVSDK offboard users send); RMSE of LOCAL_POSITION_NED."""
-    # lockstepped: the setpoint follows the client's view of the clock, which a free-running
-    # clock would run ahead of by this process's scheduling (the world runs free in take-off
-    # and Hold, where the lock is not wanted, and waits for each setpoint in OFFBOARD)
+    """Stream the helix as SET_POSITION_TARGET_LOCAL_NED with velocity and acceleration
+    feed-forward (what MAVSDK offboard users send); RMSE of LOCAL_POSITION_NED. Lockstepped
+    from the ground up: the client prestreams the helix's start 2.5 m up, switches to OFFBOARD,
+    arms, and PX4's position controller takes off to it; the helix starts 2 s after the
+    vehicle is there. Every step is at a lock point, so the flight is the same on any machine
+    (a take-off in AUTO.TAKEOFF and HOLD would run the clock free until OFFBOARD)."""
     client, _ = await start(scenario, speed=5.0, lockstep=True)
-    assert await client.arm() == 0
-    assert await client.command(M.MAV_CMD_NAV_TAKEOFF) == 0
-    await client.heartbeat(lambda m: m.custom_mode == Px4Mode.HOLD.custom_mode, timeout_s=30)
-    await client.wait_sim(2.0)
-    lp = client.latest["LOCAL_POSITION_NED"]
-    t0 = client.sim_ms * 1e-3
-    helix = SmoothStart(Helix(start_pos_enu_m=(lp.y, lp.x, -lp.z)), 3.0)
+    start_enu_m = (0.0, 0.0, 2.5)
+    helix = SmoothStart(Helix(start_pos_enu_m=start_enu_m), 3.0)
+    t0: list[float] = [math.inf]  # the helix's start, on the autopilot's clock
 
     def setpoint() -> Any:
-        r = helix.sample(client.sim_ms * 1e-3 - t0)
+        r = helix.sample(max(client.sim_ms * 1e-3 - t0[0], 0.0))
         p, v, a = (frames.enu_to_ned(x) for x in (r.pos_enu_m, r.vel_enu_m_s, r.acc_enu_m_s2))
         return M.MAVLink_set_position_target_local_ned_message(
             0, 1, 1, M.MAV_FRAME_LOCAL_NED, 1 << 11, *map(float, p), *map(float, v),
             *map(float, a), float(frames.yaw_enu_to_ned(float(r.yaw_rad))), 0.0)
 
-    client.setpoint, client.setpoint_period_ms = setpoint, 20
-    await client.wait_sim(0.5)
-    assert await client.set_mode(Px4Mode.OFFBOARD.main) == 0
+    # what the client does at a time of the autopilot's clock is done as it reads the message
+    # that brings that time (a hook), not when this coroutine next runs: the same lock point
+    # on any machine
+    commands = [(0.5, M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1,
+                                                     Px4Mode.OFFBOARD.main, 0, 0, 0, 0, 0)),
+                (0.6, M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                     1, 0, 0, 0, 0, 0, 0))]
+
+    def on_message(m: Any) -> None:
+        ms = getattr(m, "time_boot_ms", None)
+        if ms is None or m.get_srcComponent() != 1:
+            return
+        while commands and ms * 1e-3 >= commands[0][0]:
+            client.send(commands.pop(0)[1])
+        if (math.isinf(t0[0]) and m.get_type() == "LOCAL_POSITION_NED"
+                and m.z < -start_enu_m[2] + 0.1):
+            t0[0] = ms * 1e-3 + 2.0  # 2 s after the vehicle is at the start
+
+    client.hooks.append(on_message)
+    # one setpoint per estimate (ODOMETRY at 30 Hz, the lock point): a client that answers
+    # twice per estimate has its second answer read with that estimate or the next, as the
+    # machine's scheduling has it
+    client.setpoint, client.setpoint_period_ms, client.answer_to = setpoint, 1, "ODOMETRY"
+    await client.heartbeat(lambda m: m.custom_mode == Px4Mode.OFFBOARD.custom_mode
+                           and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, timeout_s=30.0)
+    assert [a.result for a in client.acks[-2:]] == [0, 0]
+    await client.wait_for(lambda m: client.sim_ms * 1e-3 >= t0[0], 60.0, "the helix's start")
     client.keep.add("LOCAL_POSITION_NED")
     await client.wait_sim(35.0, timeout_s=120.0)
     errors = []
     for m in client.history["LOCAL_POSITION_NED"]:
-        t = m.time_boot_ms * 1e-3 - t0
-        if t >= 8.0:
+        t = m.time_boot_ms * 1e-3 - t0[0]
+        if 8.0 <= t <= 33.0:  # a fixed window: the flight runs on to where the test stops it
             ref = frames.enu_to_ned(helix.sample(t).pos_enu_m)
             errors.append(np.linalg.norm(np.subtract((m.x, m.y, m.z), ref)))
     assert len(errors) > 500
@@ -241,9 +262,10 @@ async def test_wind_matters_to_px4s_position_controller(start: Start) -> None:
     calm = await helix_rmse_with_px4_position_control(start, load_scenario("calm"))
     gusty = await helix_rmse_with_px4_position_control(start, load_scenario("gusty"))
     print(f"PX4 position control, helix RMSE: calm {calm:.3f} m, gusty {gusty:.3f} m")
-    # measured 0.485 and 0.737 m lockstepped (a setpoint with each estimate, 30 Hz): PX4's
-    # cascade has no drag feed-forward, so the rotor drag of the helix's 1.5 m/s already costs
-    # it in calm air; the wind costs it half as much again
+    # measured 0.470 and 0.708 m, lockstepped from the ground up (a setpoint with each
+    # estimate, 30 Hz; the same figures on any machine): PX4's cascade has no drag
+    # feed-forward, so the rotor drag of the helix's 1.5 m/s already costs it in calm air; the
+    # wind costs it half as much again
     assert 0.1 < calm < 0.6
     assert gusty > 1.5 * calm
 

@@ -146,9 +146,30 @@ def test_battery_voltage_model() -> None:
     assert cell_ocv_v(1.0) == 4.2 and cell_ocv_v(0.0) == 3.27 and cell_ocv_v(0.55) == 3.845
     b = Battery(BatteryParams(cells=4, internal_resistance_ohm=0.1, initial_soc=0.5,
                               hover_current_a=10.0), hover_force_n=1.0)
-    b.step(1.0, [1.0, 1.0, 1.0, 1.0])  # every rotor at hover: the hover current + idle
-    assert b.current_a == pytest.approx(10.5)
-    assert b.voltage_v == pytest.approx(4 * cell_ocv_v(b.soc) - 10.5 * 0.1)
+    b.step(1.0, [1.0, 1.0, 1.0, 1.0])  # every rotor at hover: the hover + idle power
+    power_w = 10.5 * 4 * 3.8  # their currents at the reference voltage (3.8 V a cell)
+    assert b.power_w == pytest.approx(power_w)
+    assert b.current_a * b.voltage_v == pytest.approx(power_w)  # current is power over voltage
+    # at the charge it was drawn at (half full), before the step's 2.9 mAh
+    assert b.voltage_v == pytest.approx(4 * cell_ocv_v(0.5) - b.current_a * 0.1)
+    assert b.soc == pytest.approx(0.5 - b.current_a / 3.6 / 5000.0)
+
+
+def test_a_sagging_pack_draws_more_current_for_the_same_thrust() -> None:
+    """At a constant thrust the power stays, and the current rises as the voltage falls (the
+    current was a function of thrust alone: the power fell with the voltage)."""
+    b = Battery(BatteryParams(cells=3, capacity_mah=80.0, initial_soc=0.9, hover_current_a=4.0,
+                              internal_resistance_ohm=0.05), hover_force_n=1.0)
+    volts, amps, watts = [], [], []
+    for k in range(60_000):
+        b.step(1e-3, [1.0, 1.0, 1.0, 1.0])
+        if k % 10_000 == 9_999:
+            volts.append(b.voltage_v)
+            amps.append(b.current_a)
+            watts.append(b.current_a * b.voltage_v)
+    assert all(np.diff(volts) < 0) and all(np.diff(amps) > 0)
+    assert volts[-1] < 0.9 * volts[0] and amps[-1] > 1.1 * amps[0]
+    assert np.allclose(watts, 4.5 * 3 * 3.8, rtol=1e-9)
 
 
 def test_a_motor_fault_scales_one_rotor_from_its_time() -> None:
