@@ -756,9 +756,10 @@ class MockAutopilot:
         else:  # the schedules start at boot, but the hold's first contact gets the boot
             # instant's messages: a peer known already (udpout, a quick client) would read the
             # same estimate twice, and a client answering both would run one answer ahead
-            if not self._awaiting_contact:
-                for link in links:
-                    link.streams.due(vehicle.t_s)
+            # (with streams_on_contact too: the hold's clock stands at the boot instant, so its
+            # contact is there; schedules due at once after it would repeat the snapshot)
+            for link in links:
+                link.streams.due(vehicle.t_s)
             await self._hold()
         wall0, sim0 = clock(), vehicle.t_s  #: the pacing's origin
         self._pace0 = (wall0, sim0)

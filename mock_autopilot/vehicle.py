@@ -29,6 +29,8 @@ SetpointKind = Literal["position", "velocity", "acceleration", "attitude", "body
 
 # MAV_RESULT, MAV_SEVERITY, MAV_STATE, MAV_LANDED_STATE, MAV_MODE_FLAG values (common.xml).
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+#: NAV_TAKEOFF to within this of the vehicle's height: nothing to climb, the take-off is done
+TAKEOFF_NOTHING_TO_CLIMB_M = 0.05
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 STATE_STANDBY, STATE_ACTIVE, STATE_CRITICAL = 3, 4, 5
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
@@ -303,23 +305,22 @@ class Vehicle:
         return c if math.isfinite(c) else self.params.getf("MPC_XY_CRUISE")
 
     def takeoff(self, altitude_amsl_m: float | None, home_alt_amsl_m: float) -> int:
-        """NAV_TAKEOFF: AUTO TAKEOFF to param7 (AMSL) if given, at least MIS_TAKEOFF_ALT above
-        home, and never below the height the vehicle is at (PX4 Takeoff::set_takeoff_position:
-        a lower altitude is raised, and said, not refused)."""
-        min_m = self.params.getf("MIS_TAKEOFF_ALT")
+        """NAV_TAKEOFF as PX4 v1.14+ (Takeoff::set_takeoff_position): to param7 (AMSL) if given,
+        else MIS_TAKEOFF_ALT above where the vehicle is ("Using default takeoff altitude");
+        never down: an altitude below the vehicle keeps its height ("Already higher than
+        takeoff altitude"), and with nothing to climb the take-off ends at once in HOLD."""
+        height_m = float(self.home_pos_ned_m[2]) - float(self.core.state.pos_ned_m[2])
         if altitude_amsl_m is not None:
             rel = altitude_amsl_m - home_alt_amsl_m
-            if rel < min_m:
-                if rel < min_m - 0.1:  # PX4 is silent within 10 cm
-                    self.say(SEV_CRITICAL, f"Using minimum takeoff altitude: {min_m:.2f} m")
-                rel = min_m
         else:
-            rel = min_m
-            self.say(SEV_INFO, f"Using minimum takeoff altitude: {min_m:.2f} m")
-        height_m = float(self.home_pos_ned_m[2]) - float(self.core.state.pos_ned_m[2])
+            mis_m = self.params.getf("MIS_TAKEOFF_ALT")
+            rel = height_m + mis_m
+            self.say(SEV_INFO, f"Using default takeoff altitude: {mis_m:.1f} m")
         if rel < height_m:
             rel = height_m
             self.say(SEV_CRITICAL, "Already higher than takeoff altitude")
+        if rel <= max(height_m, 0.0) + TAKEOFF_NOTHING_TO_CLIMB_M:  # reached as it starts
+            return self.set_mode(Px4Mode.HOLD)
         self._takeoff_alt_m = rel
         result = self.set_mode(Px4Mode.TAKEOFF)
         if result == ACCEPTED and self.nav_state == Px4Mode.TAKEOFF:

@@ -54,13 +54,15 @@ class FlightData:
     reset_t_s: FloatArray = field(default_factory=lambda: np.empty(0))  #: estimator resets
 
 
-def _rows(rows: list[tuple[float, ...]]) -> FloatArray:
-    """Sample rows sorted by time, duplicates and non-finite rows dropped."""
+def _rows(rows: list[tuple[float, ...]], *, last: bool = False) -> FloatArray:
+    """Sample rows sorted by time, non-finite rows dropped, and of rows with the same time the
+    first (or the ``last``) kept."""
     a = np.array(rows, dtype=float).reshape(len(rows), -1) if rows else np.empty((0, 1))
     a = a[np.all(np.isfinite(a), axis=1)]
     a = a[np.argsort(a[:, 0], kind="stable")]
     if len(a):
-        keep = np.concatenate(([True], np.diff(a[:, 0]) > 0.0))
+        step = np.diff(a[:, 0]) > 0.0
+        keep = np.concatenate((step, [True])) if last else np.concatenate(([True], step))
         a = a[keep]
     return a
 
@@ -162,7 +164,7 @@ def read_log(path: str | Path) -> FlightData:
     q = sp_rows[:, 1:5]
     euler = euler_enu_from_quat_ned_frd_batch(q / np.linalg.norm(q, axis=1, keepdims=True))
     euler[:, 2] = np.unwrap(euler[:, 2])
-    in_air = _in_air(t_s, x, _rows(landed))
+    in_air = _in_air(t_s, x, _rows(landed, last=True))  # several after one estimate: the last
     r = _rows(resets)
     reset_t = r[1:, 0][np.diff(r[:, 1]) != 0] if len(r) > 1 else np.empty(0)
     return FlightData(where, t_s, x, sp_rows[:, 0], euler, sp_rows[:, 5], sp_source,
@@ -239,7 +241,7 @@ def _in_air(t_s: FloatArray, x: FloatArray, landed: FloatArray) -> NDArray[np.bo
     the newest estimate before it in the log: its place among the autopilot's messages, not
     the log's wall clock, which a lockstepped or loaded simulation does not run in proportion
     to); without it, 0.3 m above the flight's lowest estimate."""
-    if len(landed) >= 2:
+    if len(landed):
         i = np.searchsorted(landed[:, 0], t_s, side="right") - 1
         state = np.where(i >= 0, landed[np.clip(i, 0, None), 1], 0.0)
         return np.asarray(state == MAV_LANDED_STATE_IN_AIR)

@@ -157,13 +157,15 @@ class Battery:
 
     def _current_a(self, power_w: float) -> float:
         """The current that gives power_w at the terminal: R I^2 - OCV I + P = 0, the smaller
-        root; past the pack's largest power (OCV^2 / 4R) the current of that largest power."""
+        root, as 2P / (OCV + sqrt(OCV^2 - 4RP)) (no cancellation for a small R; P / OCV at
+        R = 0); past the pack's largest power (OCV^2 / 4R) the current of that largest power."""
         ocv = self.params.cells * cell_ocv_v(self.soc)
         r = self.params.internal_resistance_ohm
-        if r <= 0.0:
-            return power_w / ocv if ocv > 0.0 else 0.0
         disc = ocv * ocv - 4.0 * r * power_w
-        return (ocv - math.sqrt(disc)) / (2.0 * r) if disc > 0.0 else ocv / (2.0 * r)
+        if disc < 0.0:
+            return ocv / (2.0 * r)
+        root = ocv + math.sqrt(disc)
+        return 2.0 * power_w / root if root > 0.0 else 0.0
 
     def step(self, dt_s: float, forces_n: list[float] | tuple[float, ...]) -> None:
         """Give the power of the rotor forces for dt_s; update the current and voltage."""

@@ -79,14 +79,16 @@ async def test_the_boot_hold_keeps_the_clock_until_the_first_setpoint() -> None:
         await client.close()
 
 
+@pytest.mark.parametrize("streams_on_contact", [False, True])
 @pytest.mark.asyncio
-async def test_a_peer_known_at_boot_reads_each_estimate_once() -> None:
+async def test_a_peer_known_at_boot_reads_each_estimate_once(streams_on_contact: bool) -> None:
     """A link whose peer is known before the boot (udpout, or a client quicker than the mock's
     start) gets the boot hold's first estimate once: the streams of the boot instant are not
     sent ahead of the hold's snapshot. A client that answers every ODOMETRY it reads would
     otherwise answer the same estimate twice and run one answer ahead of the lock points, its
     commands handled at a lock point that depends on the machine's timing."""
-    mock, client = await lockstepped(lockstep_patience_s=30.0)
+    mock, client = await lockstepped(lockstep_patience_s=30.0,
+                                     streams_on_contact=streams_on_contact)
     client.keep.add("ODOMETRY")
     try:
         await client.heartbeat(timeout_s=10.0)

@@ -141,8 +141,11 @@ async def test_mission_start_arms_and_starts_a_valid_mission_only() -> None:
                 assert await command(c, M.MAV_CMD_MISSION_START, first) == \
                     M.MAV_RESULT_DENIED, first
             assert not mock.vehicle.armed
-            assert await command(c, M.MAV_CMD_MISSION_START, 2) == M.MAV_RESULT_ACCEPTED
+            mock.vehicle.set_mission_current(1)
+            assert await command(c, M.MAV_CMD_MISSION_START, -1) == M.MAV_RESULT_ACCEPTED
             assert mock.vehicle.armed and mock.vehicle.nav_state == Px4Mode.MISSION
+            assert mock.vehicle.mission_current == 1  # -1: where the mission stands
+            assert await command(c, M.MAV_CMD_MISSION_START, 2) == M.MAV_RESULT_ACCEPTED
             assert mock.vehicle.mission_current == 2
         finally:
             await c.close()
@@ -210,8 +213,7 @@ async def test_reposition_needs_the_change_mode_flag_and_is_taken_disarmed() -> 
             assert await command(c, M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon,
                                  HOME.alt_amsl_m + alt) == M.MAV_RESULT_ACCEPTED
             assert mock.vehicle.nav_state == Px4Mode.HOLD and not mock.vehicle.armed
-            await until(lambda: mock.vehicle.t_s > 2.0)
-            assert np.linalg.norm(mock.vehicle.state.pos_ned_m) < 0.1  # still at home
+            assert mock.vehicle._goto_goal is None  # the point is not taken disarmed
         finally:
             await c.close()
 

@@ -271,30 +271,39 @@ async def test_hold_keeps_position_for_10_s(start: Start) -> None:
 
 
 @pytest.mark.asyncio
-async def test_a_takeoff_altitude_below_the_minimum_is_raised_and_said(start: Start) -> None:
-    """NAV_TAKEOFF to an altitude below home + MIS_TAKEOFF_ALT is flown to MIS_TAKEOFF_ALT
-    (PX4 Takeoff::set_takeoff_position), with the critical "Using minimum takeoff altitude";
-    one above it is flown as asked; one below the vehicle's height keeps the height."""
+async def test_a_takeoff_goes_up_only_and_by_default_mis_takeoff_alt_above(
+        start: Start) -> None:
+    """NAV_TAKEOFF as PX4 v1.14+ (Takeoff::set_takeoff_position): with no altitude,
+    MIS_TAKEOFF_ALT above where the vehicle is ("Using default takeoff altitude: 2.5 m"); with
+    one below the vehicle, its height kept ("Already higher than takeoff altitude"): on the
+    ground, a take-off with nothing to climb ends in HOLD at once; a higher one is flown."""
     client, mock = await start()
     home_amsl_m = mock.telemetry.origin.alt_amsl_m  # disarmed on the ground at home
     assert await client.arm() == M.MAV_RESULT_ACCEPTED
     assert await client.command(M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6,
                                 home_amsl_m - 5.0) == M.MAV_RESULT_ACCEPTED
-    await client.heartbeat(lambda m: m.custom_mode == HOLD, timeout_s=20)
-    await client.wait_sim(1.0)
-    assert pos_of(client)[2] == pytest.approx(-2.5, abs=0.3)
-    assert "Using minimum takeoff altitude: 2.50 m" in client.texts
-    assert await client.command(M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6,
-                                home_amsl_m + 4.0) == M.MAV_RESULT_ACCEPTED
-    await client.heartbeat(lambda m: m.custom_mode == HOLD, timeout_s=20)
-    await client.wait_sim(1.0)
-    assert pos_of(client)[2] == pytest.approx(-4.0, abs=0.3)
-    assert await client.command(M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6,
-                                home_amsl_m + 3.0) == M.MAV_RESULT_ACCEPTED
     await client.wait_for(lambda m: "Already higher than takeoff altitude" in client.texts, 5)
     await client.heartbeat(lambda m: m.custom_mode == HOLD, timeout_s=20)
     await client.wait_sim(1.0)
-    assert pos_of(client)[2] == pytest.approx(-4.0, abs=0.3)  # not down to 3 m
+    assert pos_of(client)[2] == pytest.approx(0.0, abs=0.05)  # it stayed on the ground
+    assert await client.command(M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+    assert "Using default takeoff altitude: 2.5 m" in client.texts
+    await client.heartbeat(lambda m: m.custom_mode == Px4Mode.TAKEOFF.custom_mode)
+    await client.heartbeat(lambda m: m.custom_mode == HOLD, timeout_s=20)
+    await client.wait_sim(1.0)
+    assert pos_of(client)[2] == pytest.approx(-2.5, abs=0.3)
+    n = client.texts.count("Already higher than takeoff altitude")
+    assert await client.command(M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6,
+                                home_amsl_m + 2.0) == M.MAV_RESULT_ACCEPTED  # below: kept
+    await client.wait_for(lambda m: client.texts.count(
+        "Already higher than takeoff altitude") > n, 5)
+    await client.wait_sim(1.0)
+    assert pos_of(client)[2] == pytest.approx(-2.5, abs=0.3)
+    assert await client.command(M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6,
+                                home_amsl_m + 4.0) == M.MAV_RESULT_ACCEPTED
+    await client.heartbeat(lambda m: m.custom_mode == HOLD, timeout_s=20)
+    await client.wait_sim(2.0)
+    assert pos_of(client)[2] == pytest.approx(-4.0, abs=0.3)
 
 
 @pytest.mark.asyncio

@@ -48,9 +48,10 @@ async def start() -> AsyncIterator[Start]:
         await client.heartbeat(timeout_s=20.0)
         if lockstep:
             client.setpoint, client.setpoint_period_ms = lambda: attitude_target(0.0), 1
+        # the contact: the boot hold's snapshot comes back, and the client's answer to it (its
+        # setpoint callback, once: two answers to one estimate would run one lock point
+        # ahead) starts the clock
         client.send(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
-        if lockstep:
-            client.send(attitude_target(0.0))  # the boot hold's answer: the clock starts
         return client, mock
 
     yield _start
@@ -262,7 +263,7 @@ async def test_wind_matters_to_px4s_position_controller(start: Start) -> None:
     calm = await helix_rmse_with_px4_position_control(start, load_scenario("calm"))
     gusty = await helix_rmse_with_px4_position_control(start, load_scenario("gusty"))
     print(f"PX4 position control, helix RMSE: calm {calm:.3f} m, gusty {gusty:.3f} m")
-    # measured 0.470 and 0.708 m, lockstepped from the ground up (a setpoint with each
+    # measured 0.419 and 0.687 m, lockstepped from the ground up (a setpoint with each
     # estimate, 30 Hz; the same figures on any machine): PX4's cascade has no drag
     # feed-forward, so the rotor drag of the helix's 1.5 m/s already costs it in calm air; the
     # wind costs it half as much again
