@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: flights measure (lockstepped, the same on any machine at any load; helix 25 s, seed 0):
 #: calm 0.0028 / 0.0069 / 0.0002, battery-sag 0.0123 / 0.0142 / 0.0112, motor-degraded
 #: 0.0433 / 0.1571 / 0.0029, ekf-reset 0.0257 / 0.0724 / 0.0166, gusty 0.334 / 0.748 / 0.030,
-#: field-gps 0.426 / 0.970 / 0.079 (a z figure below 0.4 mm is bounded at 1 mm)
+#: field-gps 0.422 / 0.967 / 0.111 (a z figure below 0.4 mm is bounded at 1 mm)
 BOUNDS = {
     "calm": (0.007, 0.018, 0.001),
     "battery-sag": (0.03, 0.036, 0.027),
