@@ -136,8 +136,8 @@ class Battery:
         self.consumed_mah = params.capacity_mah * (1.0 - params.initial_soc)
         self._ref_v = params.cells * params.ref_cell_v
         self.power_w = params.idle_current_a * self._ref_v
-        self.current_a = self._current_a(self.power_w)
-        self.voltage_v = self._terminal_v(self.current_a)
+        self.current_a = self.voltage_v = 0.0
+        self._draw(self.power_w)
 
     @property
     def soc(self) -> float:
@@ -151,21 +151,21 @@ class Battery:
             return 1.0
         return (self.voltage_v / self._ref_v) ** 2
 
-    def _terminal_v(self, current_a: float) -> float:
-        p = self.params
-        return max(p.cells * cell_ocv_v(self.soc) - current_a * p.internal_resistance_ohm, 0.0)
-
-    def _current_a(self, power_w: float) -> float:
-        """The current that gives power_w at the terminal: R I^2 - OCV I + P = 0, the smaller
-        root, as 2P / (OCV + sqrt(OCV^2 - 4RP)) (no cancellation for a small R; P / OCV at
-        R = 0); past the pack's largest power (OCV^2 / 4R) the current of that largest power."""
+    def _draw(self, power_w: float) -> None:
+        """The current that gives power_w at the terminal, and the terminal voltage, at the
+        charge now: R I^2 - OCV I + P = 0, the smaller root, as 2P / (OCV + sqrt(OCV^2 - 4RP))
+        (no cancellation for a small R; P / OCV at R = 0); past the pack's largest power
+        (OCV^2 / 4R) the current of that largest power."""
         ocv = self.params.cells * cell_ocv_v(self.soc)
         r = self.params.internal_resistance_ohm
         disc = ocv * ocv - 4.0 * r * power_w
         if disc < 0.0:
-            return ocv / (2.0 * r)
-        root = ocv + math.sqrt(disc)
-        return 2.0 * power_w / root if root > 0.0 else 0.0
+            current = ocv / (2.0 * r)
+        else:
+            root = ocv + math.sqrt(disc)
+            current = 2.0 * power_w / root if root > 0.0 else 0.0
+        self.current_a = current
+        self.voltage_v = max(ocv - current * r, 0.0)
 
     def step(self, dt_s: float, forces_n: list[float] | tuple[float, ...]) -> None:
         """Give the power of the rotor forces for dt_s; update the current and voltage."""
@@ -174,7 +174,5 @@ class Battery:
         h = self._hover_force_n
         amps_at_ref = p.idle_current_a + sum(k * (f / h) ** 1.5 for f in forces_n if f > 0.0)
         self.power_w = amps_at_ref * self._ref_v
-        current = self._current_a(self.power_w)
-        self.current_a = current
-        self.voltage_v = self._terminal_v(current)  # at the charge the current was drawn at
-        self.consumed_mah += current * dt_s / 3.6
+        self._draw(self.power_w)  # at the charge before this step's draw
+        self.consumed_mah += self.current_a * dt_s / 3.6
