@@ -445,13 +445,17 @@ def test_land_fails_when_the_disarm_was_not_a_landing() -> None:
     assert not f._landed_seen
 
 
-@pytest.mark.parametrize("late_s, fails", [(29.9, False), (30.1, True)])
-def test_land_waits_height_over_0_3_m_s_plus_20_s_of_autopilot_time(late_s: float,
-                                                                    fails: bool) -> None:
-    """From 3 m: 3 / 0.3 + 20 = 30 s of the autopilot's clock, then "not disarmed"."""
+@pytest.mark.parametrize("start_z_m, late_s, fails, limit", [
+    (10.0, 29.9, False, "30"), (10.0, 30.1, True, "30"),  # from 3 m: 3 / 0.3 + 20 = 30 s
+    (6.5, 19.9, False, "20"), (6.5, 20.1, True, "20"),  # below the take-off point: height 0
+])
+def test_land_waits_height_over_0_3_m_s_plus_20_s_of_autopilot_time(
+        start_z_m: float, late_s: float, fails: bool, limit: str) -> None:
+    """LAND waits the height (above the take-off point, at least 0) over 0.3 m/s plus 20 s of
+    the autopilot's clock, then "not disarmed"."""
     f = airborne("hold")
     f.origin_enu_m = np.array([0.0, 0.0, 7.0])
-    f.tracker.last = estimate(10.0, z=10.0)
+    f.tracker.last = estimate(10.0, z=start_z_m)
     cmds = FakeCommands(f)
 
     def late() -> None:
@@ -465,7 +469,7 @@ def test_land_waits_height_over_0_3_m_s_plus_20_s_of_autopilot_time(late_s: floa
 
     cmds.on_land = [late, disarm]  # the supervisor judges the late estimate before the disarm
     if fails:
-        with pytest.raises(FlightError, match="not disarmed 30 s"):
+        with pytest.raises(FlightError, match=f"not disarmed {limit} s"):
             asyncio.run(f._land())
     else:
         asyncio.run(f._land())
@@ -485,29 +489,6 @@ def test_a_disarm_before_any_armed_heartbeat_in_land_is_not_a_landing() -> None:
     assert not f._landed_seen
 
 
-@pytest.mark.parametrize("late_s, fails", [(19.9, False), (20.1, True)])
-def test_land_from_the_ground_waits_20_s_of_autopilot_time(late_s: float, fails: bool) -> None:
-    f = airborne("hold")
-    f.origin_enu_m = np.array([0.0, 0.0, 7.0])
-    f.tracker.last = estimate(10.0, z=6.5)  # below the take-off point: a height of 0
-    cmds = FakeCommands(f)
-
-    def late() -> None:
-        e = estimate(10.0 + late_s, z=7.0)
-        f.tracker.last = e
-        f._on_estimate(e)
-
-    def disarm() -> None:
-        beat(f, armed=True, mode=Px4Mode.LAND)
-        beat(f, armed=False, mode=Px4Mode.LAND, landed_state=1)
-
-    cmds.on_land = [late, disarm]
-    if fails:
-        with pytest.raises(FlightError, match="not disarmed 20 s"):
-            asyncio.run(f._land())
-    else:
-        asyncio.run(f._land())
-        assert f._landed_seen
 
 
 def test_land_without_any_estimate_still_waits_for_the_disarm() -> None:
