@@ -89,13 +89,14 @@ def load_params_file(path: str | Path) -> ParamsFile:
 
 
 def _turbulence(text: str) -> str | float:
-    if text in ("light", "moderate", "severe"):
+    if text in ("light", "moderate", "severe", "mean-wind"):  # quadmodel.wind.TURBULENCE_LEVELS
         return text
     try:
         sigma = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"must be light, moderate, severe or a sigma in m/s, got {text!r}") from None
+            f"must be light, moderate, severe, mean-wind or a sigma in m/s, got {text!r}"
+        ) from None
     if not (sigma >= 0.0 and sigma <= 50.0):  # scenario.MAX_WIND_M_S (not loaded for --help)
         raise argparse.ArgumentTypeError(f"sigma must be in [0, 50] m/s, got {text!r}")
     return sigma
@@ -204,8 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a scenario: " + ", ".join(_shipped_scenario_names())
                        + " or a scenario TOML file (default calm)")
     world.add_argument("--turbulence", metavar="LEVEL|SIGMA", type=_turbulence,
-                       help="Dryden turbulence: light, moderate, severe or a horizontal sigma "
-                       "in m/s")
+                       help="Dryden turbulence: light, moderate, severe, mean-wind (the level "
+                       "of the mean wind) or a horizontal sigma in m/s")
     world.add_argument("--estimator", choices=sorted(PRESETS),
                        help="the estimate the mock sends and flies on (default truth)")
     world.add_argument("--link-loss", metavar="P", type=number(0.0, 1.0, open_hi=True),

@@ -4,7 +4,8 @@ A scenario is what a test engineer writes to say how hard the world is (docs/moc
 "Scenarios"). Tables, all optional (an empty file is the calm world):
 
     description = "..."
-    [wind]       mean_enu_m_s, turbulence (light|moderate|severe|sigma m/s), altitude_m,
+    [wind]       mean_enu_m_s, turbulence (light|moderate|severe|mean-wind|sigma m/s; with a
+                 mean wind and no turbulence, mean-wind: the level of that wind), altitude_m,
                  min_airspeed_m_s, gusts = [{t_s, duration_s, amplitude_enu_m_s}]  (quadmodel.wind)
     [aero]       rotor_drag_n_s_m, angular_damping_n_m_s: replaces the vehicle file's [aero]
     [estimator]  preset = truth|mocap|rtk|gps, any EstimatorParams field to override,

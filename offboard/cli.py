@@ -142,8 +142,9 @@ def _parser() -> argparse.ArgumentParser:
                            "parameters, docs/mock_autopilot.md) instead of --vehicle: a plant "
                            "that differs from the controller's design file")
     mock.add_argument("--scenario", metavar="NAME|FILE",
-                      help="the mock's world: calm (default), gusty, field-gps, motor-degraded, "
-                      "ekf-reset, battery-sag or a scenario TOML file (docs/mock_autopilot.md)")
+                      help="the mock's world: calm (default), gusty, storm, field-gps, "
+                      "motor-degraded, ekf-reset, battery-sag or a scenario TOML file "
+                      "(docs/mock_autopilot.md)")
     mock.add_argument("--seed", type=number(0, 2 ** 32 - 1, integer=True), default=0,
                       metavar="N", help="seed of the mock's world, estimate and radio (default 0)")
     mock.add_argument("--pin-cpus", choices=("auto", "off"), default="auto",

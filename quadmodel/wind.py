@@ -3,8 +3,12 @@
 Turbulence is the Dryden low-altitude form of MIL-F-8785C section 3.7 (also MIL-HDBK-1797 and
 MATLAB's Dryden Wind Turbulence Model block). With h the altitude in feet, clipped to
 [10, 1000] ft and k = 0.177 + 0.000823 h: L_w = h, L_u = L_v = h / k^1.2 (converted to metres),
-sigma_w = 0.1 W20 and sigma_u = sigma_v = sigma_w / k^0.4, W20 being the wind speed at 20 ft
-(TURBULENCE_W20_M_S). A numeric intensity is sigma_u = sigma_v itself; sigma_w = sigma_u k^0.4.
+sigma_w = 0.1 W20 and sigma_u = sigma_v = sigma_w / k^0.4, W20 being the wind speed at 20 ft.
+W20 is a named level's (TURBULENCE_W20_M_S) or, for MEAN_WIND, the horizontal speed of the mean
+wind itself: the mean wind here is the same at every height (no shear), so it is also the wind
+at 20 ft. A numeric intensity is sigma_u = sigma_v itself; sigma_w = sigma_u k^0.4. A wind table
+(from_table) that gives a mean wind and no turbulence has MEAN_WIND: a named wind is as
+turbulent as its speed says.
 The spectra are H_u(s) = sigma_u sqrt(2 L_u / (pi V)) / (1 + (L_u/V) s) and
 H_v(s) = sigma_v sqrt(L_v / (pi V)) (1 + sqrt(3) (L_v/V) s) / (1 + (L_v/V) s)^2 (w alike).
 u lies along the horizontal mean wind (east when it is below 0.1 m/s), v horizontal to its left,
@@ -38,6 +42,9 @@ Vec3 = tuple[float, float, float]
 KNOT_M_S = 0.514444
 FOOT_M = 0.3048
 TURBULENCE_W20_M_S = {"light": 15 * KNOT_M_S, "moderate": 30 * KNOT_M_S, "severe": 45 * KNOT_M_S}
+#: the turbulence level of the mean wind: W20 = its horizontal speed (module docstring)
+MEAN_WIND = "mean-wind"
+TURBULENCE_LEVELS = (*TURBULENCE_W20_M_S, MEAN_WIND)
 _NOISE_BLOCK = 1024
 
 
@@ -82,8 +89,9 @@ class DrydenScales:
 
 @dataclass(frozen=True, slots=True)
 class WindParams:
-    """The wind: mean (ENU), turbulence intensity ('light' | 'moderate' | 'severe' | horizontal
-    sigma in m/s, 0 = none), the altitude of the scales, the minimum airspeed V and the gusts."""
+    """The wind: mean (ENU), turbulence intensity ('light' | 'moderate' | 'severe' |
+    'mean-wind', the level of the mean wind | a horizontal sigma in m/s, 0 = none), the altitude
+    of the scales, the minimum airspeed V and the gusts."""
 
     mean_enu_m_s: Vec3 = (0.0, 0.0, 0.0)
     turbulence: str | float = 0.0
@@ -94,12 +102,12 @@ class WindParams:
     def __post_init__(self) -> None:
         object.__setattr__(self, "mean_enu_m_s", _vec3(self.mean_enu_m_s, "wind.mean_enu_m_s"))
         t = self.turbulence
-        named = isinstance(t, str) and t in TURBULENCE_W20_M_S
+        named = isinstance(t, str) and t in TURBULENCE_LEVELS
         sigma = (isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
                  and t >= 0)
         if not (named or sigma):
-            raise ParamsError("wind.turbulence must be light, moderate, severe or a sigma >= 0 "
-                              f"in m/s, got {t!r}")
+            raise ParamsError("wind.turbulence must be light, moderate, severe, mean-wind or a "
+                              f"sigma >= 0 in m/s, got {t!r}")
         object.__setattr__(self, "altitude_m", _number(self.altitude_m, "wind.altitude_m", ">= 0"))
         object.__setattr__(self, "min_airspeed_m_s",
                            _number(self.min_airspeed_m_s, "wind.min_airspeed_m_s", "> 0"))
@@ -109,16 +117,29 @@ class WindParams:
         object.__setattr__(self, "gusts", tuple(self.gusts))
 
     @property
+    def turbulent(self) -> bool:
+        """True when the turbulence has a sigma above zero."""
+        return self.dryden().sigma_m_s[0] > 0.0
+
+    @property
     def active(self) -> bool:
         """True when the wind is more than a constant mean (turbulence or gusts)."""
-        return self.turbulence != 0 or bool(self.gusts)
+        return self.turbulent or bool(self.gusts)
+
+    def w20_m_s(self) -> float | None:
+        """W20, the wind speed at 20 ft the turbulence is set by [m/s] (None: a given sigma)."""
+        t = self.turbulence
+        if t == MEAN_WIND:
+            return math.hypot(self.mean_enu_m_s[0], self.mean_enu_m_s[1])
+        return TURBULENCE_W20_M_S[t] if isinstance(t, str) else None
 
     def dryden(self) -> DrydenScales:
         """The Dryden sigmas, lengths and airspeed V of this wind (module docstring)."""
         h_ft = min(max(self.altitude_m / FOOT_M, 10.0), 1000.0)
         k = 0.177 + 0.000823 * h_ft
-        if isinstance(self.turbulence, str):
-            sigma_w = 0.1 * TURBULENCE_W20_M_S[self.turbulence]
+        w20 = self.w20_m_s()
+        if w20 is not None:
+            sigma_w = 0.1 * w20
             sigma_uv = sigma_w / k ** 0.4
         else:
             sigma_uv = float(self.turbulence)
@@ -129,10 +150,14 @@ class WindParams:
 
     @classmethod
     def from_table(cls, table: dict[str, Any], where: str) -> WindParams:
-        """A WindParams from a TOML table; gusts = [{t_s=, duration_s=, amplitude_enu_m_s=}]."""
+        """A WindParams from a TOML table; gusts = [{t_s=, duration_s=, amplitude_enu_m_s=}].
+        A table with a mean wind and no turbulence has the turbulence of its mean (MEAN_WIND);
+        turbulence = 0 asks for a steady wind."""
         _check_keys(table, {f.name for f in fields(cls)}, where)
         kwargs = {k: tuple(v) if isinstance(v, list) and k != "gusts" else v
                   for k, v in table.items()}
+        if "mean_enu_m_s" in table and "turbulence" not in table:
+            kwargs["turbulence"] = MEAN_WIND
         gusts = table.get("gusts", [])
         if not isinstance(gusts, list):
             raise ParamsError(f"{where}: wind.gusts must be a list of tables, got {gusts!r}")
@@ -190,7 +215,7 @@ class WindField:
         self._rng, self._k, self._t, self._mean = rng, 0, 0.0, params.mean_enu_m_s
         self._gusts = [(g.t_s, g.t_s + g.duration_s, 2.0 * math.pi / g.duration_s,
                         *g.amplitude_enu_m_s) for g in params.gusts]
-        self._turb = params.turbulence != 0
+        self._turb = params.turbulent
         self._uvw: Vec3 = (0.0, 0.0, 0.0)
         self._s = [0.0] * 5                      # u; v (2 states); w (2 states)
         self._noise: list[list[float]] = []

@@ -294,6 +294,16 @@ def test_the_mock_wind_flag_is_bounded(capsys: pytest.CaptureFixture[str]) -> No
     mock_exit_2(["--wind", "1e9,0,0"], capsys, "--wind", "50 m/s")
 
 
+def test_the_mock_turbulence_flag_overrides_the_scenarios(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    mock_exit_2(["--turbulence", "strong"], capsys, "--turbulence", "mean-wind", "'strong'")
+    mock_exit_2(["--turbulence", "-1"], capsys, "--turbulence", "[0, 50]")
+    parser = mock_cli.build_parser()
+    for flag, level in (("severe", "severe"), ("0.4", 0.4), ("mean-wind", "mean-wind")):
+        args = parser.parse_args(["--scenario", "storm", "--turbulence", flag])
+        assert mock_cli.build_scenario(args, None).world.wind.turbulence == level
+
+
 def test_compare_checks_a_flight_file_before_flying(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "flight.toml"

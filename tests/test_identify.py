@@ -342,6 +342,7 @@ WORLD = """
 description = "field-gps estimate and radio, 3 m/s steady wind"
 [wind]
 mean_enu_m_s = [3.0, 0.0, 0.0]
+turbulence = 0.0
 [estimator]
 preset = "gps"
 [link]

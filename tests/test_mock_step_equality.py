@@ -30,6 +30,7 @@ from mock_autopilot.params import ParamStore
 from mock_autopilot.scenario import load_scenario
 from mock_autopilot.telemetry import GeoOrigin, Telemetry
 from mock_autopilot.vehicle import Vehicle
+from quadmodel.wind import WindParams
 from quadmodel.world import WorldParams
 
 FIXTURE = Path(__file__).parent / "data" / "mock_step_equality.npz"
@@ -37,6 +38,9 @@ TOL = 1e-12
 STEPS = 26000  #: 26 s of sim time: ground, take-off, HOLD, offboard, RTL, landed, disarmed
 STATE_EVERY = 50
 PLANT_EVERY = 10  #: every step is flown; these are the rows recorded and compared
+#: the field world's wind as recorded: field-gps's 3 m/s mean with the moderate level it had
+#: before its turbulence followed its mean wind (the paths under test, not the scenario)
+FIELD_WIND = WindParams((3.0, 0.0, 0.0), "moderate", 3.0)
 
 
 def _flat(values: Any) -> list[float]:
@@ -94,9 +98,8 @@ class _Record:
 def _world(name: str) -> dict[str, Any]:
     if name == "calm":
         return {"world": WorldParams(), "seed": 0, "noise": False, "kw": {}}
-    field = load_scenario("field-gps")
     power = load_scenario("battery-sag").world.power
-    return {"world": WorldParams(wind=field.world.wind, power=power), "seed": 7, "noise": True,
+    return {"world": WorldParams(wind=FIELD_WIND, power=power), "seed": 7, "noise": True,
             "kw": {"aero": quadmodel.default_vehicle().aero, "estimator": PRESETS["gps"],
                    "estimator_events": (EstimatorEvent(9.0, "position_reset",
                                                        delta_ned_m=(0.3, -0.2, 0.1)),)}}

@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import math
 from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -20,9 +21,10 @@ from mavio import Px4Mode, open_endpoint
 from mavio.impair import ImpairmentParams
 from mock_autopilot.estimator import PRESETS, EstimatorEvent
 from mock_autopilot.runner import MockAutopilot, MockConfig
-from mock_autopilot.scenario import Scenario, load_scenario, parse_scenario
+from mock_autopilot.scenario import Scenario, load_scenario, parse_scenario, shipped_scenarios
 from offboard.link import AutopilotLink
 from quadmodel import frames
+from quadmodel.wind import KNOT_M_S, MEAN_WIND, WindParams
 from trajectories import Helix, SmoothStart
 
 SPEED = 20.0
@@ -262,32 +264,80 @@ async def helix_rmse_with_px4_position_control(start: Start, scenario: Scenario)
 async def test_wind_matters_to_px4s_position_controller(start: Start) -> None:
     calm = await helix_rmse_with_px4_position_control(start, load_scenario("calm"))
     gusty = await helix_rmse_with_px4_position_control(start, load_scenario("gusty"))
-    print(f"PX4 position control, helix RMSE: calm {calm:.3f} m, gusty {gusty:.3f} m")
-    # measured 0.419 and 0.687 m, lockstepped from the ground up (a setpoint with each
+    storm = await helix_rmse_with_px4_position_control(start, load_scenario("storm"))
+    print(f"PX4 position control, helix RMSE: calm {calm:.3f} m, gusty {gusty:.3f} m, "
+          f"storm {storm:.3f} m")
+    # measured 0.419, 0.434 and 2.341 m, lockstepped from the ground up (a setpoint with each
     # estimate, 30 Hz; the same figures on any machine): PX4's cascade has no drag
-    # feed-forward, so the rotor drag of the helix's 1.5 m/s already costs it in calm air; the
-    # wind costs it half as much again
+    # feed-forward, so the rotor drag of the helix's 1.5 m/s already costs it in calm air;
+    # gusty's 5 m/s wind and its turbulence cost it a little more, storm's 30 kt wind with
+    # moderate turbulence (what gusty had before its turbulence followed its wind: 0.687 m
+    # then) several times as much
     assert 0.1 < calm < 0.6
-    assert gusty > 1.5 * calm
+    assert gusty > calm
+    assert storm > 1.5 * calm and storm > 1.5 * gusty
 
 
 # -- scenarios ----------------------------------------------------------------------------------
 
 
 def test_every_shipped_scenario_loads() -> None:
-    names = ("calm", "gusty", "field-gps", "motor-degraded", "ekf-reset", "battery-sag")
+    names = ("battery-sag", "calm", "ekf-reset", "field-gps", "gusty", "motor-degraded", "storm")
+    assert tuple(shipped_scenarios()) == names
     for name in names:
         sc = load_scenario(name)
         assert sc.name == name and sc.description
     gps = load_scenario("field-gps")
     assert gps.estimator == PRESETS["gps"] and gps.link_up.loss == 0.2
     assert gps.link_down.latency_s == pytest.approx(0.05)
-    assert load_scenario("gusty").world.wind.turbulence == "moderate"
+    assert load_scenario("gusty").world.wind.turbulence == MEAN_WIND
     assert load_scenario("ekf-reset").events[0].kind == "position_reset"
+
+
+#: gusty's wind before its turbulence followed its mean: 5 m/s with the moderate level
+GUSTY_MODERATE = WindParams((4.0, 3.0, 0.0), "moderate", 3.0)
+
+
+@pytest.mark.parametrize(("name", "sigma_uv_m_s", "sigma_w_m_s"), [
+    ("gusty", 0.98149, 0.5), ("field-gps", 0.58889, 0.3), ("storm", 3.02953, 1.54333)])
+def test_a_shipped_wind_is_as_turbulent_as_its_mean(name: str, sigma_uv_m_s: float,
+                                                    sigma_w_m_s: float) -> None:
+    """sigma_w = 0.1 W20, sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4 (MIL-F-8785C
+    3.7; h = the 10 ft floor), W20 the mean wind's speed; figures by hand."""
+    wind = load_scenario(name).world.wind
+    w20 = math.hypot(*wind.mean_enu_m_s[:2])
+    assert wind.dryden().sigma_m_s == pytest.approx((sigma_uv_m_s, sigma_uv_m_s, sigma_w_m_s),
+                                                    rel=1e-5)
+    assert wind.dryden().sigma_m_s[2] == pytest.approx(0.1 * w20, rel=1e-6)
+    assert replace(wind, turbulence=MEAN_WIND).dryden().sigma_m_s == pytest.approx(
+        wind.dryden().sigma_m_s, rel=1e-12)
+
+
+def test_storm_is_gusty_as_it_was() -> None:
+    """The moderate turbulence gusty had, on the 30 kt mean wind that has it; gusty's gusts."""
+    storm, gusty = load_scenario("storm").world.wind, load_scenario("gusty").world.wind
+    assert storm.dryden().sigma_m_s == GUSTY_MODERATE.dryden().sigma_m_s
+    assert math.hypot(*storm.mean_enu_m_s) == pytest.approx(30 * KNOT_M_S, rel=1e-6)
+    assert storm.mean_enu_m_s[0] / storm.mean_enu_m_s[1] == pytest.approx(4.0 / 3.0)
+    assert storm.gusts == gusty.gusts and storm.altitude_m == gusty.altitude_m
+    assert gusty.dryden().sigma_m_s[0] < 0.33 * storm.dryden().sigma_m_s[0]
+
+
+def test_an_explicit_turbulence_overrides_the_mean_winds() -> None:
+    text = "[wind]\nmean_enu_m_s = [5.0, 0.0, 0.0]\naltitude_m = 3.0\n"
+    follows = parse_scenario(text, "x.toml", "x").world.wind
+    assert follows.turbulence == MEAN_WIND and follows.dryden().sigma_m_s[0] == pytest.approx(
+        0.98149, rel=1e-5)
+    for given, sigma_uv in (("'severe'", 4.5443), ("0.7", 0.7), ("0", 0.0)):
+        wind = parse_scenario(text + f"turbulence = {given}\n", "x.toml", "x").world.wind
+        assert wind.dryden().sigma_m_s[0] == pytest.approx(sigma_uv, rel=1e-4), given
 
 
 @pytest.mark.parametrize("text, match", [
     ("[wind]\nturbulence = 'mild'\n", r"x.toml \[wind\]: wind.turbulence must be light"),
+    ("[wind]\nmean_enu_m_s = [5, 0, 0]\nturbulence = 'strong'\n",
+     r"x.toml \[wind\]: wind.turbulence must be light, moderate, severe, mean-wind or a sigma"),
+    ("[wind]\nturbulence = -1.0\n", r"x.toml \[wind\]: wind.turbulence must be"),
     ("[link]\nlatency_ms = -5\n", r"x.toml \[link\]: latency_ms must be"),
     ("[link.up]\nloss = 1.5\n", r"x.toml \[link\].up: link.loss must be in \[0, 1\)"),
     ("[estimator]\npreset = 'rtk2'\n", r"x.toml \[estimator\]: preset must be one of"),

@@ -1,4 +1,5 @@
-"""Wind: Dryden scales and statistics, the axes of the turbulence, 1-cosine gusts, validation."""
+"""Wind: Dryden scales and statistics, the turbulence of the mean wind, the axes of the turbulence,
+1-cosine gusts, validation."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from quadmodel.wind import KNOT_M_S, Gust, WindField, WindParams
+from quadmodel.wind import KNOT_M_S, MEAN_WIND, Gust, WindField, WindParams
 
 MODERATE_5 = WindParams(mean_enu_m_s=(5.0, 0.0, 0.0), turbulence="moderate")
 
@@ -103,6 +104,70 @@ def test_seeded_runs_reproduce_and_seeds_differ() -> None:
     assert not np.allclose(a, c)
 
 
+def mil_f_8785c_sigmas(w20_m_s: float, altitude_m: float) -> tuple[float, float]:
+    """(sigma_u = sigma_v, sigma_w) by MIL-F-8785C 3.7, written out from the standard."""
+    h_ft = min(max(altitude_m / 0.3048, 10.0), 1000.0)
+    sigma_w = 0.1 * w20_m_s
+    return sigma_w / (0.177 + 0.000823 * h_ft) ** 0.4, sigma_w
+
+
+@pytest.mark.parametrize(("mean", "altitude_m"), [((5.0, 0.0, 0.0), 3.0), ((4.0, 3.0, 0.0), 3.0),
+                                                  ((0.0, -3.0, 0.0), 30.48),
+                                                  ((3.0, 4.0, 2.0), 100.0),
+                                                  ((6.0, 8.0, 0.0), 400.0)])
+def test_the_turbulence_of_the_mean_wind_follows_its_speed(
+        mean: tuple[float, float, float], altitude_m: float) -> None:
+    """W20 is the mean wind's horizontal speed (the mean is the same at every height)."""
+    scales = WindParams(mean, MEAN_WIND, altitude_m).dryden()
+    sigma_uv, sigma_w = mil_f_8785c_sigmas(math.hypot(mean[0], mean[1]), altitude_m)
+    assert scales.sigma_m_s == pytest.approx((sigma_uv, sigma_uv, sigma_w), rel=1e-12)
+    assert WindParams(mean, MEAN_WIND, altitude_m).w20_m_s() == math.hypot(mean[0], mean[1])
+    # by hand: 5 m/s at the 10 ft floor (k = 0.18523): sigma_w 0.5, sigma_u 0.5 / k^0.4
+    five = WindParams((5.0, 0.0, 0.0), MEAN_WIND, 0.0).dryden().sigma_m_s
+    assert five == pytest.approx((0.98149, 0.98149, 0.5), rel=1e-5)
+
+
+def test_the_named_levels_are_the_mean_wind_of_their_w20() -> None:
+    for level, knots in (("light", 15.0), ("moderate", 30.0), ("severe", 45.0)):
+        wind = (knots * KNOT_M_S * 0.6, knots * KNOT_M_S * 0.8, 0.0)
+        assert WindParams(wind, MEAN_WIND).dryden().sigma_m_s == pytest.approx(
+            WindParams(wind, level).dryden().sigma_m_s, rel=1e-12)
+        assert WindParams(turbulence=level).w20_m_s() == knots * KNOT_M_S
+    assert WindParams(turbulence=1.0).w20_m_s() is None
+
+
+def test_a_wind_table_is_as_turbulent_as_its_mean_unless_told() -> None:
+    mean = {"mean_enu_m_s": [5.0, 0.0, 0.0], "altitude_m": 3.0}
+    follows = WindParams.from_table(mean, "w")
+    assert follows.turbulence == MEAN_WIND
+    sigma_uv, sigma_w = mil_f_8785c_sigmas(5.0, 3.0)
+    assert follows.dryden().sigma_m_s == pytest.approx((sigma_uv, sigma_uv, sigma_w))
+    # an explicit level or sigma overrides it, 0 asks for a steady wind
+    moderate = WindParams.from_table({**mean, "turbulence": "moderate"}, "w").dryden()
+    assert moderate.sigma_m_s[0] == pytest.approx(3.02953, rel=1e-5)
+    assert WindParams.from_table({**mean, "turbulence": 0.4}, "w").dryden().sigma_m_s[:2] == (
+        0.4, 0.4)
+    steady = WindParams.from_table({**mean, "turbulence": 0}, "w")
+    assert not steady.active and steady.dryden().sigma_m_s[0] == 0.0
+    # no mean wind: nothing to follow, the default world
+    assert WindParams.from_table({"altitude_m": 3.0}, "w").turbulence == 0.0
+    with pytest.raises(ValueError, match=r"^w: wind.turbulence must be light, moderate, severe, "
+                                         r"mean-wind or a sigma >= 0 in m/s, got 'windy'$"):
+        WindParams.from_table({**mean, "turbulence": "windy"}, "w")
+
+
+def test_the_turbulence_of_no_horizontal_wind_is_none() -> None:
+    rng = np.random.default_rng(5)
+    before = rng.bit_generator.state
+    for mean in ((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)):
+        params = WindParams(mean, MEAN_WIND)
+        assert not params.turbulent and not params.active
+        field = WindField(params, rng)
+        assert all(field.step() == mean for _ in range(10))
+    assert rng.bit_generator.state == before
+    assert WindParams((0.5, 0.0, 0.0), MEAN_WIND).turbulent
+
+
 def test_a_constant_mean_is_exact_and_draws_nothing() -> None:
     rng = np.random.default_rng(5)
     before = rng.bit_generator.state
@@ -116,8 +181,11 @@ def test_a_constant_mean_is_exact_and_draws_nothing() -> None:
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    ({"turbulence": "x"}, ("wind.turbulence must be light, moderate, severe or a sigma >= 0 "
-                           "in m/s, got 'x'")),
+    ({"turbulence": "x"}, ("wind.turbulence must be light, moderate, severe, mean-wind or a "
+                           "sigma >= 0 in m/s, got 'x'")),
+    ({"turbulence": "mean_wind"}, "wind.turbulence must be"),
+    ({"turbulence": "Moderate"}, "wind.turbulence must be"),
+    ({"turbulence": math.inf}, "wind.turbulence must be"),
     ({"turbulence": -0.5}, "wind.turbulence must be"),
     ({"turbulence": True}, "wind.turbulence must be"),
     ({"mean_enu_m_s": (1.0, 2.0)}, "wind.mean_enu_m_s must be 3 finite numbers"),
