@@ -40,17 +40,21 @@ def cell_ocv_v(soc: float) -> float:
 
 @dataclass(frozen=True, slots=True)
 class BatteryParams:
-    """A LiPo pack. Defaults: a 4S 5000 mAh pack that barely sags in a short flight."""
+    """A LiPo pack. Defaults: the default vehicle's own pack, part of its 0.486 kg: 3S 1500 mAh
+    (16.7 Wh, about 0.11 kg at 150 Wh/kg), 10 mOhm a cell, 4 A at hover (45.6 W at 3 x 3.8 V);
+    the reasoning is in docs/mock_autopilot.md, "Power and actuators"."""
 
-    cells: int = 4
-    capacity_mah: float = 5000.0
+    cells: int = 3
+    capacity_mah: float = 1500.0
     initial_soc: float = 1.0  #: state of charge at start, (0, 1]
-    internal_resistance_ohm: float = 0.05  #: whole pack
+    internal_resistance_ohm: float = 0.03  #: whole pack (3 cells of 10 mOhm)
     #: pack current when the rotors hold the vehicle's weight, at ref_cell_v per cell
-    hover_current_a: float = 8.0
+    hover_current_a: float = 4.0
     idle_current_a: float = 0.5  #: avionics, rotors stopped (at ref_cell_v per cell)
     thrust_from_voltage: bool = False  #: rotor thrust scales with (V / V_ref)^2
-    ref_cell_v: float = 3.8  #: cell voltage (loaded) at which the vehicle's rotor_force_max_n holds
+    #: cell voltage (loaded) at which the vehicle's rotor_force_max_n holds and hover_current_a
+    #: is given: a cell at half charge (3.82 V open-circuit) less its sag at hover
+    ref_cell_v: float = 3.8
 
     def __post_init__(self) -> None:
         for f in fields(self):

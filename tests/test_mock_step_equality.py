@@ -27,9 +27,9 @@ from mock_autopilot import flight
 from mock_autopilot.estimator import PRESETS, EstimatorEvent
 from mock_autopilot.handlers import Handlers
 from mock_autopilot.params import ParamStore
-from mock_autopilot.scenario import load_scenario
 from mock_autopilot.telemetry import GeoOrigin, Telemetry
 from mock_autopilot.vehicle import Vehicle
+from quadmodel.power import BatteryParams, PowerParams
 from quadmodel.wind import WindParams
 from quadmodel.world import WorldParams
 
@@ -41,6 +41,10 @@ PLANT_EVERY = 10  #: every step is flown; these are the rows recorded and compar
 #: the field world's wind as recorded: field-gps's 3 m/s mean with the moderate level it had
 #: before its turbulence followed its mean wind (the paths under test, not the scenario)
 FIELD_WIND = WindParams((3.0, 0.0, 0.0), "moderate", 3.0)
+#: the field world's pack as recorded: battery-sag's before its resistance fitted its C rating
+FIELD_POWER = PowerParams(BatteryParams(cells=3, capacity_mah=80.0, initial_soc=0.9,
+                                        internal_resistance_ohm=0.05, hover_current_a=4.0,
+                                        thrust_from_voltage=True, ref_cell_v=3.8))
 
 
 def _flat(values: Any) -> list[float]:
@@ -98,8 +102,7 @@ class _Record:
 def _world(name: str) -> dict[str, Any]:
     if name == "calm":
         return {"world": WorldParams(), "seed": 0, "noise": False, "kw": {}}
-    power = load_scenario("battery-sag").world.power
-    return {"world": WorldParams(wind=FIELD_WIND, power=power), "seed": 7, "noise": True,
+    return {"world": WorldParams(wind=FIELD_WIND, power=FIELD_POWER), "seed": 7, "noise": True,
             "kw": {"aero": quadmodel.default_vehicle().aero, "estimator": PRESETS["gps"],
                    "estimator_events": (EstimatorEvent(9.0, "position_reset",
                                                        delta_ned_m=(0.3, -0.2, 0.1)),)}}

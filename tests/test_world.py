@@ -7,6 +7,7 @@ Pure: a Plant (or the mock's FlightCore) stepped at 1 kHz of simulated time.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ import quadmodel
 from mock_autopilot.estimator import PRESETS
 from mock_autopilot.flight import (FlightCore, FlightGains, hold_target, hover_thrust_norm,
                                    mock_plant_params)
+from mock_autopilot.scenario import load_scenario
 from quadmodel import AeroParams, Disturbance, Plant, frames, hover_state
 from quadmodel import state as S
 from quadmodel.power import Battery, BatteryParams, MotorFault, PowerParams, cell_ocv_v
@@ -152,7 +154,41 @@ def test_battery_voltage_model() -> None:
     assert b.current_a * b.voltage_v == pytest.approx(power_w)  # current is power over voltage
     # at the charge it was drawn at (half full), before the step's 2.9 mAh
     assert b.voltage_v == pytest.approx(4 * cell_ocv_v(0.5) - b.current_a * 0.1)
-    assert b.soc == pytest.approx(0.5 - b.current_a / 3.6 / 5000.0)
+    assert b.soc == pytest.approx(0.5 - b.current_a / 3.6 / 1500.0)  # the default 1500 mAh
+
+
+#: a LiPo pack's specific energy [Wh/kg] and nominal cell voltage [V]: typical figures
+LIPO_WH_KG, LIPO_NOMINAL_CELL_V = 150.0, 3.7
+
+
+def test_the_default_pack_is_the_default_vehicles() -> None:
+    """Part of the vehicle's 0.486 kg (about a quarter), calibrated at the voltage it gives at
+    hover at half charge, and honest to a 25C rating (under 0.5 V a cell at 25C)."""
+    p = BatteryParams()
+    vehicle = quadmodel.default_vehicle().vehicle
+    pack_kg = p.cells * LIPO_NOMINAL_CELL_V * p.capacity_mah * 1e-3 / LIPO_WH_KG
+    assert 0.2 < pack_kg / vehicle.mass_kg < 0.3  # 0.111 kg, 23 %
+    hover_n = vehicle.mass_kg * vehicle.gravity_m_s2 / 4.0
+    b = Battery(replace(p, initial_soc=0.5), hover_force_n=hover_n)
+    b.step(1e-6, [hover_n] * 4)
+    assert b.voltage_v / p.cells == pytest.approx(p.ref_cell_v, abs=0.05)  # 3.775 V
+    cell_ohm = p.internal_resistance_ohm / p.cells
+    assert cell_ohm * 25.0 * p.capacity_mah * 1e-3 < 0.5  # 0.375 V at 37.5 A
+    # an hour in the air would be a pack far bigger than the vehicle, a few minutes a racer's
+    minutes = 0.8 * p.capacity_mah * 1e-3 / (p.hover_current_a + p.idle_current_a) * 60.0
+    assert 10.0 < minutes < 25.0  # 16 min to 20 %
+
+
+def test_battery_sag_sags_as_its_c_rating_allows() -> None:
+    """battery-sag's 80 mAh pack hovers the vehicle on 4 A (50C), so it is rated 60C: its sag at
+    60C is well under 0.5 V a cell but not a fraction of what the rating allows (0.24 V; the
+    17 mOhm it had sagged 0.08 V there, a cell as good as 0.3 mOhm in a 5000 mAh pack)."""
+    p = load_scenario("battery-sag").world.power.battery
+    rated_a = 60.0 * p.capacity_mah * 1e-3
+    cell_ohm = p.internal_resistance_ohm / p.cells
+    assert p.hover_current_a < rated_a
+    assert 0.2 < cell_ohm * rated_a < 0.3
+    assert 0.01 <= cell_ohm <= 0.1  # tens of milliohms
 
 
 def test_a_sagging_pack_draws_more_current_for_the_same_thrust() -> None:
