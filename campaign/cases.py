@@ -10,7 +10,7 @@ file: the dispersions are what it does not know.
 from __future__ import annotations
 
 import math
-from dataclasses import fields, replace
+from dataclasses import replace
 from typing import Any
 
 from campaign.batch import fly_cases
@@ -32,14 +32,9 @@ INNER_LOOP_GAINS = ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P", "MC_ROLLRATE_P", "MC_
 
 
 def scaled_estimator(base: EstimatorParams, scale: float) -> EstimatorParams:
-    """The estimate's noise and drift times ``scale`` (its lag and correlation time kept)."""
-    changes: dict[str, Any] = {}
-    for f in fields(base):
-        if f.name in ("bias_tau_s", "lag_s"):
-            continue
-        v = getattr(base, f.name)
-        changes[f.name] = tuple(scale * x for x in v) if isinstance(v, tuple) else scale * v
-    return replace(base, **changes)
+    """The sensors' errors times ``scale`` (EstimatorParams.scaled: rates, delays, correlation
+    times and the filter's tuning kept)."""
+    return base.scaled(scale)
 
 
 def case_config(params: dict[str, float], controller: str, trajectory: str, duration_s: float,

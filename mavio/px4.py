@@ -92,6 +92,7 @@ PX4_NORMAL_RATES_HZ: dict[int, float] = {
     mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET: 2.0,
     mavlink2.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+    mavlink2.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 0.5,
 }
 
 #: The SITL GCS link: mode normal with the streams px4-rc.mavlink raises to 50 Hz on it.

@@ -97,6 +97,7 @@ class BatchFlightCore:
         self.q_ned_frd = np.array([x.q_ned_frd for x in e])
         self.yaw_rad = np.array([x.yaw_rad for x in e])
         self.rates_frd_rad_s = np.array([x.rates_frd_rad_s for x in e])
+        self.acc_ned_m_s2 = np.array([x.acc_ned_m_s2 for x in e])
         self.ground_z_enu_m = np.array([c._ground_z for c in cores])
         self._touched = np.zeros(n, dtype=bool)
         gains = [c.gains for c in cores]
@@ -197,7 +198,7 @@ class BatchFlightCore:
         eul = np.stack((x[6], -x[7], math.pi / 2 - x[8]), axis=1)
         rates = np.stack((x[9], -x[10], -x[11]), axis=1)
         (self.pos_ned_m, self.vel_ned_m_s, self.q_ned_frd, self.yaw_rad,
-         self.rates_frd_rad_s) = self.estimator.update(pos, vel, eul, rates)
+         self.rates_frd_rad_s, self.acc_ned_m_s2) = self.estimator.update(pos, vel, eul, rates)
 
     def _inner(self) -> None:
         dt = self._since_inner
@@ -246,6 +247,8 @@ class BatchFlightCore:
             acc = np.stack(((x[4] - v0[1]) * k, (x[3] - v0[0]) * k, -((x[5] - v0[2]) * k)), 1)
         else:
             acc = np.zeros((self.n, 3))
+        # EKF2's acceleration where a filter runs (NaN: the truth preset, the plant's)
+        acc = np.where(np.isnan(self.acc_ned_m_s2), acc, self.acc_ned_m_s2)
         yaw_sp = np.where(np.isfinite(sp_yaw), sp_yaw, self.yaw_rad)
         yawspeed = np.where(np.isfinite(sp_yawrate), sp_yawrate, 0.0)
         g = self._pos.gains

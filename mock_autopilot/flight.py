@@ -163,6 +163,7 @@ class FlightState:
     battery_a: float = math.nan  #: pack current
     battery_consumed_mah: float = math.nan
     battery_soc: float = math.nan  #: state of charge in [0, 1]
+    estimate: Estimate | None = None  #: the estimator's whole output (covariances, status, GNSS)
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -632,8 +633,11 @@ class FlightCore:
         sp = self._pos_sp
         assert sp is not None
         g = self._gains
-        ae, an, au = self._plant.accel_enu_m_s2
-        pos, vel, acc = est.pos_ned_m, est.vel_ned_m_s, (an, ae, -au)
+        acc = est.acc_ned_m_s2  # EKF2's bias-corrected acceleration, as mc_pos_control reads
+        if acc[0] != acc[0]:  # NaN: the truth preset, whose acceleration is the plant's
+            ae, an, au = self._plant.accel_enu_m_s2
+            acc = (an, ae, -au)
+        pos, vel = est.pos_ned_m, est.vel_ned_m_s
         yaw = est.yaw_rad
         yaw_sp = sp.yaw if math.isfinite(sp.yaw) else yaw
         yawspeed = sp.yawspeed if math.isfinite(sp.yawspeed) else 0.0
@@ -670,7 +674,7 @@ class FlightCore:
         self._land.update(self._t, True, self._thrust, self._gains, position_mode,
                           self._traj_vz if position_mode else math.nan, abs(vd),
                           math.hypot(vn, ve), math.hypot(rx, ry),
-                          plant.x_tuple[2] - self._ground_z, f)
+                          -est.pos_ned_m[2] - self._ground_z, f)
 
     def _build_state(self) -> FlightState:
         plant = self._plant
@@ -713,4 +717,5 @@ class FlightCore:
             battery_a=battery.current_a,
             battery_consumed_mah=battery.consumed_mah,
             battery_soc=battery.soc,
+            estimate=est,
         )

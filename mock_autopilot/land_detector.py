@@ -57,7 +57,8 @@ class LandDetector:
     def update(self, t_s: float, armed: bool, thrust: float, gains: FlightGains,
                climb_rate_control: bool, traj_vz: float, speed_z: float, speed_xy: float,
                rate_xy: float, agl_m: float, specific_force: float) -> None:
-        """One detector cycle from the estimator's view (truth here) and the thrust command.
+        """One detector cycle from the estimate (speeds, rates, height above the ground) and the
+        thrust command.
 
         speed_z and speed_xy are the vertical and horizontal speeds, rate_xy the roll/pitch
         rate magnitude, specific_force the accelerometer's magnitude; traj_vz is the velocity

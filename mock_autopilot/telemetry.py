@@ -28,9 +28,18 @@ M = mavlink2
 EARTH_RADIUS_M = 6371000.0  #: PX4 CONSTANTS_RADIUS_OF_EARTH
 MAG_NED_GAUSS_FLOATS = (0.21, 0.01, 0.43)  #: about Zurich (SIH's default location)
 MAG_NED_GAUSS = np.array(MAG_NED_GAUSS_FLOATS)
-#: ODOMETRY's covariances: 1e-4 on the diagonal of the upper triangle, NaN (unknown) elsewhere
+#: ODOMETRY's covariances of the truth preset (no filter): 1e-4 on the diagonal of the upper
+#: triangle, NaN (unknown) elsewhere; a filter's come from its covariance (_odometry)
 _ODOMETRY_COVARIANCE = tuple(1e-4 if i in (0, 6, 11, 15, 18, 20) else math.nan
                              for i in range(21))
+_DIAGONAL = (0, 6, 11, 15, 18, 20)  #: the diagonal of a 6x6 upper triangle, row-major
+#: ESTIMATOR_STATUS.flags of a healthy EKF2 with GNSS (attitude, velocity, relative and absolute
+#: position, predicted too) and without (no absolute horizontal position)
+_EKF_FLAGS_GNSS = (M.ESTIMATOR_ATTITUDE | M.ESTIMATOR_VELOCITY_HORIZ | M.ESTIMATOR_VELOCITY_VERT
+                   | M.ESTIMATOR_POS_HORIZ_REL | M.ESTIMATOR_POS_HORIZ_ABS
+                   | M.ESTIMATOR_POS_VERT_ABS | M.ESTIMATOR_PRED_POS_HORIZ_REL
+                   | M.ESTIMATOR_PRED_POS_HORIZ_ABS)
+_EKF_FLAGS_LOCAL = _EKF_FLAGS_GNSS & ~(M.ESTIMATOR_POS_HORIZ_ABS | M.ESTIMATOR_PRED_POS_HORIZ_ABS)
 UINT16_MAX = 65535
 
 DEFAULT_RATES_HZ = PX4_ONBOARD_RATES_HZ
@@ -205,6 +214,7 @@ class Telemetry:
             M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
             M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
             M.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int,
+            M.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._estimator_status,
             M.MAVLINK_MSG_ID_TIMESYNC: self._timesync_request,
             M.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
             M.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._attitude_target,
@@ -406,6 +416,13 @@ class Telemetry:
         t = _sampled(s, t)
         p, v, q, r, _ = self._floats_of_state(s)
         pose_cov, vel_cov = list(_ODOMETRY_COVARIANCE), list(_ODOMETRY_COVARIANCE)
+        est = s.estimate
+        if est is not None and est.pos_var_ned_m2[0] > 0.0:  # the filter's (EKF2::PublishOdometry)
+            gyro_var = est.rates_var_rad2_s2
+            for i, var in zip(_DIAGONAL, (*est.pos_var_ned_m2, *est.att_var_rad2)):
+                pose_cov[i] = var
+            for i, var in zip(_DIAGONAL, (*est.vel_var_ned_m2_s2, gyro_var, gyro_var, gyro_var)):
+                vel_cov[i] = var
         # PX4 v1.14+ (mavlink_odometry.hpp): frame LOCAL_NED with a heading reference, else
         # LOCAL_FRD; reset_counter is the sum of EKF2's position and heading reset counters
         frame = M.MAV_FRAME_LOCAL_NED if s.heading_valid else M.MAV_FRAME_LOCAL_FRD
@@ -415,15 +432,37 @@ class Telemetry:
             s.reset_counter & 0xFF, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
 
     def _gps_raw_int(self, s: FlightState, t: float) -> Any:
-        p, v, _, _, _ = self._floats_of_state(s)
+        """The receiver's latest fix, not the estimate (PX4's GPS_RAW_INT is sensor_gps): its
+        time, fix type, reported accuracies and DOPs; none without a receiver."""
+        fix = None if s.estimate is None else s.estimate.gps
+        if fix is None:
+            return None
+        p, v = fix.pos_ned_m, fix.vel_ned_m_s
         lat, lon, alt = self.origin.geodetic(p)
         speed = math.hypot(v[0], v[1])
         cog = _clamp_int(math.degrees(math.atan2(v[1], v[0]) % (2 * math.pi))
                          * 100.0, 0, 35999) if speed > 0.2 else 65535
         return M.MAVLink_gps_raw_int_message(
-            _us(t), M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
-            int(round(alt * 1000)), 80, 120, _clamp_int(speed * 100, 0, 65534), cog, 12,
-            int(round(alt * 1000)), 500, 800, 200, 0, 0)
+            _us(max(fix.t_s, 0.0)), fix.fix_type, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1000)), _clamp_int(fix.hdop * 100.0, 0, 65534),
+            _clamp_int(fix.vdop * 100.0, 0, 65534), _clamp_int(speed * 100, 0, 65534), cog,
+            fix.satellites, int(round(alt * 1000)), _clamp_int(fix.h_acc_m * 1000.0, 0, 2**31),
+            _clamp_int(fix.v_acc_m * 1000.0, 0, 2**31), _clamp_int(fix.s_acc_m_s * 1000.0, 0, 2**31),
+            0, 0)
+
+    def _estimator_status(self, s: FlightState, t: float) -> Any:
+        """EKF2's health (PX4's ESTIMATOR_STATUS stream): the innovation test ratios and the
+        position accuracy of the filter; the truth preset reports zeros."""
+        est = s.estimate
+        if est is None:
+            return None
+        st = est.status
+        flags = _EKF_FLAGS_GNSS if est.gps is not None else _EKF_FLAGS_LOCAL
+        if st.pos_horiz_ratio > 1.0:
+            flags |= M.ESTIMATOR_GPS_GLITCH
+        return M.MAVLink_estimator_status_message(
+            _us(_sampled(s, t)), flags, st.vel_ratio, st.pos_horiz_ratio, st.pos_vert_ratio,
+            st.mag_ratio, 0.0, 0.0, st.pos_horiz_accuracy_m, st.pos_vert_accuracy_m)
 
     def _timesync_request(self, s: FlightState, t: float) -> Any:
         return M.MAVLink_timesync_message(0, _ns(t))

@@ -88,9 +88,10 @@ def test_batch_wind_is_each_dryden_field() -> None:
 
 
 def test_batch_estimator_is_each_estimator() -> None:
-    params = [PRESETS["gps"], PRESETS["truth"], PRESETS["mocap"]]
+    params = [PRESETS["gps"], PRESETS["truth"], PRESETS["mocap"], PRESETS["rtk"],
+              PRESETS["gps"].scaled(1.7)]
     rng = np.random.default_rng(5)
-    truth = rng.normal(size=(700, 3, 12)).cumsum(axis=0) * 0.01
+    truth = rng.normal(size=(700, len(params), 12)).cumsum(axis=0) * 0.01
     def first(e: Estimator) -> Estimator:  # the batch takes over estimators that estimated
         row = truth[0]
         e.update(0.0, tuple(row[0, 0:3]), tuple(row[0, 3:6]), tuple(row[0, 6:9]),
@@ -102,13 +103,14 @@ def test_batch_estimator_is_each_estimator() -> None:
     batch = BatchEstimator(taken)
     for j in range(1, 700):  # across blocks, with the delay lines full
         row = truth[j]
-        pos, vel, q, yaw, rates = batch.update(row[:, 0:3], row[:, 3:6], row[:, 6:9],
-                                               row[:, 9:12])
+        pos, vel, q, yaw, rates, acc = batch.update(row[:, 0:3], row[:, 3:6], row[:, 6:9],
+                                                    row[:, 9:12])
         for v, e in enumerate(singles):
             est = e.update(j * 0.004, tuple(row[v, 0:3]), tuple(row[v, 3:6]),
                            tuple(row[v, 6:9]), tuple(row[v, 9:12]))
             assert tuple(pos[v]) == est.pos_ned_m and tuple(vel[v]) == est.vel_ned_m_s
             assert tuple(rates[v]) == est.rates_frd_rad_s and yaw[v] == est.yaw_rad
+            assert np.array_equal(acc[v], est.acc_ned_m_s2, equal_nan=True)
             assert np.allclose(q[v], est.q_ned_frd, rtol=0.0, atol=1e-15)
     with pytest.raises(ValueError, match="events"):
         BatchEstimator([Estimator(PRESETS["gps"], np.random.default_rng(0),
@@ -184,7 +186,7 @@ def test_a_vehicle_that_reaches_the_ground_crashes_in_both_paths() -> None:
     one = fly_case(heavy)
     batch = fly_cases([heavy, case_config(CASES[2], "lqi", "helix", 4.0, seed=1)])
     assert not one["ok"] and one["reason"] == batch[0]["reason"] == \
-        "reached the ground at t 1.44 s"
+        "reached the ground at t 1.58 s"
     # to the last sample, where the single vehicle stands on its ground, the batch's below it
     assert batch[0]["rmse_m"] == pytest.approx(one["rmse_m"], rel=1e-3)
     assert batch[1]["ok"]

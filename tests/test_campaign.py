@@ -109,7 +109,7 @@ def test_a_chunk_flies_the_single_vehicle_case(tmp_path: Path) -> None:
     assert plant.aero.rotor_drag_n_s_m[0] == pytest.approx(0.5 * vf.aero.rotor_drag_n_s_m[0])
     assert mock.params.get("MC_ROLL_P") == pytest.approx(1.5 * 6.5)
     assert mock.params.get("MC_YAWRATE_P") == pytest.approx(1.5 * 0.2)
-    assert case.scenario.estimator.pos_noise_m[0] == pytest.approx(2.0 * 0.03)
+    assert case.scenario.estimator.gps_drift_m[0] == pytest.approx(2.0 * 1.27)
 
 
 def test_dask_local_cluster_gives_what_the_process_pool_gives(tmp_path: Path) -> None:

@@ -1042,12 +1042,13 @@ def test_mock_identity_home_log_and_signing(mocks: MockRuns) -> None:
 
 
 def test_mock_scenario_resets_the_estimate(mocks: MockRuns) -> None:
-    """ekf-reset: the position estimate jumps by (0.8, -0.5, 0.2) m NED at 20 s."""
+    """ekf-reset: the position estimate jumps by (0.8, -0.5, 0.2) m NED at 20 s; reset_counter
+    is EKF2's sum, posNE and posD each count one."""
     odo = mocks["ekf-reset"].history("ODOMETRY")
     before = [m for m in odo if m.time_usec < 20_000_000]
     after = [m for m in odo if m.time_usec >= 20_100_000]
     assert before and after
-    assert {m.reset_counter for m in before} == {0} and {m.reset_counter for m in after} == {1}
+    assert {m.reset_counter for m in before} == {0} and {m.reset_counter for m in after} == {2}
     jump = np.subtract([after[0].x, after[0].y, after[0].z], [before[-1].x, before[-1].y,
                                                               before[-1].z])
     assert jump == pytest.approx([0.8, -0.5, 0.2], abs=0.05)

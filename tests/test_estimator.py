@@ -1,4 +1,6 @@
-"""The mock's EKF2 stand-in: truth pass-through, noise, bias, lag, events, presets, parsing."""
+"""The mock's EKF2: truth pass-through, the sensors and the filter (error spectrum, position/velocity
+consistency, covariance, delay compensation, GNSS fix, ESTIMATOR_STATUS), resets as EKF2 counts
+them, presets, parsing."""
 
 from __future__ import annotations
 
@@ -8,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from mock_autopilot.estimator import (EVENT_KINDS, PRESETS, Estimate, Estimator, EstimatorEvent,
-                                      EstimatorParams)
+from mock_autopilot.estimator import (ERROR_FIELDS, EVENT_KINDS, PRESETS, Estimate, Estimator,
+                                      EstimatorEvent, EstimatorParams)
 from quadmodel import frames
 
 POS = (1.0, -2.0, -3.0)
@@ -73,79 +75,176 @@ def test_quaternion_is_ned_zyx_and_yaw_is_wrapped() -> None:
     assert x_axis[0] > 0.9 and x_axis[2] < -0.1 and abs(x_axis[1]) < 1e-12
 
 
-# --- error model ------------------------------------------------------------------------------
+# --- the filter on a flight-like truth ---------------------------------------------------------
 
 
-def test_white_noise_std_per_channel() -> None:
-    p = EstimatorParams(pos_noise_m=(0.2, 0.3), vel_noise_m_s=(0.05, 0.08), tilt_noise_rad=0.01,
-                        yaw_noise_rad=0.02, gyro_noise_rad_s=0.003)
-    err = errors(run(p, 4000, seed=1))
-    want = [0.2, 0.2, 0.3, 0.05, 0.05, 0.08, 0.01, 0.01, 0.02, 0.003, 0.003, 0.003]
-    assert np.allclose(err.std(axis=0), want, rtol=0.1)
-    assert np.all(np.abs(err.mean(axis=0)) < 0.1 * np.array(want))  # no bias
-    assert abs(np.corrcoef(err[:-1, 0], err[1:, 0])[0, 1]) < 0.1  # white
+def circle(t: float) -> tuple[tuple[float, ...], ...]:
+    """A 2 m circle at 0.5 rad/s (1 m/s), a slow climb and descent, yaw turning at 0.3 rad/s."""
+    pos = (2.0 * math.sin(0.5 * t), 2.0 * math.cos(0.5 * t), -3.0 - 0.2 * math.sin(0.3 * t))
+    vel = (math.cos(0.5 * t), -math.sin(0.5 * t), -0.06 * math.cos(0.3 * t))
+    return pos, vel, (0.05 * math.sin(t), 0.02, frames.wrap_pi(0.3 * t)), (0.0, 0.0, 0.3)
 
 
-WALK = EstimatorParams(pos_bias_walk_m_sqrt_s=(0.05, 0.05), vel_bias_walk_m_s_sqrt_s=(0.05, 0.05),
-                       tilt_bias_walk_rad_sqrt_s=0.05, yaw_bias_walk_rad_sqrt_s=0.05,
-                       gyro_bias_walk_rad_s_sqrt_s=0.05)
+def fly(params: EstimatorParams, seconds: float, seed: int = 0,
+        events: tuple[EstimatorEvent, ...] = ()) -> tuple[list[Estimate], np.ndarray, np.ndarray]:
+    """Estimates along circle(), and their position and velocity errors (n, 3)."""
+    est = Estimator(params, np.random.default_rng(seed), events)
+    out, dp, dv = [], [], []
+    for k in range(int(seconds * 250)):
+        pos, vel, eul, rates = circle(k * DT)
+        e = est.update(k * DT, pos, vel, eul, rates)
+        out.append(e)
+        dp.append(np.subtract(e.pos_ned_m, pos))
+        dv.append(np.subtract(e.vel_ned_m_s, vel))
+    return out, np.array(dp), np.array(dv)
 
 
-@pytest.mark.parametrize("tau_s", [math.inf, 2.0])
-def test_bias_variance_across_seeds(tau_s: float) -> None:
-    """From zero, Var b(T) = sigma_b^2 (1 - exp(-2 T / tau)) (walk^2 T for tau = inf)."""
-    t_end, rate = 4.0, 50.0
-    p = dataclasses.replace(WALK, bias_tau_s=tau_s)
-    final = np.array([errors(run(p, int(t_end * rate), seed, rate_hz=rate)[-1:])[0]
-                      for seed in range(200)])  # each update takes one bias step
-    want = 0.05 ** 2 * (t_end if math.isinf(tau_s) else tau_s / 2 * -math.expm1(-2 * t_end / tau_s))
-    assert np.mean(final ** 2) == pytest.approx(want, rel=0.2)  # 2400 samples: ~3 % sigma
-    assert np.all(np.mean(final ** 2, axis=0) < 2 * want)
+FILTERED = ["gps", "rtk", "mocap"]
 
 
-def test_bias_long_run_std_is_stationary_sigma() -> None:
-    p = EstimatorParams(pos_bias_walk_m_sqrt_s=(0.05, 0.05), bias_tau_s=0.5)
-    err = errors(run(p, 20000, seed=2, rate_hz=50.0))[1000:, :3]
-    assert np.sqrt(np.mean(err ** 2)) == pytest.approx(0.05 * math.sqrt(0.5 / 2), rel=0.1)
-    early = errors(run(p, 1, seed=2, rate_hz=50.0))[0, :3]  # starts from zero, one step
-    assert np.all(np.abs(early) < 5 * 0.05 * math.sqrt(1 / 50.0))
+@pytest.mark.parametrize("name", FILTERED)
+def test_the_position_error_moves_at_the_rate_of_the_velocity_error(name: str) -> None:
+    """A filter's position is the integral of its velocity between corrections, and corrections
+    are spread by the output predictor: over 0.1 s the position error changes at about the
+    velocity error's rate (white noise on the position would change it at sigma sqrt(2) / 0.1 s:
+    0.4 m/s for 3 cm)."""
+    _, dp, dv = fly(PRESETS[name], 60.0)
+    dp, dv = dp[2500:], dv[2500:]  # after the first 10 s
+    rate = (dp[25:] - dp[:-25]) / 0.1
+    for axes in (slice(0, 2), slice(2, 3)):  # horizontal, vertical
+        r, v = np.sqrt(np.mean(rate[:, axes] ** 2)), np.sqrt(np.mean(dv[:, axes] ** 2))
+        assert r <= 2.0 * v + 0.001, (name, axes, r, v)
 
 
-def test_lag_delays_position_velocity_not_attitude_or_rates() -> None:
-    est = Estimator(EstimatorParams(lag_s=0.05), np.random.default_rng(0))
-    out = []
-    for k in range(100):
-        t = k * DT
-        out.append(est.update(t, (2.0 * t, 0.0, 0.0), (2.0 * t, 0.0, 0.0), (0.0, 0.0, t),
-                              (t, 0.0, 0.0)))
-    assert out[0].pos_ned_m == (0.0, 0.0, 0.0) and out[5].pos_ned_m == (0.0, 0.0, 0.0)
-    for e in out[20:]:
-        assert abs(2.0 * e.t_s - e.pos_ned_m[0] - 0.1) <= 2.0 * DT + 1e-12
-        assert math.isclose(2.0 * e.t_s - e.vel_ned_m_s[0], 2.0 * e.t_s - e.pos_ned_m[0])
-        assert math.isclose(e.yaw_rad, e.t_s)  # attitude is IMU-propagated: no delay
-        assert e.rates_frd_rad_s[0] == e.t_s
+@pytest.mark.parametrize("name", FILTERED)
+def test_the_error_is_smooth_at_high_frequency(name: str) -> None:
+    """The position error's spectrum: above 5 Hz it carries under 1 % of the power (white noise:
+    96 %), and the position differenced at 50 Hz is no noisier than the velocity error (a
+    receiver's white noise differenced at 50 Hz reads as metres per second)."""
+    _, dp, dv = fly(PRESETS[name], 60.0, seed=1)
+    e = dp[2500:, 0] - dp[2500:, 0].mean()
+    psd = np.abs(np.fft.rfft(e)) ** 2
+    f_hz = np.fft.rfftfreq(len(e), DT)
+    assert psd[f_hz > 5.0].sum() < 1e-2 * psd.sum()
+    diff50 = np.diff(dp[2500::5, :2], axis=0) / 0.02
+    assert diff50.std() < 2.0 * dv[2500:, :2].std()
+
+
+def test_accuracy_and_covariance_follow_the_sensors() -> None:
+    """mocap < rtk < gps in the error and in the filter's own variances; the variances and
+    ESTIMATOR_STATUS's accuracy agree; the published variances are the filter's, not a fixed
+    number."""
+    rms, var = {}, {}
+    for name in FILTERED:
+        out, dp, _ = fly(PRESETS[name], 40.0, seed=2)
+        rms[name] = float(np.sqrt(np.mean(dp[2500:, :2] ** 2)))
+        last = out[-1]
+        var[name] = last.pos_var_ned_m2[0]
+        assert last.status.pos_horiz_accuracy_m == pytest.approx(
+            math.sqrt(max(last.pos_var_ned_m2[:2])))
+        assert last.status.pos_vert_accuracy_m == pytest.approx(math.sqrt(last.pos_var_ned_m2[2]))
+        assert all(v > 0.0 for v in (*last.pos_var_ned_m2, *last.vel_var_ned_m2_s2,
+                                     *last.att_var_rad2))
+    assert rms["mocap"] < 0.005 < rms["rtk"] < 0.05 < rms["gps"] < 3.0, rms
+    assert var["mocap"] < var["rtk"] < var["gps"], var
+
+
+def test_the_sensor_delay_is_compensated() -> None:
+    """EKF2 fuses each measurement at its sample time and predicts to the present: a 110 ms
+    receiver does not make a 110 ms late estimate (at 1 m/s, 11 cm behind)."""
+    p = dataclasses.replace(PRESETS["rtk"], gps_delay_s=0.11)
+    _, dp, dv = fly(p, 40.0, seed=3)
+    _, vel, _, _ = zip(*(circle(k * DT) for k in range(len(dp))))
+    along = np.sum(dp[2500:, :2] * np.array(vel)[2500:, :2], axis=1)  # speed 1 m/s
+    assert abs(along.mean()) < 0.005 and np.sqrt(np.mean(along ** 2)) < 0.03
+
+
+def test_the_accelerometer_bias_is_estimated() -> None:
+    """The filter's acceleration is the accelerometer's less its bias estimate: with a large
+    constant bias, the published acceleration converges to the truth's."""
+    p = dataclasses.replace(PRESETS["rtk"], imu_accel_bias_m_s2=0.3, bias_tau_s=math.inf,
+                            imu_accel_noise_m_s2=0.0)
+    est = Estimator(p, np.random.default_rng(4))
+    for k in range(250 * 30):
+        pos, vel, eul, rates = circle(k * DT)
+        e = est.update(k * DT, pos, vel, eul, rates)
+    t = (250 * 30 - 1) * DT
+    acc_true = (-0.5 * math.sin(0.5 * t), -0.5 * math.cos(0.5 * t),
+                0.018 * math.sin(0.3 * t))
+    assert np.allclose(e.acc_ned_m_s2, acc_true, atol=0.03), (e.acc_ned_m_s2, acc_true)
+    est0 = Estimator(p, np.random.default_rng(4))  # at the start it reads the raw bias
+    e0 = [est0.update(k * DT, *circle(k * DT)) for k in range(3)][-1]
+    assert np.linalg.norm(np.subtract(e0.acc_ned_m_s2, (0.0, -0.5, 0.018))) > 0.05
+
+
+def test_the_gnss_fix_is_the_receivers_at_its_rate() -> None:
+    out, _, _ = fly(PRESETS["gps"], 2.0, seed=5)
+    fixes = {e.gps for e in out if e.gps is not None}
+    assert 19 <= len(fixes) <= 21  # 10 Hz over 2 s
+    f = out[-1].gps
+    assert f is not None and f.fix_type == 3 and f.h_acc_m == 1.5 and f.hdop == 0.8
+    assert f.t_s == pytest.approx(out[-1].t_s - 0.11, abs=0.1)  # the sample time of the fix
+    assert PRESETS["rtk"].gps_fix_type == 6  # RTK fixed
+    mocap, _, _ = fly(PRESETS["mocap"], 1.0)
+    assert all(e.gps is None for e in mocap)  # no receiver indoors
+    truth = run(PRESETS["truth"], 50)  # the truth preset's ideal receiver
+    assert truth[-1].gps is not None and truth[-1].gps.pos_ned_m == POS
+
+
+def test_a_vision_dropout_grows_the_covariance() -> None:
+    p = dataclasses.replace(PRESETS["mocap"], ev_dropout_per_s=1.0, ev_dropout_mean_s=0.5)
+    out, dp, _ = fly(p, 30.0, seed=6)
+    var = np.array([e.pos_var_ned_m2[0] for e in out[250:]])
+    assert var.max() > 20.0 * np.median(var)  # dead reckoning during a dropout
+    assert np.sqrt(np.mean(dp[250:, :2] ** 2)) < 0.05  # and it recovers
+
+
+def test_estimator_status_ratios_are_small_in_a_healthy_flight() -> None:
+    for name in FILTERED:
+        out, _, _ = fly(PRESETS[name], 20.0, seed=7)
+        ratios = np.array([(e.status.vel_ratio, e.status.pos_horiz_ratio,
+                            e.status.pos_vert_ratio, e.status.mag_ratio) for e in out[500:]])
+        assert np.all(ratios >= 0.0) and np.percentile(ratios, 99) < 1.0, name
+
+
+def test_the_estimate_never_equals_the_truth_with_sensors() -> None:
+    out, dp, dv = fly(PRESETS["rtk"], 2.0)
+    assert np.all(np.abs(dp[10:]) > 0.0) and np.all(np.abs(dv[10:]) > 0.0)
 
 
 # --- events -----------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("name", ["truth", "gps"])
-def test_position_and_yaw_reset_jump_and_count(name: str) -> None:
+def test_position_and_yaw_reset_jump_stay_and_count_as_ekf2(name: str) -> None:
     events = (EstimatorEvent(1.0, "position_reset", delta_ned_m=(1.0, -2.0, 0.5)),
               EstimatorEvent(2.0, "yaw_reset", delta_yaw_rad=0.4))
-    plain, jumped = run(PRESETS[name], 600, seed=5), run(PRESETS[name], 600, seed=5, events=events)
+    plain, jumped = run(PRESETS[name], 1000, seed=5), run(PRESETS[name], 1000, seed=5,
+                                                          events=events)
     k1, k2 = 250, 500  # the updates at t = 1 s and 2 s
-    a = math.exp(-DT / PRESETS[name].bias_tau_s)
-    assert [e.reset_counter for e in jumped[k1 - 1:k1 + 1]] == [0, 1]
-    assert [e.reset_counter for e in jumped[k2 - 1:k2 + 1]] == [1, 2]
+    # EKF2's sum: posNE + posD for the position, quat for the heading
+    assert [e.reset_counter for e in jumped[k1 - 1:k1 + 1]] == [0, 2]
+    assert [e.reset_counter for e in jumped[k2 - 1:k2 + 1]] == [2, 3]
     assert jumped[:k1] == plain[:k1]
-    for k, scale in ((k1, 1.0), (k1 + 1, a)):
+    for k in (k1, k1 + 1, 999):  # the jump stays: the reference moved with it
         step = np.subtract(jumped[k].pos_ned_m, plain[k].pos_ned_m)
-        assert np.allclose(step, np.multiply((1.0, -2.0, 0.5), scale), atol=1e-9)
+        assert np.allclose(step, (1.0, -2.0, 0.5), atol=1e-9)
     assert jumped[k2 - 1].yaw_rad == plain[k2 - 1].yaw_rad
-    assert frames.wrap_pi(jumped[k2].yaw_rad - plain[k2].yaw_rad) == pytest.approx(0.4)
+    for k in (k2, 999):
+        assert frames.wrap_pi(jumped[k].yaw_rad - plain[k].yaw_rad) == pytest.approx(0.4)
     assert jumped[k2].vel_ned_m_s == plain[k2].vel_ned_m_s
     assert all(e.heading_valid for e in jumped)
+    if name == "gps":  # the receiver reports the moved reference too
+        fix, ref = jumped[999].gps, plain[999].gps
+        assert fix is not None and ref is not None
+        assert np.allclose(np.subtract(fix.pos_ned_m, ref.pos_ned_m), (1.0, -2.0, 0.5))
+
+
+def test_a_horizontal_reset_counts_posNE_only() -> None:
+    est = Estimator(PRESETS["truth"], np.random.default_rng(0),
+                    (EstimatorEvent(0.0, "position_reset", delta_ned_m=(0.5, 0.0, 0.0)),))
+    assert est.update(0.0, POS, VEL, EUL, RATES).reset_counter == 1
+    assert est.reset_counts == {"quat": 0, "velNE": 0, "velD": 0, "posNE": 1, "posD": 0}
 
 
 def test_reset_counter_wraps_at_256() -> None:
@@ -167,45 +266,50 @@ def test_no_heading_window_only() -> None:
 # --- presets, validation, parsing, determinism ------------------------------------------------
 
 
-PRESET_VALUES = {
-    "mocap": dict(pos_noise_m=(0.0005, 0.0005), vel_noise_m_s=(0.01, 0.01), lag_s=0.005,
-                  tilt_noise_rad=0.0005, yaw_noise_rad=0.001, gyro_noise_rad_s=0.003),
-    "rtk": dict(pos_noise_m=(0.01, 0.02), vel_noise_m_s=(0.02, 0.03), lag_s=0.02,
-                tilt_noise_rad=math.radians(0.1), yaw_noise_rad=math.radians(0.5),
-                pos_bias_walk_m_sqrt_s=(0.002, 0.003), gyro_noise_rad_s=0.003),
-    "gps": dict(pos_noise_m=(0.03, 0.05), vel_noise_m_s=(0.03, 0.05), lag_s=0.05,
-                pos_bias_walk_m_sqrt_s=(0.08, 0.12), tilt_noise_rad=math.radians(0.2),
-                yaw_noise_rad=math.radians(0.5), yaw_bias_walk_rad_sqrt_s=0.003),
-}
-
-
-def test_presets() -> None:
+def test_presets_are_their_data_sheets() -> None:
     assert set(PRESETS) == {"truth", "mocap", "rtk", "gps"}
     assert PRESETS["truth"] == EstimatorParams() and PRESETS["truth"].is_truth
-    for name, values in PRESET_VALUES.items():
-        p = PRESETS[name]
-        assert not p.is_truth and p.bias_tau_s == 300.0
-        for field, value in values.items():
-            assert getattr(p, field) == pytest.approx(value), (name, field)
-    m, r, g = (PRESETS[n] for n in ("mocap", "rtk", "gps"))
-    assert m.pos_noise_m[0] < r.pos_noise_m[0] < g.pos_noise_m[0]
-    assert m.lag_s < r.lag_s < g.lag_s and m.yaw_noise_rad < r.yaw_noise_rad
-    # gps drifts about a metre over minutes: the stationary horizontal bias sigma
-    assert 0.5 < g.pos_bias_walk_m_sqrt_s[0] * math.sqrt(g.bias_tau_s / 2) < 2.0
+    g, r, m = PRESETS["gps"], PRESETS["rtk"], PRESETS["mocap"]
+    # NEO-M9N 1.5 m CEP = 1.1774 sigma per axis; ZED-F9P 0.01 m CEP; 10 Hz; PX4's GPS delay
+    assert g.gps_drift_m[0] == pytest.approx(1.5 / 1.1774, rel=0.01)
+    assert r.gps_drift_m[0] == pytest.approx(0.01 / 1.1774, rel=0.01)
+    assert g.gps_rate_hz == r.gps_rate_hz == 10.0 and g.gps_delay_s == 0.11
+    assert (g.gps_fix_type, r.gps_fix_type) == (3, 6)
+    # mocap: vision only (no GNSS, no magnetometer), 10 ms latency, sub-mm noise
+    assert m.gps_rate_hz == 0.0 and m.mag_rate_hz == 0.0 and m.ev_rate_hz > 100.0
+    assert m.ev_delay_s == 0.01 and m.ev_pos_noise_m < 0.001
+    # the filter at PX4's EKF2 defaults unless the preset says why
+    assert g.ekf2_gps_p_noise == 0.5 and g.ekf2_gps_v_noise == 0.3 and g.ekf2_acc_noise == 0.35
+    for p in (g, r, m):
+        assert not p.is_truth and p.has_gps == (p is not m)
+
+
+def test_scaled_scales_the_sensor_errors_only() -> None:
+    g = PRESETS["gps"]
+    s = g.scaled(2.0)
+    assert s.gps_drift_m == (2 * g.gps_drift_m[0], 2 * g.gps_drift_m[1])
+    assert s.imu_accel_noise_m_s2 == 2 * g.imu_accel_noise_m_s2
+    assert (s.gps_delay_s, s.gps_rate_hz, s.ekf2_gps_p_noise, s.gps_h_acc_m) == \
+        (g.gps_delay_s, g.gps_rate_hz, g.ekf2_gps_p_noise, g.gps_h_acc_m)
+    assert g.scaled(0.0).is_truth and set(ERROR_FIELDS) < {f.name for f in dataclasses.fields(g)}
 
 
 @pytest.mark.parametrize("kwargs, field", [
-    (dict(pos_noise_m=(-0.1, 0.0)), "estimator.pos_noise_m must be 2 numbers >= 0"),
-    (dict(pos_bias_walk_m_sqrt_s=(0.1,)), "estimator.pos_bias_walk_m_sqrt_s"),
-    (dict(vel_noise_m_s=(0.1, math.nan)), "estimator.vel_noise_m_s"),
-    (dict(vel_bias_walk_m_s_sqrt_s=0.1), "estimator.vel_bias_walk_m_s_sqrt_s"),
+    (dict(gps_noise_m=(-0.1, 0.0)), "estimator.gps_noise_m must be 2 numbers >= 0"),
+    (dict(gps_drift_m=(0.1,)), "estimator.gps_drift_m"),
+    (dict(gps_vel_noise_m_s=(0.1, math.nan)), "estimator.gps_vel_noise_m_s"),
     (dict(tilt_noise_rad=-1.0), "estimator.tilt_noise_rad"),
-    (dict(yaw_noise_rad=math.inf), "estimator.yaw_noise_rad"),
+    (dict(mag_noise_rad=math.inf), "estimator.mag_noise_rad"),
     (dict(gyro_noise_rad_s=True), "estimator.gyro_noise_rad_s"),
-    (dict(yaw_bias_walk_rad_sqrt_s="1"), "estimator.yaw_bias_walk_rad_sqrt_s"),
+    (dict(baro_drift_m="1"), "estimator.baro_drift_m"),
     (dict(bias_tau_s=0.0), "estimator.bias_tau_s"),
-    (dict(lag_s=-0.01), "estimator.lag_s"),
-    (dict(lag_s=2.0), "estimator.lag_s"),
+    (dict(gps_tau_s=-1.0), "estimator.gps_tau_s"),
+    (dict(gps_delay_s=-0.01), "estimator.gps_delay_s"),
+    (dict(gps_delay_s=2.0), "estimator.gps_delay_s"),
+    (dict(gps_fix_type=2.5), "estimator.gps_fix_type"),
+    (dict(ekf2_gps_p_noise=0.0), "estimator.ekf2_gps_p_noise"),
+    (dict(imu_accel_noise_m_s2=0.1), "a position sensor"),
+    (dict(imu_accel_noise_m_s2=0.1, gps_rate_hz=10.0), "a heading sensor"),
 ])
 def test_params_validation_names_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -213,20 +317,25 @@ def test_params_validation_names_the_field(kwargs: dict, field: str) -> None:
 
 
 def test_params_accept_inf_tau_and_lists() -> None:
-    p = EstimatorParams(pos_noise_m=[1, 2], bias_tau_s=math.inf)
-    assert p.pos_noise_m == (1.0, 2.0) and not p.is_truth
+    p = EstimatorParams(gps_noise_m=[1, 2], bias_tau_s=math.inf, gps_rate_hz=10.0,
+                        mag_rate_hz=50.0)
+    assert p.gps_noise_m == (1.0, 2.0) and not p.is_truth
     assert EstimatorParams(bias_tau_s=5.0).is_truth
+    with pytest.raises(ValueError, match="gps_rate_hz must be at most the filter's 250 Hz"):
+        Estimator(dataclasses.replace(PRESETS["gps"], gps_rate_hz=1000.0),
+                  np.random.default_rng(0))
 
 
 def test_params_from_table() -> None:
     base = PRESETS["gps"]
-    p = EstimatorParams.from_table({"pos_noise_m": [0.5, 0.7], "lag_s": 0}, "f.toml [estimator]",
-                                   base)
-    assert p.pos_noise_m == (0.5, 0.7) and p.lag_s == 0 and p.vel_noise_m_s == base.vel_noise_m_s
-    with pytest.raises(ValueError, match=r"f\.toml \[estimator\]: unknown key\(s\) pos_nois"):
-        EstimatorParams.from_table({"pos_nois": 1.0}, "f.toml [estimator]", base)
-    with pytest.raises(ValueError, match=r"^here: estimator\.vel_noise_m_s must be 2 numbers"):
-        EstimatorParams.from_table({"vel_noise_m_s": [1.0, 2.0, 3.0]}, "here", base)
+    p = EstimatorParams.from_table({"gps_noise_m": [0.5, 0.7], "gps_delay_s": 0},
+                                   "f.toml [estimator]", base)
+    assert p.gps_noise_m == (0.5, 0.7) and p.gps_delay_s == 0
+    assert p.gps_vel_noise_m_s == base.gps_vel_noise_m_s
+    with pytest.raises(ValueError, match=r"f\.toml \[estimator\]: unknown key\(s\) gps_nois"):
+        EstimatorParams.from_table({"gps_nois": 1.0}, "f.toml [estimator]", base)
+    with pytest.raises(ValueError, match=r"^here: estimator\.gps_vel_noise_m_s must be 2 numbers"):
+        EstimatorParams.from_table({"gps_vel_noise_m_s": [1.0, 2.0, 3.0]}, "here", base)
     with pytest.raises(ValueError, match="here: must be a table"):
         EstimatorParams.from_table([1], "here", base)  # type: ignore[arg-type]
 
@@ -258,7 +367,7 @@ def test_estimator_validation() -> None:
     with pytest.raises(ValueError, match="events"):
         Estimator(EstimatorParams(), rng, events=({"t_s": 1.0},))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="params"):
-        Estimator({"lag_s": 0.1}, rng)  # type: ignore[arg-type]
+        Estimator({"gps_delay_s": 0.1}, rng)  # type: ignore[arg-type]
 
 
 def test_same_seed_same_output() -> None:

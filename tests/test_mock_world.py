@@ -72,24 +72,42 @@ async def stream(client: Client, name: str, hz: float) -> None:
 
 @pytest.mark.parametrize("preset", ["mocap", "rtk", "gps"])
 @pytest.mark.asyncio
-async def test_odometry_noise_matches_the_preset_and_truth_never_leaks(start: Start,
-                                                                       preset: str) -> None:
+async def test_odometry_is_the_filters_and_truth_never_leaks(start: Start, preset: str) -> None:
     client, mock = await start(Scenario(estimator_preset=preset, estimator=PRESETS[preset]))
     await stream(client, "ODOMETRY", 250.0)  # every estimator update
-    client.keep |= {"ODOMETRY", "LOCAL_POSITION_NED"}
+    await stream(client, "ESTIMATOR_STATUS", 10.0)
+    client.keep |= {"ODOMETRY", "LOCAL_POSITION_NED", "GPS_RAW_INT", "ESTIMATOR_STATUS"}
     await client.wait_sim(12.0)
     odo = client.history["ODOMETRY"][100:]
     truth = mock.core.plant.x  # on the ground, disarmed: the truth does not move
     assert np.allclose(truth[0:6], 0.0)
     pos = np.array([[m.x, m.y, m.z] for m in odo])
     vel = np.array([[m.vx, m.vy, m.vz] for m in odo])
-    p = PRESETS[preset]
-    # the white part from successive differences (a bias changes little in 4 ms)
-    for values, (sigma_h, sigma_v) in ((pos, p.pos_noise_m), (vel, p.vel_noise_m_s)):
-        white = np.std(np.diff(values, axis=0), axis=0) / math.sqrt(2.0)
-        assert white[0:2] == pytest.approx([sigma_h, sigma_h], rel=0.2)
-        assert white[2] == pytest.approx(sigma_v, rel=0.2)
+    # a filter's position moves about as its velocity says: over 0.1 s within 4 times the
+    # velocity estimate's rate on the ground (the receiver's slow error it tracks adds the
+    # rest); a white noise on the position would move it at sigma sqrt(2) / 0.1 s, 14 times
+    # for the old gps model's 3 cm
+    rate = (pos[25:] - pos[:-25]) / 0.1
+    assert np.sqrt(np.mean(rate ** 2)) < 4.0 * np.sqrt(np.mean(vel ** 2)) + 0.002
     assert np.all(np.abs(pos).max(axis=0) > 0.0)  # never the truth (0, 0, 0)
+    # the covariance is the filter's: it follows the preset's sensors
+    var = np.array([[m.pose_covariance[i] for i in (0, 6, 11)] for m in odo])
+    bound = {"mocap": (1e-7, 1e-4), "rtk": (1e-5, 1e-3), "gps": (1e-3, 1.0)}[preset]
+    assert np.all((bound[0] < var) & (var < bound[1])), (preset, var.min(), var.max())
+    status = client.history["ESTIMATOR_STATUS"][-1]
+    at = next(m for m in odo if m.time_usec == status.time_usec)  # the same estimate
+    assert status.pos_horiz_accuracy == pytest.approx(
+        math.sqrt(max(at.pose_covariance[0], at.pose_covariance[6])), rel=1e-6)
+    assert status.flags & M.ESTIMATOR_POS_HORIZ_REL and status.pos_horiz_ratio < 1.0
+    # GPS_RAW_INT is the receiver's, with its fix type and accuracy; none indoors on mocap
+    fixes = client.history.get("GPS_RAW_INT", [])
+    if preset == "mocap":
+        assert not fixes and not status.flags & M.ESTIMATOR_POS_HORIZ_ABS
+    else:
+        p = PRESETS[preset]
+        assert {m.fix_type for m in fixes} == {p.gps_fix_type}
+        assert {m.h_acc for m in fixes} == {round(p.gps_h_acc_m * 1000)}
+        assert {m.eph for m in fixes} == {round(p.gps_hdop * 100)}
     # every position message is the estimate: LOCAL_POSITION_NED agrees with ODOMETRY's sample
     odo_at = {m.time_usec // 1000: m for m in client.history["ODOMETRY"]}
     same = [(m, odo_at[m.time_boot_ms]) for m in client.history["LOCAL_POSITION_NED"]
@@ -121,17 +139,18 @@ async def test_resets_increment_reset_counter_and_show_the_jump(start: Start) ->
     await client.wait_sim(9.0)
     odo = client.history["ODOMETRY"]
 
-    def first(counter: int, t_s: float) -> int:
-        """The first message with reset_counter ``counter``: at the event's time."""
+    def first(counter: int, t_s: float, counted: int) -> int:
+        """The first message with reset_counter ``counter``: at the event's time, ``counted``
+        more than the one before (EKF2's sum of its reset counters)."""
         k = next(i for i, m in enumerate(odo) if m.reset_counter == counter)
         assert odo[k].time_usec * 1e-6 == pytest.approx(t_s, abs=0.009)
-        assert odo[k - 1].reset_counter == counter - 1
+        assert odo[k - 1].reset_counter == counter - counted
         return k
 
-    k = first(1, 3.0)
+    k = first(2, 3.0, 2)  # posNE and posD
     jump = np.subtract((odo[k].x, odo[k].y, odo[k].z), (odo[k - 1].x, odo[k - 1].y, odo[k - 1].z))
     assert jump == pytest.approx((1.0, -0.5, 0.2), abs=0.005)  # mocap noise is 0.5 mm
-    k = first(2, 5.0)
+    k = first(3, 5.0, 1)  # quat
     yaw = [frames.euler_from_rot(frames.rot_from_quat(list(m.q)))[2] for m in odo[k - 1:k + 1]]
     assert frames.wrap_pi(yaw[1] - yaw[0]) == pytest.approx(0.3, abs=0.005)
     inside = {m.frame_id for m in odo if 7.0 <= m.time_usec * 1e-6 < 8.0}
@@ -341,7 +360,7 @@ def test_an_explicit_turbulence_overrides_the_mean_winds() -> None:
     ("[link]\nlatency_ms = -5\n", r"x.toml \[link\]: latency_ms must be"),
     ("[link.up]\nloss = 1.5\n", r"x.toml \[link\].up: link.loss must be in \[0, 1\)"),
     ("[estimator]\npreset = 'rtk2'\n", r"x.toml \[estimator\]: preset must be one of"),
-    ("[estimator]\npos_noise_m = [-1, 0]\n", r"estimator.pos_noise_m must be 2 numbers >= 0"),
+    ("[estimator]\ngps_noise_m = [-1, 0]\n", r"estimator.gps_noise_m must be 2 numbers >= 0"),
     ("[[estimator.events]]\nt_s = 1\nkind = 'boom'\n", r"events\[0\].*kind"),
     ("[power]\nmotor_faults = [{t_s = 1, motor = 7, efficiency = 0.5}]\n", r"motor must be 1"),
     ("[aero]\nrotor_drag_n_s_m = [1, 2]\n", r"aero.rotor_drag_n_s_m must be 3"),
