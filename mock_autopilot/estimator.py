@@ -107,13 +107,15 @@ class EstimatorParams:
     gps_tau_s: float = 300.0
     gps_vel_noise_m_s: Pair = (0.0, 0.0)
     gps_delay_s: float = 0.0  #: EKF2_GPS_DELAY as set to the receiver's latency
-    gps_h_acc_m: float = 0.0  #: the receiver's reported accuracy (GPS_RAW_INT h_acc)
-    gps_v_acc_m: float = 0.0
-    gps_s_acc_m_s: float = 0.0
-    gps_hdop: float = 0.0
-    gps_vdop: float = 0.0
+    #: the receiver's reported accuracy (GPS_RAW_INT h_acc...); the defaults are the truth
+    #: preset's ideal receiver's nominal figures
+    gps_h_acc_m: float = 0.5
+    gps_v_acc_m: float = 0.8
+    gps_s_acc_m_s: float = 0.2
+    gps_hdop: float = 0.8
+    gps_vdop: float = 1.2
     gps_fix_type: int = 3  #: GPS_FIX_TYPE: 3 3-D, 5 RTK float, 6 RTK fixed
-    gps_satellites: int = 0
+    gps_satellites: int = 12
     # barometer, magnetometer heading
     baro_rate_hz: float = 0.0
     baro_noise_m: float = 0.0
@@ -152,9 +154,13 @@ class EstimatorParams:
                 if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 255:
                     raise ValueError(f"estimator.{f.name} must be an integer in [0, 255], "
                                      f"got {v!r}")
-            elif f.name in ("bias_tau_s", "gps_tau_s"):
+            elif f.name == "bias_tau_s":
                 if not _number(v) or v <= 0.0:
-                    raise ValueError(f"estimator.{f.name} must be a number > 0 (inf allowed), "
+                    raise ValueError(f"estimator.{f.name} must be a number > 0 (inf allowed: "
+                                     f"constant IMU biases), got {v!r}")
+            elif f.name == "gps_tau_s":  # the receiver's error starts at zero: tau inf is none
+                if not _number(v) or not 0.0 < v < math.inf:
+                    raise ValueError(f"estimator.{f.name} must be a finite number > 0, "
                                      f"got {v!r}")
             elif not _number(v) or not 0.0 <= v < math.inf:
                 raise ValueError(f"estimator.{f.name} must be a finite number >= 0, got {v!r}")
@@ -183,7 +189,7 @@ class EstimatorParams:
     def has_gps(self) -> bool:
         """A GNSS receiver (GPS_RAW_INT is sent): gps_rate_hz > 0, or the truth preset's ideal
         receiver."""
-        return self.gps_rate_hz > 0.0 or self.is_truth
+        return self.gps_rate_hz > 0.0 or (self.is_truth and self.ev_rate_hz == 0.0)
 
     def scaled(self, scale: float) -> EstimatorParams:
         """Every sensor error (ERROR_FIELDS) times ``scale``; rates, delays, correlation times,
@@ -218,7 +224,7 @@ class EstimatorParams:
 # white + 0.2 deg slow. Barometer: a TDK ICP-20100 / MS5611 class sensor, 0.05 m rms noise at
 # 50 Hz with a slow drift of 0.5 m (weather, temperature and the propellers' pressure field).
 _IMU = dict(imu_accel_noise_m_s2=0.1, imu_accel_bias_m_s2=0.02, gyro_noise_rad_s=0.003,
-            gyro_bias_rad_s=0.001, tilt_noise_rad=math.radians(0.1),
+            gyro_bias_rad_s=0.001, tilt_noise_rad=0.0,
             tilt_bias_rad=math.radians(0.2))
 _BARO = dict(baro_rate_hz=50.0, baro_noise_m=0.05, baro_drift_m=0.5)
 # The magnetometer's heading: 0.5 deg noise, 2 deg of slow interference (motor currents, the
@@ -306,7 +312,7 @@ class EstimatorEvent:
 class GpsFix:
     """The receiver's latest solution (GPS_RAW_INT): NED position of the antenna, velocity."""
 
-    t_s: float
+    t_s: float  #: when it arrived (PX4's sensor_gps timestamp), its delay after its sample
     pos_ned_m: Vec3
     vel_ned_m_s: Vec3
     fix_type: int
@@ -320,7 +326,8 @@ class GpsFix:
 
 @dataclass(frozen=True, slots=True)
 class EstimatorStatus:
-    """ESTIMATOR_STATUS: the latest innovation test ratios and the position accuracy."""
+    """ESTIMATOR_STATUS: the latest innovation test ratios (1: at the gate) and the position
+    accuracy."""
 
     vel_ratio: float
     pos_horiz_ratio: float
@@ -483,13 +490,14 @@ class _Fusion:
                 raise ValueError("estimators fused together need the same sensor rates")
         horizon_s = max(p0.gps_delay_s if self.every["gps_rate_hz"] else 0.0,
                         p0.ev_delay_s if self.every["ev_rate_hz"] else 0.0)
-        self.lag = int(horizon_s * rate_hz + 0.5)
+        self.lag = round(horizon_s * rate_hz)  # the nearest sample
         for p in params[1:]:
             hs = max(p.gps_delay_s if self.every["gps_rate_hz"] else 0.0,
                      p.ev_delay_s if self.every["ev_rate_hz"] else 0.0)
-            if int(hs * rate_hz + 0.5) != self.lag:
+            if round(hs * rate_hz) != self.lag:
                 raise ValueError("estimators fused together need the same sensor delays")
         big_t = self.lag * h
+        self.gps_lag_s = round(p0.gps_delay_s * rate_hz) * h  # a fix's age when it arrives
         # the covariance prediction's columns (F = [[1, h, c], [0, 1, d], [0, 0, 1]], c = -h^2/2,
         # d = -h) on (p00 p01 p02 p11 p12 p22), less the identity; the heading's likewise
         c, d = -0.5 * h * h, -h
@@ -526,6 +534,8 @@ class _Fusion:
         self.z_end = np.array([_quantile(h / max(m, h)) for m in mean])
         self.gps_meta = [(p.gps_fix_type, p.gps_h_acc_m, p.gps_v_acc_m, p.gps_s_acc_m_s,
                           p.gps_hdop, p.gps_vdop, p.gps_satellites) for p in params]
+        self.offset = np.zeros((n, 3))  # the position reference's offsets (resets)
+        self.yaw_offset = np.zeros(n)
         self.started = False
 
     def start(self, pos: np.ndarray, vel: np.ndarray, yaw: np.ndarray) -> None:
@@ -558,8 +568,6 @@ class _Fusion:
                               max(self.lag, 1), axis=0)
         self.ring_i = 0
         self.k = 0
-        self.offset = np.zeros((n, 3))  # the position reference's offsets (resets)
-        self.yaw_offset = np.zeros(n)
         self.ev_out = np.zeros(n, dtype=bool)
         self.corr = np.zeros((2, n, 3))  # the output predictor's pending corrections
         self.corr_yaw = np.zeros(n)
@@ -658,6 +666,7 @@ class _Fusion:
         # bias' correction is applied at once (so c needs no bias term)
         c = self.corr
         c[0] += c[1] * h
+        dbg = None
         if fused:
             T = self.big_t
             dx = self.x - x_pred
@@ -666,13 +675,16 @@ class _Fusion:
             c[1] += dx[1] - T * dx[2]
             xo[2] += dx[2]
             self.corr_yaw = self.corr_yaw + (self.yaw - yaw_pred) - T * dbg
-            self.bg_out = self.bg_out + dbg
         dc = c * self.alpha
         c -= dc
         dcy = self.corr_yaw * self.alpha
         self.corr_yaw = self.corr_yaw - dcy
         xo[:2] += dc
+        # this sample's yaw rate with the bias it was measured against; the bias' correction
+        # takes effect from the next (the F(T) term above counts T samples of it)
         self.yaw_out = self.yaw_out + (gyro_z - self.bg_out) * h + dcy
+        if dbg is not None:
+            self.bg_out = self.bg_out + dbg
         self.k += 1
         roll = eul[:, 0] + d_roll
         pitch = eul[:, 1] + d_pitch
@@ -711,7 +723,7 @@ class _Fusion:
             ratios[:, 2] = y[:, 2] ** 2 / s[:, 2] / POS_GATE ** 2
             y, s = self._fuse(1, zv, self.r_gps_v, None)
             ratios[:, 0] = np.max(y * y / s, axis=1) / VEL_GATE ** 2
-            self.gps = (t_s - self.big_t, zp, zv)
+            self.gps = (t_s - self.big_t + self.gps_lag_s, zp, zv)  # published on arrival
         b = every["baro_rate_hz"]
         if b and k % b == 0:
             fused = True
@@ -779,6 +791,7 @@ class Estimator:
         self._rng = rng
         self._fusion = None if self._truth else _Fusion([params], [rng], rate_hz)
         self._truth_gps_every = _every(rate_hz, TRUTH_GPS_HZ, "gps_rate_hz")
+        self._truth_gps = params.has_gps
         self._tilt_var = params.tilt_noise_rad ** 2 + params.tilt_bias_rad ** 2
         self._rates_var = params.gyro_noise_rad_s ** 2 + params.gyro_bias_rad_s ** 2
         self._k = 0
@@ -847,7 +860,7 @@ class Estimator:
             if o[0] or o[1] or o[2] or self._yaw_offset:
                 pos = (pos[0] + o[0], pos[1] + o[1], pos[2] + o[2])
                 yaw += self._yaw_offset
-            if self._k % self._truth_gps_every == 0:
+            if self._truth_gps and self._k % self._truth_gps_every == 0:
                 p = self.params
                 self._gps = GpsFix(t_s, pos, vel, p.gps_fix_type, p.gps_h_acc_m, p.gps_v_acc_m,
                                    p.gps_s_acc_m_s, p.gps_hdop, p.gps_vdop, p.gps_satellites)
@@ -865,9 +878,11 @@ class Estimator:
         roll_f, pitch_f, yaw_f = float(roll[0]), float(pitch[0]), float(yaw[0])
         pv, vv, yv = f.variances()
         tilt_var = self._tilt_var
-        rt = f.ratios[0].tolist()
-        status = EstimatorStatus(rt[0], rt[1], rt[2], rt[3],
-                                 math.sqrt(max(pv[0, 0], pv[0, 1])), math.sqrt(pv[0, 2]))
+        # EKF2's innovation test ratios as PX4 sends them, sqrt(y^2 / (gate^2 S)) (the filter
+        # keeps their squares); the horizontal accuracy sqrt(P_nn + P_ee), the vertical sqrt(P_dd)
+        rt = np.sqrt(f.ratios[0]).tolist()
+        status = EstimatorStatus(rt[0], rt[1], rt[2], rt[3], math.sqrt(pv[0, 0] + pv[0, 1]),
+                                 math.sqrt(pv[0, 2]))
         if f.gps is not None and f.gps is not self._gps_src:
             self._gps_src = f.gps
             t_fix, zp, zv = f.gps

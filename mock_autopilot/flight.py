@@ -673,8 +673,7 @@ class FlightCore:
         rx, ry, _ = est.rates_frd_rad_s
         self._land.update(self._t, True, self._thrust, self._gains, position_mode,
                           self._traj_vz if position_mode else math.nan, abs(vd),
-                          math.hypot(vn, ve), math.hypot(rx, ry),
-                          -est.pos_ned_m[2] - self._ground_z, f)
+                          math.hypot(vn, ve), math.hypot(rx, ry), math.nan, f)
 
     def _build_state(self) -> FlightState:
         plant = self._plant

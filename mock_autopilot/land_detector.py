@@ -61,8 +61,9 @@ class LandDetector:
         thrust command.
 
         speed_z and speed_xy are the vertical and horizontal speeds, rate_xy the roll/pitch
-        rate magnitude, specific_force the accelerometer's magnitude; traj_vz is the velocity
-        setpoint's down component (NaN for none)."""
+        rate magnitude, agl_m a distance sensor's reading (NaN: none, the mock's vehicle),
+        specific_force the accelerometer's magnitude; traj_vz is the velocity setpoint's down
+        component (NaN for none)."""
         maybe, landed = self.maybe_landed.state, self.landed.state
         freefall = specific_force < FREEFALL_ACCEL_M_S2
         hover, thr_min = gains.mpc_thr_hover, gains.mpc_thr_min
@@ -72,7 +73,10 @@ class LandDetector:
         contact = thrust <= thr_min + (hover - thr_min) * 0.3
         if climb_rate_control and not maybe and not landed:
             contact = contact and math.isfinite(traj_vz) and traj_vz > DESCENT_VZ_M_S
-        contact = not armed or (contact and still and agl_m < CLOSE_TO_GROUND_M)
+        # close to the ground by a distance sensor; without one (NaN) PX4 skips the check
+        # (MulticopterLandDetector: skip_close_to_ground_check without dist_bottom)
+        close = agl_m < CLOSE_TO_GROUND_M or math.isnan(agl_m)
+        contact = not armed or (contact and still and close)
         # maybe landed: minimal thrust, not rotating, ground contact held
         if not armed:
             maybe_c = True

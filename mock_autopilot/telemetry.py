@@ -458,8 +458,8 @@ class Telemetry:
             return None
         st = est.status
         flags = _EKF_FLAGS_GNSS if est.gps is not None else _EKF_FLAGS_LOCAL
-        if st.pos_horiz_ratio > 1.0:
-            flags |= M.ESTIMATOR_GPS_GLITCH
+        if est.gps is not None and (st.pos_horiz_ratio > 1.0 or st.vel_ratio > 1.0):
+            flags |= M.ESTIMATOR_GPS_GLITCH  # the GNSS innovations beyond their gates
         return M.MAVLink_estimator_status_message(
             _us(_sampled(s, t)), flags, st.vel_ratio, st.pos_horiz_ratio, st.pos_vert_ratio,
             st.mag_ratio, 0.0, 0.0, st.pos_horiz_accuracy_m, st.pos_vert_accuracy_m)

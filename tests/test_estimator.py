@@ -140,8 +140,8 @@ def test_accuracy_and_covariance_follow_the_sensors() -> None:
         rms[name] = float(np.sqrt(np.mean(dp[2500:, :2] ** 2)))
         last = out[-1]
         var[name] = last.pos_var_ned_m2[0]
-        assert last.status.pos_horiz_accuracy_m == pytest.approx(
-            math.sqrt(max(last.pos_var_ned_m2[:2])))
+        assert last.status.pos_horiz_accuracy_m == pytest.approx(  # EKF2: sqrt(P_nn + P_ee)
+            math.sqrt(last.pos_var_ned_m2[0] + last.pos_var_ned_m2[1]))
         assert last.status.pos_vert_accuracy_m == pytest.approx(math.sqrt(last.pos_var_ned_m2[2]))
         assert all(v > 0.0 for v in (*last.pos_var_ned_m2, *last.vel_var_ned_m2_s2,
                                      *last.att_var_rad2))
@@ -183,12 +183,21 @@ def test_the_gnss_fix_is_the_receivers_at_its_rate() -> None:
     assert 19 <= len(fixes) <= 21  # 10 Hz over 2 s
     f = out[-1].gps
     assert f is not None and f.fix_type == 3 and f.h_acc_m == 1.5 and f.hdop == 0.8
-    assert f.t_s == pytest.approx(out[-1].t_s - 0.11, abs=0.1)  # the sample time of the fix
+    # stamped when it arrived (PX4's sensor_gps timestamp): the estimate that fused it, whose
+    # horizon is the receiver's delay (28 samples at 250 Hz, fused at its sample time)
+    arrived = next(e for e in reversed(out) if e.gps is f)
+    first = next(e for e in out if e.gps is f)
+    assert f.t_s == pytest.approx(first.t_s, abs=1e-9) and arrived.t_s >= first.t_s
     assert PRESETS["rtk"].gps_fix_type == 6  # RTK fixed
     mocap, _, _ = fly(PRESETS["mocap"], 1.0)
     assert all(e.gps is None for e in mocap)  # no receiver indoors
-    truth = run(PRESETS["truth"], 50)  # the truth preset's ideal receiver
-    assert truth[-1].gps is not None and truth[-1].gps.pos_ned_m == POS
+    truth = run(PRESETS["truth"], 50)  # the truth preset's ideal receiver, nominal figures
+    fix = truth[-1].gps
+    assert fix is not None and fix.pos_ned_m == POS
+    assert (fix.satellites, fix.hdop, fix.vdop, fix.h_acc_m, fix.v_acc_m, fix.s_acc_m_s) == \
+        (12, 0.8, 1.2, 0.5, 0.8, 0.2)
+    assert not PRESETS["mocap"].scaled(0.0).has_gps  # a vision vehicle without errors: none
+    assert all(e.gps is None for e in run(PRESETS["mocap"].scaled(0.0), 30))
 
 
 def test_a_vision_dropout_grows_the_covariance() -> None:
@@ -238,6 +247,26 @@ def test_position_and_yaw_reset_jump_stay_and_count_as_ekf2(name: str) -> None:
         fix, ref = jumped[999].gps, plain[999].gps
         assert fix is not None and ref is not None
         assert np.allclose(np.subtract(fix.pos_ned_m, ref.pos_ned_m), (1.0, -2.0, 0.5))
+
+
+@pytest.mark.parametrize("name", ["gps", "mocap", "truth"])
+def test_resets_at_the_first_sample(name: str) -> None:
+    events = (EstimatorEvent(0.0, "position_reset", delta_ned_m=(0.5, 0.0, 0.0)),
+              EstimatorEvent(0.0, "yaw_reset", delta_yaw_rad=0.1))
+    plain, jumped = run(PRESETS[name], 20, seed=3), run(PRESETS[name], 20, seed=3, events=events)
+    assert jumped[0].reset_counter == 2
+    assert jumped[-1].pos_ned_m[0] - plain[-1].pos_ned_m[0] == pytest.approx(0.5)
+    assert frames.wrap_pi(jumped[-1].yaw_rad - plain[-1].yaw_rad) == pytest.approx(0.1)
+
+
+def test_attitude_is_smooth() -> None:
+    """EKF2's attitude is the gyro's integral: the published roll and pitch change at about
+    the rate error, not as a white noise (0.1 deg white at 250 Hz would read as 0.6 rad/s)."""
+    out, _, _ = fly(PRESETS["gps"], 10.0, seed=8)
+    rp = np.array([frames.euler_from_rot(frames.rot_from_quat(e.q_ned_frd))[:2] for e in out])
+    truth = np.array([circle(k * DT)[2][:2] for k in range(len(out))])
+    rate = np.diff(rp - truth, axis=0) / DT
+    assert np.sqrt(np.mean(rate ** 2)) < 0.01
 
 
 def test_a_horizontal_reset_counts_posNE_only() -> None:
@@ -304,6 +333,7 @@ def test_scaled_scales_the_sensor_errors_only() -> None:
     (dict(baro_drift_m="1"), "estimator.baro_drift_m"),
     (dict(bias_tau_s=0.0), "estimator.bias_tau_s"),
     (dict(gps_tau_s=-1.0), "estimator.gps_tau_s"),
+    (dict(gps_tau_s=math.inf), "estimator.gps_tau_s must be a finite number"),
     (dict(gps_delay_s=-0.01), "estimator.gps_delay_s"),
     (dict(gps_delay_s=2.0), "estimator.gps_delay_s"),
     (dict(gps_fix_type=2.5), "estimator.gps_fix_type"),

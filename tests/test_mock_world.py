@@ -96,8 +96,8 @@ async def test_odometry_is_the_filters_and_truth_never_leaks(start: Start, prese
     assert np.all((bound[0] < var) & (var < bound[1])), (preset, var.min(), var.max())
     status = client.history["ESTIMATOR_STATUS"][-1]
     at = next(m for m in odo if m.time_usec == status.time_usec)  # the same estimate
-    assert status.pos_horiz_accuracy == pytest.approx(
-        math.sqrt(max(at.pose_covariance[0], at.pose_covariance[6])), rel=1e-6)
+    assert status.pos_horiz_accuracy == pytest.approx(  # EKF2: sqrt(P_nn + P_ee)
+        math.sqrt(at.pose_covariance[0] + at.pose_covariance[6]), rel=1e-6)
     assert status.flags & M.ESTIMATOR_POS_HORIZ_REL and status.pos_horiz_ratio < 1.0
     # GPS_RAW_INT is the receiver's, with its fix type and accuracy; none indoors on mocap
     fixes = client.history.get("GPS_RAW_INT", [])
