@@ -1,7 +1,8 @@
 """Incoming MAVLink: commands with PX4's ACKs, setpoints, parameters, PING and TIMESYNC.
 
 Implements PX4's receiver rules (notes/px4-offboard.md sections 1.4, 3.1, 3.3, 4, 5, 7.5):
-targets are checked (a command for another system is answered FAILED), COMMAND_LONG and
+targets are checked (a command for another system is answered FAILED, or left to the component
+it is forwarded to when another link has heard it), COMMAND_LONG and
 COMMAND_INT share one dispatcher, unused NaN params are tolerated, unhandled commands are ACKed
 UNSUPPORTED.
 SET_ATTITUDE_TARGET and SET_POSITION_TARGET_LOCAL_NED are decoded with PX4's type_mask and frame
@@ -101,6 +102,9 @@ class Handlers:
         self.compid = compid
         self.send = send
         self.stats = InputStats()
+        #: (system, component) -> a link other than the one being served heard that component
+        #: (the runner's; PX4 forwards a command for it there instead of answering FAILED)
+        self.forwarded: Callable[[int, int], bool] | None = None
         self.lint_enabled = lint
         self.lint_findings: dict[str, dict[str, object]] = {}  #: kind -> count, example
         self._lint_said: dict[str, float] = {}
@@ -242,7 +246,9 @@ class Handlers:
 
     def _command(self, msg: Any, p: list[float], *, looks_like_int: bool) -> None:
         """A command (PX4 MavlinkReceiver::handle_message_command_both): one for another
-        system or component (evaluate_target_ok) is answered FAILED, not ignored."""
+        system or component (evaluate_target_ok) is answered FAILED, unless that component
+        was heard on another (forwarding) link: PX4 then stays silent and forwards it, its
+        target answers (Mavlink::component_was_seen; PX4 PR #17871 of 2021)."""
         cmd = msg.command
         if cmd in (M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, M.MAV_CMD_REQUEST_PROTOCOL_VERSION):
             target_ok = msg.target_system in (0, self.sysid)  # broadcast, any component
@@ -251,7 +257,9 @@ class Handlers:
         else:
             target_ok = self._for_me(msg)
         if not target_ok:
-            self._ack(msg, cmd, FAILED)
+            forwarded = self.forwarded
+            if forwarded is None or not forwarded(msg.target_system, msg.target_component):
+                self._ack(msg, cmd, FAILED)
             return
         if looks_like_int:
             result = DENIED

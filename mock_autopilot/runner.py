@@ -104,6 +104,8 @@ class _Link:
     name: str
     out: bytearray = field(default_factory=bytearray)
     count: int = 0
+    #: the (system, component) pairs heard on the link (PX4 MavlinkReceiver's component states)
+    seen: set[tuple[int, int]] = field(default_factory=set)
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,6 +288,7 @@ class MockAutopilot:
         self.handlers = Handlers(self.vehicle, self.params, self.telemetry, cfg.home,
                                  sysid=self.sysid, compid=self.compid, send=self._send,
                                  setup_signing=self._setup_signing, lint=cfg.lint)
+        self.handlers.forwarded = self._seen_elsewhere
         self._task = asyncio.create_task(self._run(), name="mock-autopilot")
         return self
 
@@ -456,6 +459,9 @@ class MockAutopilot:
         """Forward what is not for the mock alone to the other links (PX4 -f), then act on it
         and reply on the link it came from."""
         assert self.handlers is not None
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if source not in link.seen:
+            link.seen.add(source)
         if len(self.links) > 1 and self._routable(msg):
             frame = msg.get_msgbuf()
             for other in self.links:
@@ -469,6 +475,20 @@ class MockAutopilot:
             self._reply = None
             self.telemetry.current = self.telemetry.primary
         self.stats.messages_handled += 1
+
+    def _seen_elsewhere(self, system: int, component: int) -> bool:
+        """PX4's Mavlink::component_was_seen(system, component, self): a link other than the one
+        being served has heard that component (system 0: anyone; component 0: any component of
+        the system). Every link forwards, as PX4 SITL's -f links do."""
+        here = self._reply
+        for link in self.links:
+            if link is here or not link.seen:
+                continue
+            if system == 0 or (system, component) in link.seen:
+                return True
+            if component == 0 and any(s == system for s, _ in link.seen):
+                return True
+        return False
 
     def _routable(self, msg: Any) -> bool:
         """A message for other systems or for everyone (MAVLink routing), not our echo."""

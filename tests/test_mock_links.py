@@ -158,3 +158,51 @@ async def test_two_peers_on_one_link_both_get_the_telemetry() -> None:
         finally:
             await a.close()
             await b.close()
+
+
+@pytest.mark.asyncio
+async def test_a_command_for_a_component_heard_on_another_link_is_forwarded_not_failed(
+        ) -> None:
+    """PX4's MavlinkReceiver::handle_message_command_both answers a command for another target
+    FAILED only when no other forwarding link has heard that component
+    (Mavlink::component_was_seen); for one that was heard it stays silent and forwards the
+    command, whose target answers."""
+    gcs_link = LinkSpec("udpin:127.0.0.1:0", "gcs")
+    async with MockAutopilot(MockConfig(speed=2.0, extra_links=(gcs_link,))) as mock:
+        app = Client(await open_endpoint(mock.url, source_system=245, source_component=190))
+        # a second vehicle (system 2) and a camera of ours (1/100) behind the GCS link
+        other = Client(await open_endpoint(f"udpout:127.0.0.1:{mock.link_port(1)}",
+                                           source_system=2, source_component=1))
+        camera = Client(await open_endpoint(f"udpout:127.0.0.1:{mock.link_port(1)}",
+                                            source_system=1, source_component=100))
+        try:
+            await until(lambda: app.seen("HEARTBEAT", src=(1, 1))
+                        and other.seen("HEARTBEAT", src=(1, 1))
+                        and camera.seen("HEARTBEAT", src=(1, 1)))
+            await until(lambda: {(2, 1), (1, 100)} <= mock.links[1].seen)
+
+            def acks(command: int) -> list[Any]:
+                return [m for _, m in app.got if m.get_type() == "COMMAND_ACK"
+                        and m.command == command and (m.get_srcSystem(),
+                                                      m.get_srcComponent()) == (1, 1)]
+
+            for target, command in (((2, 1), M.MAV_CMD_COMPONENT_ARM_DISARM),
+                                    ((1, 100), M.MAV_CMD_DO_DIGICAM_CONTROL),
+                                    ((2, 0), M.MAV_CMD_DO_SET_SERVO)):
+                app.ep.send(M.MAVLink_command_long_message(*target, command, 0, 1, 0, 0, 0, 0,
+                                                           0, 0))
+                receiver = camera if target == (1, 100) else other
+                await until(lambda: any(m.get_type() == "COMMAND_LONG" and m.command == command
+                                        for _, m in receiver.got))  # forwarded to it
+                t = asyncio.get_running_loop().time()
+                await until(lambda: asyncio.get_running_loop().time() > t + 0.5)
+                assert acks(command) == [], target  # and not answered by the autopilot
+            # never heard anywhere: answered FAILED, as before
+            app.ep.send(M.MAVLink_command_long_message(3, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                       1, 0, 0, 0, 0, 0, 0))
+            await until(lambda: len(acks(M.MAV_CMD_COMPONENT_ARM_DISARM)) == 1)
+            assert acks(M.MAV_CMD_COMPONENT_ARM_DISARM)[0].result == M.MAV_RESULT_FAILED
+            assert not mock.vehicle.armed
+        finally:
+            for c in (app, other, camera):
+                await c.close()
