@@ -440,7 +440,7 @@ class Handlers:
         yaw_rate_used = not mask & ATT_YAW_RATE_IGNORE
         rates = np.array([msg.body_roll_rate, msg.body_pitch_rate,
                           msg.body_yaw_rate if yaw_rate_used else 0.0], dtype=float)
-        if use_att:
+        if use_att:  # PX4: if (attitude) {...} else if (body_rates) {...}: never both
             rates[:2] = 0.0  # attitude wins; only the yaw rate is a feed-forward
         elif not yaw_rate_used:
             rates[2] = math.nan  # rates mode, yaw ignored: hold the current yaw rate (as PX4)

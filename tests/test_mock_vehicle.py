@@ -193,11 +193,15 @@ def test_modes_change_while_disarmed_as_px4_allows() -> None:
 # -- setpoint decoding --------------------------------------------------------------------------
 
 def test_set_attitude_target_decoding() -> None:
+    """Attitude and body rates both set (type_mask 0): PX4's handle_message_set_attitude_target
+    publishes the attitude setpoint only (``if (attitude) ... else if (body_rates)``), the body
+    yaw rate riding along as its yaw feed-forward; the roll and pitch rates are dropped."""
     rig = Rig()
     q = (math.cos(0.2), 0.0, 0.0, math.sin(0.2))
     rig.feed(att(0.4, mask=0, q=q, rates=(1.0, 1.0, 0.3)))  # attitude wins, yaw feed-forward
     req = rig.vehicle.offboard_request
     assert isinstance(req, AttitudeTarget) and req.q_ned_frd is not None
+    assert rig.vehicle.setpoint_kind == "attitude"  # no rates setpoint beside it
     assert req.rates_frd_rad_s.tolist() == pytest.approx([0.0, 0.0, 0.3])
     stats = rig.handlers.stats
     rig.feed(att(0.4, mask=128 | 1 | 2))  # neither attitude nor rates
