@@ -16,7 +16,8 @@ INTERFACE CONTRACT (implemented by this module; used by mock_autopilot.vehicle/r
     core.gains = FlightGains(...)                              # PX4 parameters, changeable
     core.disturbance = quadmodel.Disturbance(...)              # wind / force, changeable
     core.reset_integrators(); core.set_pose(pos_ned_m, yaw_rad, vel_ned_m_s)
-Helpers: hold_target / takeoff_target / land_target (the mode controllers' PositionTargets),
+Helpers: hold_target / takeoff_target / land_target / altitude_hold_target (the mode
+controllers' PositionTargets), stabilized_target (STABILIZED's AttitudeTarget),
 hover_thrust_norm(vehicle), mock_plant_params(vehicle, ...), yaw_of(q).
 
 ControlRequest is one of:
@@ -224,6 +225,25 @@ def takeoff_target(state: FlightState, alt_m: float, gains: FlightGains = Flight
     target = np.array([pos[0], pos[1], home_down_m - alt_m])
     return PositionTarget(target, _nan3(), _nan3(), yaw_of(state.q_ned_frd), math.nan,
                           climb_rate_max_m_s=gains.mpc_tko_speed_m_s)
+
+
+def altitude_hold_target(state: FlightState, gains: FlightGains = FlightGains()) -> PositionTarget:
+    """ALTCTL with the sticks centred (PX4 FlightTaskManualAltitude without manual control
+    input): the altitude held where the vertical speed brings it to rest, no horizontal
+    position or velocity control (zero horizontal acceleration: level), the heading kept."""
+    pos = np.asarray(state.pos_ned_m, dtype=float)
+    vel = np.asarray(state.vel_ned_m_s, dtype=float)
+    z = float(pos[2]) if state.landed else float(pos[2] + vel[2] / gains.mpc_z_p)
+    return PositionTarget(np.array([math.nan, math.nan, z]), _nan3(),
+                          np.array([0.0, 0.0, math.nan]), yaw_of(state.q_ned_frd), math.nan)
+
+
+def stabilized_target(state: FlightState, gains: FlightGains = FlightGains()) -> AttitudeTarget:
+    """STABILIZED with the sticks centred (PX4 mc_att_control generate_attitude_setpoint, no
+    manual control input): level at the heading held, the centred throttle stick's thrust
+    (throttle_curve: MPC_THR_HOVER)."""
+    return AttitudeTarget(np.array(body_z_to_attitude((0.0, 0.0, 1.0), yaw_of(state.q_ned_frd))),
+                          np.zeros(3), gains.mpc_thr_hover)
 
 
 def land_target(state: FlightState, gains: FlightGains = FlightGains(),

@@ -63,9 +63,12 @@ PARAMS: tuple[ParamDef, ...] = tuple(sorted((
     _r("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s",
        "Auto-disarm if no takeoff within this time after arming (<= 0 disables)"),
     _i("COM_DL_LOSS_T", 10, 5, 300, "s", "Data link loss time-out (stored; not emulated)"),
+    _r("COM_FAIL_ACT_T", 5.0, 0.0, 25.0, "s",
+       "Hold this long before a failsafe action (stored: PX4 gives it no offboard-loss "
+       "fallback, and the mock emulates no other delayed failsafe)"),
     _i("COM_OBL_RC_ACT", 0, 0, 7, "",
        "Offboard loss action: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold, "
-       "6 Terminate, 7 Disarm (no RC: 0-2 fall back to Hold, 3 to Land)"),
+       "6 Terminate (flown as a disarm), 7 Disarm; 0-2 without RC too (sticks centred)"),
     _r("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "Offboard signal loss time-out"),
     _i("GF_ACTION", 2, 0, 5, "", "Geofence breach action: 0 none, 1 warn, 2 Hold, 3 Return, "
        "4 terminate, 5 Land"),

@@ -3,7 +3,7 @@
 Owns what PX4's commander decides (notes/px4-offboard.md sections 2, 4.2-4.5, 6): the user's
 mode intention and the actual nav_state, arming and disarming with PX4's rules and STATUSTEXT
 reasons, the offboard keep-alive (fresh within COM_OF_LOSS_T), the offboard-loss fallback of
-COM_OBL_RC_ACT without RC (section 6.3) and the return to OFFBOARD when the signal comes back
+COM_OBL_RC_ACT (OFFBOARD_LOSS_ACTIONS) and the return to OFFBOARD when the signal comes back
 (section 6.4), TAKEOFF to MIS_TAKEOFF_ALT then HOLD, LAND at MPC_LAND_SPEED, auto-disarm after
 landing (COM_DISARM_LAND) and when there is no takeoff after arming (COM_DISARM_PRFLT). It turns
 the active mode into the flight core's request each step and resets the core's integrators when
@@ -20,8 +20,8 @@ import numpy as np
 
 from mavio.px4 import Px4Mode
 from mock_autopilot.flight import (AttitudeTarget, ControlRequest, FlightGains, FlightState,
-                                   Idle, PositionTarget, hold_target, land_target,
-                                   takeoff_target)
+                                   Idle, PositionTarget, altitude_hold_target, hold_target,
+                                   land_target, stabilized_target, takeoff_target)
 from mock_autopilot.geofence import Geofence
 from mock_autopilot.params import ParamStore
 
@@ -47,6 +47,22 @@ MODE_NAMES = {Px4Mode.MANUAL: "Manual", Px4Mode.ALTCTL: "Altitude", Px4Mode.POSC
               Px4Mode.ACRO: "Acro", Px4Mode.OFFBOARD: "Offboard",
               Px4Mode.STABILIZED: "Stabilized"}
 FORCE_MAGIC = 21196
+#: COM_OBL_RC_ACT -> (PX4's name, the nav_state it falls back to; None: the motors stop), as
+#: PX4 v1.14-1.16 (commander/failsafe/failsafe.cpp Failsafe::fromOffboardLossActParam and
+#: checkModeFallback, framework.cpp FailsafeBase::getSelectedAction): 0-2 run without RC too,
+#: since FailsafeBase::modeCanRun does not check manual control (the sticks read centred: the
+#: vehicle holds its position, its altitude, or its attitude at hover thrust); the mode
+#: fallback is added with UserTakeoverAllowed::Always, so COM_FAIL_ACT_T's Hold delay (given to
+#: UserTakeoverAllowed::Auto actions only) does not precede it; it clears when the signal
+#: returns (ClearCondition::WhenConditionClears). 6 Terminate is flown as a disarm: PX4 stays
+#: armed in TERMINATION with its outputs at their failsafe values (motors off) until a reboot.
+OFFBOARD_LOSS_ACTIONS: dict[int, tuple[str, Px4Mode | None]] = {
+    0: ("Position", Px4Mode.POSCTL), 1: ("Altitude", Px4Mode.ALTCTL),
+    2: ("Stabilized", Px4Mode.STABILIZED), 3: ("Return", Px4Mode.RTL),
+    4: ("Land", Px4Mode.LAND), 5: ("Hold", Px4Mode.HOLD), 6: ("Terminate", None),
+    7: ("Disarm", None)}
+#: the nav_states whose sticks-centred flight holds a position or altitude (base_mode MANUAL)
+_MANUAL_MODES = (Px4Mode.POSCTL, Px4Mode.ALTCTL, Px4Mode.STABILIZED)
 _IDLE = Idle()
 _OFFBOARD, _TAKEOFF = Px4Mode.OFFBOARD, Px4Mode.TAKEOFF
 TAKEOFF_ACCEPT_M = 0.15  #: altitude error at which TAKEOFF is complete and HOLD takes over
@@ -120,7 +136,7 @@ class Vehicle:
         self._airborne = False
         self._landed_since_s: float | None = None
         self._target: ControlRequest = Idle()
-        self._mode_target: PositionTarget | None = None
+        self._mode_target: PositionTarget | AttitudeTarget | None = None
         self._takeoff_alt_m: float | None = None
         self._steps = 0
         self.legs: list[Leg] = []  #: the mission, in local terms
@@ -185,7 +201,7 @@ class Vehicle:
         mode = self.nav_state
         if mode.main == Px4Mode.HOLD.main:  # AUTO.*
             flags |= FLAG_AUTO | FLAG_GUIDED | FLAG_STABILIZE
-        elif mode == Px4Mode.POSCTL:
+        elif mode in _MANUAL_MODES:
             flags |= FLAG_MANUAL | FLAG_STABILIZE
         elif mode == Px4Mode.OFFBOARD and self._sp_kind not in (None, "body_rate"):
             flags |= FLAG_STABILIZE
@@ -442,15 +458,17 @@ class Vehicle:
         nav = self.user_mode
         lost = self.armed and nav == Px4Mode.OFFBOARD and not self.offboard_signal_ok
         if lost:
-            action = int(self.params.get("COM_OBL_RC_ACT"))
-            if action in (6, 7):  # Terminate, Disarm: motors off
+            name, fallback = OFFBOARD_LOSS_ACTIONS.get(int(self.params.get("COM_OBL_RC_ACT")),
+                                                       OFFBOARD_LOSS_ACTIONS[0])
+            if fallback is None:  # Terminate, Disarm: motors off
                 self.failsafe = False
-                self._disarm("Offboard signal lost: disarming")
+                self.say(SEV_CRITICAL, "Failsafe activated: no offboard signal")
+                self._disarm("Disarmed by failsafe" if name == "Disarm"
+                             else "Flight termination: no offboard signal")
                 return
-            nav = Px4Mode.LAND if action in (3, 4) else Px4Mode.HOLD
+            nav = fallback
             if not self.failsafe:
-                self.say(SEV_CRITICAL,
-                         f"Failsafe: no offboard signal, switching to {MODE_NAMES[nav]}")
+                self.say(SEV_CRITICAL, f"Failsafe activated: switching to {name}")
         elif self.failsafe:
             self.say(SEV_INFO, "Failsafe cleared: offboard signal regained")
         self.failsafe = lost
@@ -470,6 +488,10 @@ class Vehicle:
             self._mode_target = takeoff_target(s, alt, gains, float(self.home_pos_ned_m[2]))
         elif mode == Px4Mode.LAND:
             self._mode_target = land_target(s, gains)
+        elif mode == Px4Mode.ALTCTL:  # the offboard-loss fallback, sticks centred
+            self._mode_target = altitude_hold_target(s, gains)
+        elif mode == Px4Mode.STABILIZED:
+            self._mode_target = stabilized_target(s, gains)
         else:  # HOLD, POSCTL, and MISSION and RTL until they guide; OFFBOARD until a setpoint
             self._mode_target = hold_target(s, gains)
         self._goto_goal = None
@@ -621,7 +643,7 @@ class Vehicle:
     def _check_takeoff_done(self) -> None:
         """PX4 switches to loiter over the takeoff point once the altitude is reached."""
         goal = self._mode_target
-        assert goal is not None
+        assert isinstance(goal, PositionTarget)
         if abs(float(self.core.state.pos_ned_m[2]) - float(goal.pos_ned_m[2])) < TAKEOFF_ACCEPT_M:
             self.user_mode = self.nav_state = Px4Mode.HOLD
             self.core.reset_integrators()

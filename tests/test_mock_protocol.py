@@ -25,6 +25,7 @@ SPEED = 10.0
 OFFBOARD = Px4Mode.OFFBOARD.custom_mode
 HOLD = Px4Mode.HOLD.custom_mode
 LAND = Px4Mode.LAND.custom_mode
+POSCTL = Px4Mode.POSCTL.custom_mode
 
 Start = Callable[..., Awaitable[tuple[Client, MockAutopilot]]]
 
@@ -183,7 +184,9 @@ async def test_offboard_needs_a_setpoint_stream(start: Start) -> None:
 
 
 @pytest.mark.asyncio
-async def test_offboard_loss_falls_back_to_hold_and_returns(start: Start) -> None:
+async def test_offboard_loss_falls_back_to_position_and_returns(start: Start) -> None:
+    """COM_OBL_RC_ACT 0 (the default): Position mode, without RC too (PX4 v1.14-1.16), holding
+    where it was with the sticks centred; the stream's return gives OFFBOARD back."""
     client, mock = await start()
     pos = await take_off(client)
     await fast_heartbeat(client, mock)
@@ -196,9 +199,10 @@ async def test_offboard_loss_falls_back_to_hold_and_returns(start: Start) -> Non
     t_lost = client.sim_ms
     hb = await client.heartbeat(lambda m: m.custom_mode != OFFBOARD)
     dt_s = (client.sim_ms - t_lost) / 1000
-    assert hb.custom_mode == HOLD and hb.system_status == M.MAV_STATE_CRITICAL
+    assert hb.custom_mode == POSCTL and hb.system_status == M.MAV_STATE_CRITICAL
+    assert hb.base_mode == 1 | 16 | 64 | 128  # MANUAL | STABILIZE, armed
     assert 0.9 <= dt_s <= 1.5, dt_s  # COM_OF_LOSS_T = 1 s (+ the last setpoint's age)
-    assert any("Failsafe" in t for t in client.texts)
+    assert any("Failsafe activated" in t for t in client.texts)
     await client.wait_sim(2.0)
     assert np.linalg.norm(pos_of(client) - pos) < 0.5  # held where it was
     # the stream comes back before anyone changed the mode: PX4 returns to OFFBOARD

@@ -128,12 +128,18 @@ def test_body_rate_offboard_has_no_stabilize_flag() -> None:
     assert target.rates_frd_rad_s.tolist() == pytest.approx([0.1, 0.0, -0.2])
 
 
-@pytest.mark.parametrize(("action", "fallback"), [
-    (0, Px4Mode.HOLD), (2, Px4Mode.HOLD), (3, Px4Mode.LAND), (4, Px4Mode.LAND),
-    (5, Px4Mode.HOLD), (7, None)])
-def test_offboard_loss_fallback_follows_com_obl_rc_act(action: int, fallback: Px4Mode | None
-                                                       ) -> None:
-    rig = Rig(COM_OBL_RC_ACT=action, COM_OF_LOSS_T=0.5)
+@pytest.mark.parametrize(("action", "fallback", "flies"), [
+    (0, Px4Mode.POSCTL, PositionTarget), (1, Px4Mode.ALTCTL, PositionTarget),
+    (2, Px4Mode.STABILIZED, AttitudeTarget), (3, Px4Mode.RTL, PositionTarget),
+    (4, Px4Mode.LAND, PositionTarget), (5, Px4Mode.HOLD, PositionTarget), (6, None, None),
+    (7, None, None)])
+def test_offboard_loss_fallback_follows_com_obl_rc_act(action: int, fallback: Px4Mode | None,
+                                                       flies: type | None) -> None:
+    """PX4 v1.14-1.16 (Failsafe::fromOffboardLossActParam, FailsafeBase::getSelectedAction):
+    each COM_OBL_RC_ACT at COM_OF_LOSS_T, without RC too (0-2 run: modeCanRun does not check
+    manual control) and without COM_FAIL_ACT_T's Hold first (the mode fallback is
+    UserTakeoverAllowed::Always); 6 and 7 stop the motors; the signal's return clears it."""
+    rig = Rig(COM_OBL_RC_ACT=action, COM_OF_LOSS_T=0.5, COM_FAIL_ACT_T=5.0)
     v = rig.vehicle
     rig.feed(att(0.6))
     v.set_mode(Px4Mode.OFFBOARD)
@@ -148,9 +154,36 @@ def test_offboard_loss_fallback_follows_com_obl_rc_act(action: int, fallback: Px
         return
     assert v.nav_state == fallback and v.user_mode == Px4Mode.OFFBOARD
     assert v.failsafe and v.system_status == 5 and rig.core.resets == resets + 1
-    assert isinstance(v.target, PositionTarget)
+    assert flies is not None and isinstance(v.target, flies)
+    if fallback in (Px4Mode.POSCTL, Px4Mode.ALTCTL, Px4Mode.STABILIZED):
+        assert v.base_mode == 1 | 16 | 64 | 128  # MANUAL | STABILIZE, armed (notes 2.2)
     rig.run(0.1, att(0.6))  # the signal returns: back to OFFBOARD
     assert v.nav_state == Px4Mode.OFFBOARD and not v.failsafe
+
+
+def test_offboard_loss_fallbacks_hold_with_the_sticks_centred() -> None:
+    """Without RC the fallback modes read centred sticks: Altitude keeps the altitude with no
+    horizontal control (level), Stabilized flies level at the heading with MPC_THR_HOVER."""
+    for action in (1, 2):
+        rig = Rig(COM_OBL_RC_ACT=action, COM_OF_LOSS_T=0.5, MPC_THR_HOVER=0.45)
+        v = rig.vehicle
+        rig.feed(att(0.6))
+        v.set_mode(Px4Mode.OFFBOARD)
+        assert v.arm(True) == ACCEPTED
+        rig.run(1.0, att(0.6))
+        rig.core.q = np.array([math.cos(0.3), 0.0, 0.0, math.sin(0.3)])  # heading 0.6 rad
+        rig.run(0.6)
+        target = v.target
+        if action == 1:
+            assert isinstance(target, PositionTarget) and v.nav_state == Px4Mode.ALTCTL
+            assert np.all(np.isnan(target.pos_ned_m[:2])) and np.all(np.isnan(target.vel_ned_m_s))
+            assert target.acc_ned_m_s2[:2].tolist() == [0.0, 0.0]
+            assert math.isfinite(target.pos_ned_m[2]) and target.yaw_rad == pytest.approx(0.6)
+        else:
+            assert isinstance(target, AttitudeTarget) and v.nav_state == Px4Mode.STABILIZED
+            assert target.q_ned_frd is not None and target.thrust_norm == pytest.approx(0.45)
+            assert target.q_ned_frd.tolist() == pytest.approx([math.cos(0.3), 0, 0,
+                                                               math.sin(0.3)])
 
 
 def test_takeoff_then_hold_then_land_and_auto_disarm() -> None:
