@@ -246,16 +246,30 @@ def stabilized_target(state: FlightState, gains: FlightGains = FlightGains()) ->
                           np.zeros(3), gains.mpc_thr_hover)
 
 
+def land_speed_m_s(height_m: float, gains: FlightGains, alt1_m: float, alt2_m: float) -> float:
+    """PX4's auto-land descent speed (FlightTaskAuto::_prepareLandSetpoints): math::interpolate
+    of the height above ground between MPC_LAND_ALT2 (MPC_LAND_SPEED at and below it) and
+    MPC_LAND_ALT1 (MPC_Z_VEL_MAX_DN above it), linear between the two."""
+    low, high = gains.mpc_land_speed_m_s, gains.mpc_z_vel_max_dn_m_s
+    if height_m <= alt2_m:
+        return low
+    if height_m > alt1_m:
+        return high
+    return low + (high - low) * (height_m - alt2_m) / (alt1_m - alt2_m)
+
+
 def land_target(state: FlightState, gains: FlightGains = FlightGains(),
-                over_ne_m: tuple[float, float] | None = None) -> PositionTarget:
-    """LAND: descend at MPC_LAND_SPEED over the current position (or over_ne_m: RTL lands at
+                over_ne_m: tuple[float, float] | None = None,
+                speed_m_s: float | None = None) -> PositionTarget:
+    """LAND: descend at ``speed_m_s`` (None: MPC_LAND_SPEED; the vehicle gives
+    land_speed_m_s of its height) over the current position (or over_ne_m: RTL lands at
     home), keeping the heading."""
     pos = np.asarray(state.pos_ned_m, dtype=float)
     north, east = (float(pos[0]), float(pos[1])) if over_ne_m is None else over_ne_m
+    speed = gains.mpc_land_speed_m_s if speed_m_s is None else speed_m_s
     return PositionTarget(np.array([north, east, math.nan]),
-                          np.array([math.nan, math.nan, gains.mpc_land_speed_m_s]), _nan3(),
-                          yaw_of(state.q_ned_frd), math.nan,
-                          descent_rate_max_m_s=gains.mpc_land_speed_m_s)
+                          np.array([math.nan, math.nan, speed]), _nan3(),
+                          yaw_of(state.q_ned_frd), math.nan, descent_rate_max_m_s=speed)
 
 
 # --- setpoint parsing -------------------------------------------------------------------------

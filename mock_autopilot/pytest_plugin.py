@@ -49,7 +49,7 @@ T = TypeVar("T")
 
 MARK = "mock_autopilot"
 #: a touchdown faster than this (3D speed the instant before contact) is a crash: a free fall
-#: from about 0.45 m; PX4 lands at MPC_LAND_SPEED, 0.7 m/s by default
+#: from about 0.45 m; PX4 touches down at MPC_LAND_SPEED, 0.7 m/s by default
 CRASH_SPEED_M_S = 3.0
 #: a touchdown tilted more than this is a crash (it lands on a rotor, not on its legs)
 CRASH_TILT_DEG = 45.0

@@ -4,7 +4,8 @@ Owns what PX4's commander decides (notes/px4-offboard.md sections 2, 4.2-4.5, 6)
 mode intention and the actual nav_state, arming and disarming with PX4's rules and STATUSTEXT
 reasons, the offboard keep-alive (fresh within COM_OF_LOSS_T), the offboard-loss fallback of
 COM_OBL_RC_ACT (OFFBOARD_LOSS_ACTIONS) and the return to OFFBOARD when the signal comes back
-(section 6.4), TAKEOFF to MIS_TAKEOFF_ALT then HOLD, LAND at MPC_LAND_SPEED, auto-disarm after
+(section 6.4), TAKEOFF to MIS_TAKEOFF_ALT then HOLD, LAND at PX4's landing speeds, RTL through
+RTL_PHASES, auto-disarm after
 landing (COM_DISARM_LAND) and when there is no takeoff after arming (COM_DISARM_PRFLT). It turns
 the active mode into the flight core's request each step and resets the core's integrators when
 the mode changes. No I/O: handlers call in, telemetry reads out.
@@ -13,7 +14,7 @@ the mode changes. No I/O: handlers call in, telemetry reads out.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, Protocol
 
 import numpy as np
@@ -21,7 +22,8 @@ import numpy as np
 from mavio.px4 import Px4Mode
 from mock_autopilot.flight import (AttitudeTarget, ControlRequest, FlightGains, FlightState,
                                    Idle, PositionTarget, altitude_hold_target, hold_target,
-                                   land_target, stabilized_target, takeoff_target)
+                                   land_speed_m_s, land_target, stabilized_target,
+                                   takeoff_target)
 from mock_autopilot.geofence import Geofence
 from mock_autopilot.params import ParamStore
 
@@ -68,7 +70,17 @@ _OFFBOARD, _TAKEOFF = Px4Mode.OFFBOARD, Px4Mode.TAKEOFF
 TAKEOFF_ACCEPT_M = 0.15  #: altitude error at which TAKEOFF is complete and HOLD takes over
 TAKEOFF_CHECK_STEPS = 10  #: steps between two looks at the altitude during TAKEOFF
 STATUSTEXT_REPEAT_S = 0.5  #: the same text is not repeated within this much sim time
-GUIDE_EVERY_STEPS = 20  #: MISSION and RTL recompute their setpoint at 50 Hz
+GUIDE_EVERY_STEPS = 20  #: MISSION, RTL and LAND recompute their setpoint at 50 Hz
+#: PX4 RTL for a multicopter (navigator rtl_direct.cpp RtlDirect: climbing, moving to the land
+#: approach, descending to it, holding RTL_LAND_DELAY, landing), phase -> the event that ends it
+RTL_PHASES: dict[str, str] = {
+    "climb": "at the return altitude (Vehicle._rtl_return_z; skipped at or above it)",
+    "return": "over home (within RTL_HOME_RADIUS_M) at the return altitude",
+    "descend": "at RTL_DESCEND_ALT above home (skipped at or below it)",
+    "wait": "RTL_LAND_DELAY over (0: at once; below 0: never, loitering)",
+    "land": "on the ground (COM_DISARM_LAND then disarms)",
+}
+RTL_HOME_RADIUS_M = 1.0  #: RTL: the return leg ends this near home (PX4 lands over home)
 FENCE_CHECK_STEPS = 50  #: the geofence is checked at 20 Hz
 #: GF_ACTION -> what a breach does (PX4 geofence_params: 4 terminates, 5 lands)
 GF_ACTIONS = {0: "none", 1: "warning", 2: "Hold", 3: "Return", 4: "terminate", 5: "Land"}
@@ -150,8 +162,10 @@ class Vehicle:
         self.mission_events: list[tuple[str, int]] = []  #: ("reached" | "current", seq)
         self._leg_phase = ""  #: MISSION: "climb" (a takeoff first), "go", "hold", "land"
         self._leg_hold_until = 0.0
-        self._rtl_phase = ""  #: RTL: "climb", "return", "land"
+        self._rtl_phase = ""  #: RTL: "" (not started) or one of RTL_PHASES
         self._rtl_z = 0.0  #: RTL: the return altitude (NED down)
+        self._rtl_xy = (0.0, 0.0)  #: RTL: where the climb started (north, east)
+        self._rtl_until = 0.0  #: RTL: the end of the wait (sim time)
         self._goto_goal: np.ndarray | None = None  #: DO_REPOSITION: where HOLD goes
         self._goto_speed = math.nan
         self.cruise_m_s = math.nan  #: DO_CHANGE_SPEED (NaN: MPC_XY_CRUISE)
@@ -386,6 +400,8 @@ class Vehicle:
                 self._guide_mission()
             elif self.nav_state == Px4Mode.RTL:
                 self._guide_rtl()
+            elif self.nav_state == Px4Mode.LAND:
+                self._refresh_land()
             elif self.nav_state == Px4Mode.HOLD and self._goto_goal is not None:
                 speed = self._goto_speed if self._goto_speed > 0.0 else self.cruise
                 self._mode_target = self._goto(self._goto_goal, speed)
@@ -487,7 +503,7 @@ class Vehicle:
                 self.params.getf("MIS_TAKEOFF_ALT"))
             self._mode_target = takeoff_target(s, alt, gains, float(self.home_pos_ned_m[2]))
         elif mode == Px4Mode.LAND:
-            self._mode_target = land_target(s, gains)
+            self._mode_target = self._land_target()
         elif mode == Px4Mode.ALTCTL:  # the offboard-loss fallback, sticks centred
             self._mode_target = altitude_hold_target(s, gains)
         elif mode == Px4Mode.STABILIZED:
@@ -571,11 +587,12 @@ class Vehicle:
                 goal[2] = float(self.core.state.pos_ned_m[2])  # go there at this altitude
                 if self._arrived(goal, self._accept(leg)):  # descend over the item (PX4)
                     self._leg_phase = "land"
-                    self._mode_target = land_target(self.core.state, gains,
-                                                    (float(goal[0]), float(goal[1])))
+                    self._mode_target = self._land_target((float(goal[0]), float(goal[1])))
                 else:
                     self._mode_target = self._goto(goal, cruise)
-            elif self.core.landed and not self.mission_finished:  # PX4: reached once landed
+            elif not self.core.landed:
+                self._refresh_land()
+            elif not self.mission_finished:  # PX4: reached once landed
                 self._reached(leg)
                 self.mission_finished = True
                 self.say(SEV_INFO, "Mission finished, landed")
@@ -611,34 +628,95 @@ class Vehicle:
             return
         self.mission_events.append(("current", self.mission_current))
 
-    def _guide_rtl(self) -> None:
-        """PX4 RTL: climb to RTL_RETURN_ALT (if below), fly home at that altitude, land."""
-        gains = self.params.flight_gains()
+    def _rtl_return_z(self) -> float:
+        """The return altitude (NED down) as PX4's RTL computes it on activation (navigator
+        rtl.cpp, RTL::calculate_return_alt_from_cone_half_angle, multicopter): within
+        NAV_ACC_RAD of home twice the distance above home; farther, RTL_RETURN_ALT above home,
+        lowered to the RTL_CONE_ANG cone within RTL_MIN_DIST, but never below 2 NAV_ACC_RAD;
+        RTL_CONE_ANG 0: RTL_RETURN_ALT. Never below the vehicle."""
         pos = self._pos_ned_m()
-        home = np.asarray(self.home_pos_ned_m, dtype=float)
+        home_z = float(self.home_pos_ned_m[2])
+        dist = math.hypot(float(pos[0] - self.home_pos_ned_m[0]),
+                          float(pos[1] - self.home_pos_ned_m[1]))
+        height = self._param("RTL_RETURN_ALT")
+        cone_deg = self._param("RTL_CONE_ANG")
+        acc_rad = self._param("NAV_ACC_RAD")
+        if cone_deg > 0.0:
+            if dist <= acc_rad:
+                height = 2.0 * dist
+            else:
+                if dist <= self._param("RTL_MIN_DIST"):
+                    cone = math.radians(min(max(cone_deg, 1.0), 89.0))
+                    height = min(dist / math.tan(cone), height)
+                height = max(height, 2.0 * acc_rad)
+        return min(home_z - height, float(pos[2]))
+
+    def _guide_rtl(self) -> None:
+        """PX4 RTL (navigator RtlDirect), one phase of RTL_PHASES at a time: each tick flies
+        the phase and moves on when the event that ends it happens."""
         if self._rtl_phase == "land":
+            self._refresh_land()
             return
         if self.core.landed:
-            return
-        return_z = min(float(pos[2]), float(home[2]) - self.params.getf("RTL_RETURN_ALT"))
+            return  # PX4: no Return from the ground
+        pos = self._pos_ned_m()
+        home = np.asarray(self.home_pos_ned_m, dtype=float)
+        alt_rad = self._param("NAV_MC_ALT_RAD")
         if self._rtl_phase == "":
+            self._rtl_z = self._rtl_return_z()
+            self._rtl_xy = (float(pos[0]), float(pos[1]))
             self._rtl_phase = "climb"
             self.say(SEV_INFO, "RTL: start return at "
-                     f"{float(home[2]) - return_z:.0f} m above home")
+                     f"{float(home[2]) - self._rtl_z:.0f} m above home")
         if self._rtl_phase == "climb":
-            goal = np.array([pos[0], pos[1], return_z])
+            goal = np.array([self._rtl_xy[0], self._rtl_xy[1], self._rtl_z])
+            if abs(float(pos[2]) - self._rtl_z) > alt_rad:
+                self._mode_target = self._goto(goal, self.cruise)
+                return
+            self._rtl_phase = "return"
+        if self._rtl_phase == "return":
+            goal = np.array([home[0], home[1], self._rtl_z])
             self._mode_target = self._goto(goal, self.cruise)
-            if abs(float(pos[2]) - return_z) <= self.params.getf("NAV_MC_ALT_RAD"):
-                self._rtl_phase = "return"
-                self._rtl_z = return_z
-            return
-        goal = np.array([home[0], home[1], self._rtl_z])
-        self._mode_target = self._goto(goal, self.cruise)
-        if math.hypot(goal[0] - pos[0], goal[1] - pos[1]) <= 1.0:
+            if math.hypot(goal[0] - pos[0], goal[1] - pos[1]) > RTL_HOME_RADIUS_M:
+                return
+            self._rtl_phase = "descend"
+        # PX4: the land approach is RTL_DESCEND_ALT above home, never above the return altitude
+        loiter_z = max(self._rtl_z, float(home[2]) - self._param("RTL_DESCEND_ALT"))
+        if self._rtl_phase == "descend":
+            self._mode_target = self._goto(np.array([home[0], home[1], loiter_z]), self.cruise)
+            if abs(float(pos[2]) - loiter_z) > alt_rad:
+                return
+            delay = self._param("RTL_LAND_DELAY")
+            self._rtl_phase, self._rtl_until = "wait", self.t_s + max(delay, 0.0)
+            if delay < 0.0:
+                self.say(SEV_INFO, "RTL: completed, loitering")
+        if self._rtl_phase == "wait":
+            if self._param("RTL_LAND_DELAY") < 0.0 or self.t_s < self._rtl_until:
+                return
             self._rtl_phase = "land"
-            self._mode_target = land_target(self.core.state, gains,
-                                            (float(home[0]), float(home[1])))
+            self._mode_target = self._land_target((float(home[0]), float(home[1])))
             self.say(SEV_INFO, "RTL: land at home")
+
+    def _land_speed(self) -> float:
+        """PX4's auto-land descent speed at the current height above home (flight.land_speed_m_s:
+        no distance sensor, so FlightTask's distance to ground is the height above home)."""
+        height = float(self.home_pos_ned_m[2]) - float(self.core.state.pos_ned_m[2])
+        return land_speed_m_s(height, self.params.flight_gains(), self._param("MPC_LAND_ALT1"),
+                              self._param("MPC_LAND_ALT2"))
+
+    def _land_target(self, over_ne_m: tuple[float, float] | None = None) -> PositionTarget:
+        return land_target(self.core.state, self.params.flight_gains(), over_ne_m,
+                           self._land_speed())
+
+    def _refresh_land(self) -> None:
+        """A landing's descent speed follows the height (PX4 recomputes it every cycle)."""
+        target = self._mode_target
+        if not isinstance(target, PositionTarget):
+            return
+        speed = self._land_speed()
+        if speed != float(target.vel_ned_m_s[2]):
+            self._mode_target = replace(target, vel_ned_m_s=np.array([math.nan, math.nan, speed]),
+                                        descent_rate_max_m_s=speed)
 
     def _check_takeoff_done(self) -> None:
         """PX4 switches to loiter over the takeoff point once the altitude is reached."""

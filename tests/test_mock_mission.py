@@ -187,7 +187,10 @@ async def test_a_mission_is_flown_to_the_end_then_rtl_lands_home_and_disarms() -
             await until(home_and_disarmed, timeout_s=90.0)
             pos = mock.vehicle.state.pos_ned_m
             assert math.hypot(pos[0], pos[1]) < 0.3 and mock.vehicle.core.landed
-            assert peak[0] >= 11.0  # it climbed to RTL_RETURN_ALT on the way
+            # it climbed to the return altitude on the way: RTL_RETURN_ALT 12 m, but PX4 keeps at
+            # least 2 NAV_ACC_RAD (20 m) 34 m from home
+            # (RTL::calculate_return_alt_from_cone_half_angle)
+            assert peak[0] >= 19.0
             currents = [m.seq for _, m in c.got if m.get_type() == "MISSION_CURRENT"]
             assert currents[-3:] == [1, 2, 3] or {1, 2, 3} <= set(currents)
         finally:

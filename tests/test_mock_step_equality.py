@@ -106,7 +106,7 @@ def run_mock(world: str, steps: int = STEPS, overrides: dict[str, object] | None
              ) -> _Record:
     """The whole mock step, as the runner drives it, under a scripted client."""
     w = _world(world)
-    params = ParamStore({"RTL_RETURN_ALT": 4.0, **(overrides or {})})
+    params = ParamStore({"RTL_RETURN_ALT": 4.0, "RTL_CONE_ANG": 0, **(overrides or {})})
     plant = flight.mock_plant_params(quadmodel.default_vehicle().vehicle)
     core = flight.FlightCore(plant, params.flight_gains(),
                              quadmodel.Disturbance(wind_enu_m_s=w["world"].wind.mean_enu_m_s),

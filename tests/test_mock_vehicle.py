@@ -208,6 +208,88 @@ def test_takeoff_then_hold_then_land_and_auto_disarm() -> None:
     assert not v.armed and any("landing" in t.text for t in v.outbox)
 
 
+def land_rule(height_m: float) -> float:
+    """PX4's auto-land speed at PX4's defaults: MPC_LAND_SPEED 0.7 m/s at and below
+    MPC_LAND_ALT2 5 m, MPC_Z_VEL_MAX_DN 1.5 m/s above MPC_LAND_ALT1 10 m, linear between."""
+    if height_m <= 5.0:
+        return 0.7
+    return 1.5 if height_m > 10.0 else 0.7 + 0.8 * (height_m - 5.0) / 5.0
+
+
+def test_land_descends_at_px4s_speeds_by_height() -> None:
+    """FlightTaskAuto::_prepareLandSetpoints: the descent speed interpolates the height above
+    home between MPC_LAND_ALT2 and MPC_LAND_ALT1 (math::interpolate), recomputed as it goes."""
+    rig = Rig()
+    v = rig.vehicle
+    assert v.arm(True) == ACCEPTED  # on the ground: home here
+    rig.core.pos = np.array([0.0, 0.0, -20.0])
+    assert v.set_mode(Px4Mode.LAND) == ACCEPTED
+    seen: list[tuple[float, float]] = []
+    for _ in range(40000):
+        rig.vehicle.step(0.001)
+        target = v.target
+        assert isinstance(target, PositionTarget)
+        seen.append((-float(rig.core.pos[2]), float(target.vel_ned_m_s[2])))
+        if rig.core.state.landed:
+            break
+    assert rig.core.state.landed
+    for height, vz in seen:
+        assert vz == pytest.approx(land_rule(height), abs=0.01), height
+    assert {round(vz, 1) for _, vz in seen} >= {1.5, 1.1, 0.7}  # all three stretches flown
+
+
+def test_rtl_climbs_returns_descends_waits_and_lands_as_px4() -> None:
+    """PX4 RTL (RtlDirect): the return altitude (RTL_RETURN_ALT, at least 2 NAV_ACC_RAD),
+    home at it, down to RTL_DESCEND_ALT, RTL_LAND_DELAY there, then the landing speeds."""
+    rig = Rig(RTL_RETURN_ALT=40.0, RTL_DESCEND_ALT=15.0, RTL_LAND_DELAY=2.0)
+    v = rig.vehicle
+    assert v.arm(True) == ACCEPTED  # on the ground: home here
+    rig.core.pos = np.array([30.0, 0.0, -5.0])
+    assert v.set_mode(Px4Mode.RTL) == ACCEPTED
+    phases: list[tuple[str, float, float, float]] = []  # phase, t, height, distance from home
+    for _ in range(120000):
+        rig.vehicle.step(0.001)
+        if v._rtl_phase and (not phases or phases[-1][0] != v._rtl_phase):
+            pos = rig.core.pos
+            phases.append((v._rtl_phase, v.t_s, -float(pos[2]), math.hypot(pos[0], pos[1])))
+        if not v.armed:
+            break
+    assert [p[0] for p in phases] == ["climb", "return", "descend", "wait", "land"]
+    (_, _, h0, d0), (_, _, h1, d1), (_, t2, h2, d2), (_, t3, h3, _), (_, t4, h4, _) = phases
+    assert h0 == pytest.approx(5.0, abs=0.1) and d0 == pytest.approx(30.0, abs=0.1)
+    assert h1 == pytest.approx(40.0, abs=0.8) and d1 == pytest.approx(30.0, abs=0.5)
+    assert h2 == pytest.approx(40.0, abs=0.8) and d2 <= 1.0  # home at the return altitude
+    assert h3 == pytest.approx(15.0, abs=0.8)  # down to RTL_DESCEND_ALT
+    assert t4 - t3 == pytest.approx(2.0, abs=0.05) and h4 == pytest.approx(15.0, abs=0.8)
+    assert not v.armed and rig.core.state.landed  # landed, then disarmed (COM_DISARM_LAND)
+    assert "RTL: land at home" in [t.text for t in v.outbox]
+
+
+def test_rtl_return_altitude_follows_px4s_cone_and_a_negative_delay_loiters() -> None:
+    """RTL::calculate_return_alt_from_cone_half_angle: within NAV_ACC_RAD twice the distance,
+    within RTL_MIN_DIST the RTL_CONE_ANG cone, never below 2 NAV_ACC_RAD outside NAV_ACC_RAD nor
+    below the vehicle; RTL_LAND_DELAY -1 loiters at RTL_DESCEND_ALT ('RTL: completed,
+    loitering')."""
+    rig = Rig(NAV_ACC_RAD=2.0, RTL_MIN_DIST=30.0, RTL_RETURN_ALT=60.0)
+    v = rig.vehicle
+    for north, down, height in ((1.5, -1.0, 3.0), (20.0, -1.0, 20.0), (3.0, -1.0, 4.0),
+                                (40.0, -1.0, 60.0), (1.0, -9.0, 9.0)):
+        rig.core.pos = np.array([north, 0.0, down])
+        assert -v._rtl_return_z() == pytest.approx(height), (north, down)
+    rig.params.set("RTL_CONE_ANG", 0)  # no cone: RTL_RETURN_ALT
+    rig.core.pos = np.array([1.5, 0.0, -1.0])
+    assert -v._rtl_return_z() == pytest.approx(60.0)
+    rig = Rig(RTL_RETURN_ALT=20.0, RTL_DESCEND_ALT=10.0, RTL_LAND_DELAY=-1.0)
+    v = rig.vehicle
+    assert v.arm(True) == ACCEPTED
+    rig.core.pos = np.array([30.0, 0.0, -25.0])  # above the return altitude: no climb
+    assert v.set_mode(Px4Mode.RTL) == ACCEPTED
+    rig.run(60.0)
+    assert v._rtl_phase == "wait" and v.armed
+    assert -rig.core.pos[2] == pytest.approx(10.0, abs=0.8) and np.hypot(*rig.core.pos[:2]) < 1
+    assert "RTL: completed, loitering" in [t.text for t in v.outbox]
+
+
 def test_unsupported_modes_are_refused() -> None:
     rig = Rig()
     assert rig.vehicle.set_mode(Px4Mode.STABILIZED) == TEMPORARILY_REJECTED  # needs RC
