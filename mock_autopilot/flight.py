@@ -11,6 +11,7 @@ INTERFACE CONTRACT (implemented by this module; used by mock_autopilot.vehicle/r
     core.state -> FlightState                                  # latest estimate + sensors
     core.plant, core.world                                     # the truth, the environment
     core.landed, core.t_s                                      # cheap per-step reads
+    core.attitude_setpoint                                     # (q, thrust) flown, or None
     core.last_ground_contact_s                                 # NaN: airborne since placed
     core.hover_thrust_norm                                     # MPC_THR_HOVER's natural value
     core.gains = FlightGains(...)                              # PX4 parameters, changeable
@@ -456,6 +457,15 @@ class FlightCore:
     def landed(self) -> bool:
         """The land detector's verdict (cheap; FlightState.landed is the same)."""
         return self._land.landed.state
+
+    @property
+    def attitude_setpoint(self) -> tuple[Quat, float] | None:
+        """(q_ned_frd, collective thrust) the attitude loop flies now: the position
+        controller's output or an attitude request's; None when idle or in rates mode."""
+        sp = self._att_sp
+        if self._idle or sp is None or sp.q is None:
+            return None
+        return sp.q, sp.thrust
 
     @property
     def plant(self) -> Plant:

@@ -22,6 +22,7 @@ from mavio import Px4Mode
 from mavio.messages import MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_version_message
 from mavio.px4 import PX4_ONBOARD_RATES_HZ
 from mock_autopilot.flight import AttitudeTarget, FlightState
+from mock_autopilot.position_control import body_z_to_attitude
 from mock_autopilot.vehicle import ACCEPTED, DENIED, FAILED, Vehicle
 
 M = mavlink2
@@ -32,6 +33,10 @@ MAG_NED_GAUSS = np.array(MAG_NED_GAUSS_FLOATS)
 _ODOMETRY_COVARIANCE = tuple(1e-4 if i in (0, 6, 11, 15, 18, 20) else math.nan
                              for i in range(21))
 UINT16_MAX = 65535
+#: PX4's ATTITUDE_TARGET stream: with no new attitude setpoint for this long, a new rates
+#: setpoint sends the last attitude setpoint again (streams/ATTITUDE_TARGET.hpp, 500 ms)
+ATTITUDE_TARGET_STALE_S = 0.5
+_ATTITUDE_TARGET_ID = M.MAVLINK_MSG_ID_ATTITUDE_TARGET
 
 DEFAULT_RATES_HZ = PX4_ONBOARD_RATES_HZ
 
@@ -108,6 +113,30 @@ class Streams:
         self.streams: dict[int, _Stream] = {
             mid: _Stream(mid, 1.0 / hz, 1.0 / hz, 0.0) for mid, hz in rates_hz.items()}
         self.next_due_s = 0.0
+        #: the builders of this link's streams: the telemetry's, with ATTITUDE_TARGET gated by
+        #: what this link has sent (PX4's stream subscribes per link)
+        self.builders = dict(telemetry._builders)
+        self.builders[_ATTITUDE_TARGET_ID] = self._attitude_target
+        self._att_seen, self._att_seen_t, self._rates_seen = 0, 0.0, 0
+
+    def _attitude_target(self, s: FlightState, t_s: float) -> Any:
+        """ATTITUDE_TARGET as PX4's stream sends it (streams/ATTITUDE_TARGET.hpp,
+        MavlinkStreamAttitudeTarget::send): when the attitude setpoint was published since
+        this link last sent it; else, with none for ATTITUDE_TARGET_STALE_S, when a rates
+        setpoint was (the last attitude setpoint again); never before the first attitude
+        setpoint (get_size is 0 until the topic is advertised). Stamped with the setpoint's
+        time."""
+        v = self.telemetry.vehicle
+        seq = v.attitude_setpoint_seq
+        if seq == 0:
+            return None
+        if seq != self._att_seen:
+            self._att_seen, self._att_seen_t = seq, v.attitude_setpoint_t
+        elif not (t_s - self._att_seen_t > ATTITUDE_TARGET_STALE_S and (
+                v.attitude_control_running or v.rates_setpoint_seq != self._rates_seen)):
+            return None
+        self._rates_seen = v.rates_setpoint_seq
+        return self.telemetry._attitude_target(s, self._att_seen_t)
 
     # -- rates ------------------------------------------------------------------------------
 
@@ -151,7 +180,7 @@ class Streams:
         """One message of every stream on the link at t_s, the schedules unchanged (a
         lockstepped mock's boot hold answers a first contact with them)."""
         tel = self.telemetry
-        out = [tel._builders[st.msg_id](tel.vehicle.state, t_s)
+        out = [self.builders[st.msg_id](tel.vehicle.state, t_s)
                for st in self.streams.values() if st.interval_s is not None]
         return [m for m in out if m is not None]
 
@@ -159,7 +188,7 @@ class Streams:
         """The messages due at sim time t_s (at most one per stream per call)."""
         out: list[Any] = []
         tel = self.telemetry
-        builders = tel._builders
+        builders = self.builders
         state = tel.vehicle.state
         soonest = math.inf
         for stream in self.streams.values():
@@ -441,18 +470,28 @@ class Telemetry:
         return M.MAVLink_altitude_message(_us(t), amsl, amsl, -z, rel, math.nan, max(-z, 0.0))
 
     def _attitude_target(self, s: FlightState, t: float) -> Any:
-        target = self.vehicle.target
+        """The attitude setpoint (the content; when to send it is Streams._attitude_target's):
+        in OFFBOARD the client's attitude or rates setpoint, else the one the position
+        controller (or STABILIZED) flies, level at the heading with zero thrust while idle (as
+        PX4's mc_pos_control publishes it disarmed)."""
+        v = self.vehicle
+        request = v.offboard_request if v.nav_state == Px4Mode.OFFBOARD else None
         rates: tuple[float, ...]
-        if isinstance(target, AttitudeTarget) and target.q_ned_frd is not None:
-            q, mask = target.q_ned_frd, 0b111
-            rates = (0.0, 0.0, float(target.rates_frd_rad_s[2]))
-            thrust = target.thrust_norm
-        elif isinstance(target, AttitudeTarget):
+        if isinstance(request, AttitudeTarget) and request.q_ned_frd is not None:
+            q, mask = request.q_ned_frd, 0b111
+            rates = (0.0, 0.0, float(request.rates_frd_rad_s[2]))
+            thrust = request.thrust_norm
+        elif isinstance(request, AttitudeTarget):
             q, mask = np.array([1.0, 0.0, 0.0, 0.0]), 0b10000000
-            rates = tuple(float(x) for x in target.rates_frd_rad_s)
-            thrust = target.thrust_norm
-        else:  # position modes: report the attitude flown and the thrust commanded
-            q, mask, rates, thrust = s.q_ned_frd, 0b111, (0.0, 0.0, 0.0), s.thrust_norm
+            rates = tuple(float(x) for x in request.rates_frd_rad_s)
+            thrust = request.thrust_norm
+        else:  # the position controller's (or STABILIZED's) attitude setpoint
+            flown = v.core.attitude_setpoint
+            mask, rates = 0b111, (0.0, 0.0, 0.0)
+            if flown is None:  # idle: PX4 asks for level at the heading and no thrust
+                q, thrust = body_z_to_attitude((0.0, 0.0, 1.0), self._attitude_of(s)[3]), 0.0
+            else:
+                q, thrust = flown
         return M.MAVLink_attitude_target_message(
             _ms(t), mask, [float(x) for x in q], rates[0], rates[1], rates[2], float(thrust))
 

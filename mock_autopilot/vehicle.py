@@ -81,6 +81,13 @@ RTL_PHASES: dict[str, str] = {
     "land": "on the ground (COM_DISARM_LAND then disarms)",
 }
 RTL_HOME_RADIUS_M = 1.0  #: RTL: the return leg ends this near home (PX4 lands over home)
+#: the nav_states PX4's position controller flies (mc_pos_control publishes the attitude
+#: setpoint every cycle, armed or not: a disarmed one asks for zero thrust)
+POSITION_CONTROLLED = frozenset({Px4Mode.HOLD, Px4Mode.TAKEOFF, Px4Mode.LAND, Px4Mode.POSCTL,
+                                 Px4Mode.ALTCTL, Px4Mode.MISSION, Px4Mode.RTL})
+#: steps between two attitude setpoints of the position controller (POSITION_LOOP_HZ) and of
+#: STABILIZED's attitude controller (INNER_LOOP_HZ), at 1 ms steps
+POSITION_SP_EVERY_STEPS, STABILIZED_SP_EVERY_STEPS = 20, 4
 FENCE_CHECK_STEPS = 50  #: the geofence is checked at 20 Hz
 #: GF_ACTION -> what a breach does (PX4 geofence_params: 4 terminates, 5 lands)
 GF_ACTIONS = {0: "none", 1: "warning", 2: "Hold", 3: "Return", 4: "terminate", 5: "Land"}
@@ -112,6 +119,9 @@ class Core(Protocol):
 
     @property
     def landed(self) -> bool: ...
+
+    @property
+    def attitude_setpoint(self) -> tuple[tuple[float, float, float, float], float] | None: ...
 
     def step(self, dt_s: float, request: ControlRequest) -> None: ...
 
@@ -169,6 +179,11 @@ class Vehicle:
         self._goto_goal: np.ndarray | None = None  #: DO_REPOSITION: where HOLD goes
         self._goto_speed = math.nan
         self.cruise_m_s = math.nan  #: DO_CHANGE_SPEED (NaN: MPC_XY_CRUISE)
+        #: PX4's vehicle_attitude_setpoint: publications so far and the latest's time; offboard
+        #: attitude setpoints publish as they arrive, the position controller and STABILIZED
+        #: every _att_sp_every steps (0: neither runs)
+        self._att_sp_seq, self._att_sp_t, self._att_sp_every = 0, 0.0, 0
+        self._rates_sp_seq = 0  #: offboard body-rate setpoints published (vehicle_rates_setpoint)
         self._enter(self.nav_state)
 
     # -- queries (telemetry) ----------------------------------------------------------------
@@ -197,6 +212,42 @@ class Vehicle:
     @property
     def setpoint_kind(self) -> SetpointKind | None:
         return self._sp_kind
+
+    @property
+    def attitude_setpoint_seq(self) -> int:
+        """How many attitude setpoints PX4 would have published (vehicle_attitude_setpoint):
+        its ATTITUDE_TARGET stream sends when this changes (streams/ATTITUDE_TARGET.hpp)."""
+        return self._att_sp_seq
+
+    @property
+    def attitude_setpoint_t(self) -> float:
+        """When the latest attitude setpoint was published (sim time)."""
+        return self._att_sp_t
+
+    @property
+    def rates_setpoint_seq(self) -> int:
+        """How many offboard body-rate setpoints were published (vehicle_rates_setpoint)."""
+        return self._rates_sp_seq
+
+    @property
+    def attitude_control_running(self) -> bool:
+        """PX4's attitude controller runs (and publishes rate setpoints all the time): in the
+        position-controlled modes, STABILIZED and OFFBOARD with anything but body rates."""
+        return self._att_sp_every != 0 or (self.nav_state is _OFFBOARD
+                                           and self._sp_kind == "attitude")
+
+    def _att_sp_source(self) -> None:
+        """Who publishes PX4's attitude setpoint in the current nav_state (see
+        attitude_setpoint_seq): the position controller, STABILIZED's attitude controller, or
+        (0) no loop: offboard attitude setpoints as they arrive, or nobody."""
+        nav, kind = self.nav_state, self._sp_kind
+        if nav in POSITION_CONTROLLED or (nav is _OFFBOARD and kind in (
+                "position", "velocity", "acceleration")):
+            self._att_sp_every = POSITION_SP_EVERY_STEPS
+        elif nav == Px4Mode.STABILIZED:
+            self._att_sp_every = STABILIZED_SP_EVERY_STEPS
+        else:
+            self._att_sp_every = 0
 
     @property
     def offboard_request(self) -> AttitudeTarget | PositionTarget | None:
@@ -258,10 +309,21 @@ class Vehicle:
 
     def offboard_setpoint(self, kind: SetpointKind,
                           request: AttitudeTarget | PositionTarget) -> None:
-        """A valid setpoint message: the keep-alive; applied while nav_state is OFFBOARD."""
+        """A valid setpoint message: the keep-alive; applied while nav_state is OFFBOARD. In
+        OFFBOARD an attitude one is published as PX4's attitude setpoint, body rates as its
+        rates setpoint (MavlinkReceiver::handle_message_set_attitude_target)."""
         self._sp_time_s = self.t_s
+        changed = kind != self._sp_kind
         self._sp_kind = kind
         self._sp_request = request
+        if self.nav_state is _OFFBOARD:
+            if kind == "attitude":
+                self._att_sp_seq += 1
+                self._att_sp_t = self.t_s
+            elif kind == "body_rate":
+                self._rates_sp_seq += 1
+            if changed:
+                self._att_sp_source()
 
     def set_mode(self, mode: Px4Mode | None, label: str = "") -> int:
         """DO_SET_MODE / SET_MODE (notes 4.2): any supported mode while disarmed; armed, the
@@ -409,6 +471,10 @@ class Vehicle:
             self._check_fence()
         self._target = target = self._request()
         self.core.step(dt_s, target)
+        every = self._att_sp_every
+        if every and steps % every == 0:  # the loop that publishes the attitude setpoint ran
+            self._att_sp_seq += 1
+            self._att_sp_t = self.t_s
 
     def _auto_disarm(self, landed: bool) -> None:
         if not landed:
@@ -515,6 +581,7 @@ class Vehicle:
             self._leg_phase = ""
         if mode == Px4Mode.RTL:
             self._rtl_phase = ""
+        self._att_sp_source()
         self.core.reset_integrators()
 
     # -- MISSION and RTL (PX4 navigator, simplified: straight legs at MPC_XY_CRUISE) ----------

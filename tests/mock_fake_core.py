@@ -43,6 +43,10 @@ class FakeCore:
     def landed(self) -> bool:
         return self.state.landed
 
+    @property
+    def attitude_setpoint(self) -> tuple[Any, float] | None:
+        return None  # no attitude modelled
+
     def reset_integrators(self) -> None:
         self.resets += 1
 

@@ -290,6 +290,69 @@ def test_rtl_return_altitude_follows_px4s_cone_and_a_negative_delay_loiters() ->
     assert "RTL: completed, loitering" in [t.text for t in v.outbox]
 
 
+def attitude_targets(rig: Rig, seconds: float, setpoint: Any = None, every_ms: int = 20
+                     ) -> list[Any]:
+    """Step the rig's vehicle (1 ms), feed ``setpoint`` every ``every_ms`` and collect the
+    ATTITUDE_TARGET messages its telemetry sends (PX4's default 10 Hz)."""
+    out = []
+    tel = rig.telemetry
+    for i in range(int(round(seconds / 0.001))):
+        if setpoint is not None and i % every_ms == 0:
+            rig.feed(setpoint)
+        rig.vehicle.step(0.001)
+        if rig.vehicle.t_s >= tel.next_due_s:
+            out += [m for m in tel.due(rig.vehicle.t_s) if m.get_type() == "ATTITUDE_TARGET"]
+    return out
+
+
+def test_attitude_target_follows_the_setpoints_updates_at_most_at_its_rate() -> None:
+    """PX4's ATTITUDE_TARGET stream (MavlinkStreamAttitudeTarget::send) sends when the attitude
+    setpoint was published since its last message: offboard attitude setpoints at 5 Hz give
+    5 Hz, at 50 Hz the stream's 10 Hz; stamped with the setpoint's time."""
+    rig = Rig()
+    v = rig.vehicle
+    rig.feed(att(0.6))
+    assert v.set_mode(Px4Mode.OFFBOARD) == ACCEPTED and v.arm(True) == ACCEPTED
+    slow = attitude_targets(rig, 2.0, att(0.6), every_ms=200)
+    assert len(slow) == 10
+    sent_ms = [round(v.t_s * 1000) - 2000 + k * 200 for k in range(10)]
+    got_ms = sorted(m.time_boot_ms for m in slow)  # one per setpoint, at its time (to the ms)
+    assert all(abs(a - b) <= 1 for a, b in zip(got_ms, sent_ms)), (got_ms, sent_ms)
+    fast = attitude_targets(rig, 2.0, att(0.6), every_ms=20)
+    assert len(fast) == 20 and all(m.thrust == pytest.approx(0.6) for m in fast)
+
+
+def test_attitude_target_is_silent_without_an_attitude_setpoint() -> None:
+    """Disarmed in HOLD PX4's position controller still publishes (level at the heading, no
+    thrust): ATTITUDE_TARGET at its rate. Disarmed in OFFBOARD with no setpoint nothing
+    publishes an attitude or rates setpoint: no ATTITUDE_TARGET."""
+    rig = Rig()
+    v = rig.vehicle
+    held = attitude_targets(rig, 1.0)
+    assert len(held) == 10 and all(m.thrust == 0.0 for m in held)
+    assert held[-1].q == pytest.approx([1.0, 0.0, 0.0, 0.0])
+    assert v.set_mode(Px4Mode.OFFBOARD) == ACCEPTED
+    assert attitude_targets(rig, 1.0) == []
+    assert len(attitude_targets(rig, 1.0, att(0.3))) == 10  # the prestream's attitude setpoints
+
+
+def test_attitude_target_with_body_rates_waits_half_a_second_then_resends_the_last() -> None:
+    """Body-rate setpoints publish no attitude setpoint: PX4's stream sends nothing for 500 ms
+    after the last one, then the last attitude setpoint again (its time) at each rates
+    setpoint, at the stream's rate."""
+    rig = Rig()
+    v = rig.vehicle
+    rig.feed(att(0.6))
+    assert v.set_mode(Px4Mode.OFFBOARD) == ACCEPTED and v.arm(True) == ACCEPTED
+    attitude_targets(rig, 1.0, att(0.6))
+    t_att_ms = round(v.attitude_setpoint_t * 1000)
+    rates = att(0.6, mask=128, rates=(0.1, 0.0, 0.0))
+    quiet = attitude_targets(rig, 0.45, rates)
+    assert quiet == []
+    later = attitude_targets(rig, 1.0, rates)
+    assert len(later) in (10, 11) and all(m.time_boot_ms == t_att_ms for m in later)
+
+
 def test_unsupported_modes_are_refused() -> None:
     rig = Rig()
     assert rig.vehicle.set_mode(Px4Mode.STABILIZED) == TEMPORARILY_REJECTED  # needs RC
