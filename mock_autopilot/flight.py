@@ -11,12 +11,14 @@ INTERFACE CONTRACT (implemented by this module; used by mock_autopilot.vehicle/r
     core.state -> FlightState                                  # latest estimate + sensors
     core.plant, core.world                                     # the truth, the environment
     core.landed, core.t_s                                      # cheap per-step reads
+    core.attitude_setpoint                                     # (q, thrust) flown, or None
     core.last_ground_contact_s                                 # NaN: airborne since placed
     core.hover_thrust_norm                                     # MPC_THR_HOVER's natural value
     core.gains = FlightGains(...)                              # PX4 parameters, changeable
     core.disturbance = quadmodel.Disturbance(...)              # wind / force, changeable
     core.reset_integrators(); core.set_pose(pos_ned_m, yaw_rad, vel_ned_m_s)
-Helpers: hold_target / takeoff_target / land_target (the mode controllers' PositionTargets),
+Helpers: hold_target / takeoff_target / land_target / altitude_hold_target (the mode
+controllers' PositionTargets), stabilized_target (STABILIZED's AttitudeTarget),
 hover_thrust_norm(vehicle), mock_plant_params(vehicle, ...), yaw_of(q).
 
 ControlRequest is one of:
@@ -227,16 +229,49 @@ def takeoff_target(state: FlightState, alt_m: float, gains: FlightGains = Flight
                           climb_rate_max_m_s=gains.mpc_tko_speed_m_s)
 
 
+def altitude_hold_target(state: FlightState, gains: FlightGains = FlightGains()) -> PositionTarget:
+    """ALTCTL with the sticks centred (PX4 FlightTaskManualAltitude without manual control
+    input): the altitude held where the vertical speed brings it to rest, no horizontal
+    position or velocity control (zero horizontal acceleration: level), the heading kept."""
+    pos = np.asarray(state.pos_ned_m, dtype=float)
+    vel = np.asarray(state.vel_ned_m_s, dtype=float)
+    z = float(pos[2]) if state.landed else float(pos[2] + vel[2] / gains.mpc_z_p)
+    return PositionTarget(np.array([math.nan, math.nan, z]), _nan3(),
+                          np.array([0.0, 0.0, math.nan]), yaw_of(state.q_ned_frd), math.nan)
+
+
+def stabilized_target(state: FlightState, gains: FlightGains = FlightGains()) -> AttitudeTarget:
+    """STABILIZED with the sticks centred (PX4 mc_att_control generate_attitude_setpoint, no
+    manual control input): level at the heading held, the centred throttle stick's thrust
+    (throttle_curve: MPC_THR_HOVER)."""
+    return AttitudeTarget(np.array(body_z_to_attitude((0.0, 0.0, 1.0), yaw_of(state.q_ned_frd))),
+                          np.zeros(3), gains.mpc_thr_hover)
+
+
+def land_speed_m_s(height_m: float, gains: FlightGains, alt1_m: float, alt2_m: float) -> float:
+    """PX4's auto-land descent speed (FlightTaskAuto::_prepareLandSetpoints): math::interpolate
+    of the height above ground between MPC_LAND_ALT2 (MPC_LAND_SPEED at and below it) and
+    MPC_LAND_ALT1 (MPC_Z_VEL_MAX_DN above it), linear between the two."""
+    low, high = gains.mpc_land_speed_m_s, gains.mpc_z_vel_max_dn_m_s
+    if height_m <= alt2_m:
+        return low
+    if height_m > alt1_m:
+        return high
+    return low + (high - low) * (height_m - alt2_m) / (alt1_m - alt2_m)
+
+
 def land_target(state: FlightState, gains: FlightGains = FlightGains(),
-                over_ne_m: tuple[float, float] | None = None) -> PositionTarget:
-    """LAND: descend at MPC_LAND_SPEED over the current position (or over_ne_m: RTL lands at
+                over_ne_m: tuple[float, float] | None = None,
+                speed_m_s: float | None = None) -> PositionTarget:
+    """LAND: descend at ``speed_m_s`` (None: MPC_LAND_SPEED; the vehicle gives
+    land_speed_m_s of its height) over the current position (or over_ne_m: RTL lands at
     home), keeping the heading."""
     pos = np.asarray(state.pos_ned_m, dtype=float)
     north, east = (float(pos[0]), float(pos[1])) if over_ne_m is None else over_ne_m
+    speed = gains.mpc_land_speed_m_s if speed_m_s is None else speed_m_s
     return PositionTarget(np.array([north, east, math.nan]),
-                          np.array([math.nan, math.nan, gains.mpc_land_speed_m_s]), _nan3(),
-                          yaw_of(state.q_ned_frd), math.nan,
-                          descent_rate_max_m_s=gains.mpc_land_speed_m_s)
+                          np.array([math.nan, math.nan, speed]), _nan3(),
+                          yaw_of(state.q_ned_frd), math.nan, descent_rate_max_m_s=speed)
 
 
 # --- setpoint parsing -------------------------------------------------------------------------
@@ -423,6 +458,15 @@ class FlightCore:
     def landed(self) -> bool:
         """The land detector's verdict (cheap; FlightState.landed is the same)."""
         return self._land.landed.state
+
+    @property
+    def attitude_setpoint(self) -> tuple[Quat, float] | None:
+        """(q_ned_frd, collective thrust) the attitude loop flies now: the position
+        controller's output or an attitude request's; None when idle or in rates mode."""
+        sp = self._att_sp
+        if self._idle or sp is None or sp.q is None:
+            return None
+        return sp.q, sp.thrust
 
     @property
     def plant(self) -> Plant:

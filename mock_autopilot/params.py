@@ -63,9 +63,12 @@ PARAMS: tuple[ParamDef, ...] = tuple(sorted((
     _r("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s",
        "Auto-disarm if no takeoff within this time after arming (<= 0 disables)"),
     _i("COM_DL_LOSS_T", 10, 5, 300, "s", "Data link loss time-out (stored; not emulated)"),
+    _r("COM_FAIL_ACT_T", 5.0, 0.0, 25.0, "s",
+       "Hold this long before a failsafe action (stored: PX4 gives it no offboard-loss "
+       "fallback, and the mock emulates no other delayed failsafe)"),
     _i("COM_OBL_RC_ACT", 0, 0, 7, "",
        "Offboard loss action: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold, "
-       "6 Terminate, 7 Disarm (no RC: 0-2 fall back to Hold, 3 to Land)"),
+       "6 Terminate (flown as a disarm), 7 Disarm; 0-2 without RC too (sticks centred)"),
     _r("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "Offboard signal loss time-out"),
     _i("GF_ACTION", 2, 0, 5, "", "Geofence breach action: 0 none, 1 warn, 2 Hold, 3 Return, "
        "4 terminate, 5 Land"),
@@ -94,6 +97,9 @@ PARAMS: tuple[ParamDef, ...] = tuple(sorted((
     _r("MC_YAW_WEIGHT", 0.4, 0.0, 1.0, "", "Yaw weight in the attitude error"),
     _r("MC_YR_INT_LIM", 0.3, 0.0, 1.0, "", "Yaw rate integrator limit"),
     _r("MIS_TAKEOFF_ALT", 2.5, 0.0, 100.0, "m", "Takeoff altitude above home"),
+    _r("MPC_LAND_ALT1", 10.0, 0.0, 122.0, "m",
+       "Auto landing: above this height MPC_Z_VEL_MAX_DN, below it slowing down"),
+    _r("MPC_LAND_ALT2", 5.0, 0.0, 122.0, "m", "Auto landing: below this height MPC_LAND_SPEED"),
     _r("MPC_LAND_SPEED", 0.7, 0.1, 5.0, "m/s", "Landing descent speed"),
     _r("MPC_MANTHR_MIN", 0.08, 0.0, 1.0, "", "Min collective thrust in stabilized flight"),
     _r("MPC_THR_HOVER", 0.5, 0.1, 0.8, "",
@@ -118,6 +124,14 @@ PARAMS: tuple[ParamDef, ...] = tuple(sorted((
     _i("NAV_DLL_ACT", 0, 0, 6, "", "Data link loss action (stored; not emulated)"),
     _r("NAV_ACC_RAD", 10.0, 0.05, 200.0, "m", "Default waypoint acceptance radius"),
     _r("NAV_MC_ALT_RAD", 0.8, 0.05, 200.0, "m", "Waypoint altitude acceptance"),
+    _i("RTL_CONE_ANG", 45, 0, 90, "deg",
+       "Half-angle of the return altitude cone within RTL_MIN_DIST (0: no cone)"),
+    _r("RTL_DESCEND_ALT", 30.0, 2.0, 100.0, "m",
+       "Return: descend to this height above home before landing"),
+    _r("RTL_LAND_DELAY", 0.0, -1.0, 300.0, "s",
+       "Return: wait this long at RTL_DESCEND_ALT before landing (-1: loiter, no landing)"),
+    _r("RTL_MIN_DIST", 10.0, 0.5, 100.0, "m",
+       "Return: within this distance of home the return altitude follows RTL_CONE_ANG"),
     _r("RTL_RETURN_ALT", 60.0, 0.0, 150.0, "m", "Return altitude above home"),
 ), key=lambda d: d.name))
 
