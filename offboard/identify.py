@@ -48,6 +48,9 @@ MIN_EXCITED_S = 5.0
 MIN_USABLE_S = 5.0  #: of samples an axis's fit needs
 MAX_LAG = 2000  #: autocorrelation lags the confidence intervals look at
 MAX_GAP = 2.5  #: samples of the median interval: a longer gap is a fade, not data
+#: the longest setpoint gap over which the last setpoint is taken to hold: PX4's COM_OF_LOSS_T
+#: default (the autopilot flies the last setpoint it had until then)
+SETPOINT_HOLD_S = 1.0
 LINEAR_ERROR_RAD = math.radians(20.0)
 LINEAR_PAD_S = 2.0
 WINDOW_S = 0.5  #: the thrust and drag fits' averaging window
@@ -75,6 +78,9 @@ class Series:
     euler_rate_rad_s: FloatArray | None = None
     #: (N,) samples with data on both sides (not across a radio fade); None: all
     valid: NDArray[np.bool_] | None = None
+    #: (N,) for the thrust's window averages: the estimate as in ``valid``, the setpoint across
+    #: a gap up to SETPOINT_HOLD_S (held); None: ``valid``
+    valid_windows: NDArray[np.bool_] | None = None
 
 
 @dataclass(frozen=True)
@@ -148,6 +154,8 @@ def airborne_series(data: Any) -> list[Series]:
         return []
     dt_s = float(np.median(np.diff(t)))
     sp_dt_s = float(np.median(np.diff(data.sp_t_s))) if len(data.sp_t_s) > 1 else math.inf
+    sp_t, sp_tilt, sp_thrust = held_across_gaps(data.sp_t_s, tilt_setpoint(data),
+                                                np.asarray(data.sp_thrust_norm, dtype=float))
     # an estimator reset (a jump of the estimate) ends a span: the next one starts after it
     air[np.clip(np.searchsorted(t, getattr(data, "reset_t_s", np.empty(0))), 0, len(t) - 1)] = False
     out = []
@@ -158,10 +166,30 @@ def airborne_series(data: Any) -> list[Series]:
             continue
         grid = np.arange(t0, t1, dt_s)
         x = np.column_stack([np.interp(grid, t, data.x[:, k]) for k in range(S.N_STATES)])
-        valid = covered(grid, t, dt_s) & covered(grid, data.sp_t_s, sp_dt_s)
-        out.append(Series(data.path, grid, x, data.sp_t_s, tilt_setpoint(data),
-                          data.sp_thrust_norm, euler_rates(x), valid))
+        estimate = covered(grid, t, dt_s)
+        valid = estimate & covered(grid, data.sp_t_s, sp_dt_s)
+        windows = estimate & covered(grid, data.sp_t_s, SETPOINT_HOLD_S / MAX_GAP)
+        out.append(Series(data.path, grid, x, sp_t, sp_tilt, sp_thrust, euler_rates(x), valid,
+                          windows))
     return out
+
+
+def held_across_gaps(sp_t_s: FloatArray, *values: FloatArray) -> tuple[FloatArray, ...]:
+    """The setpoints with each held through a gap of more than MAX_GAP of their median
+    interval: a copy one interval before the next. PX4 sends ATTITUDE_TARGET only when a new
+    setpoint comes, so such a gap is a fade: on the uplink the autopilot flew the last setpoint
+    it had, and the simulated responses are fed that, not a ramp to the next. (A fade of the
+    downlink alone hides setpoints that did arrive: the samples of any gap are left out of the
+    attitude fits by ``valid``; the thrust's window averages take gaps up to SETPOINT_HOLD_S.)"""
+    t = np.asarray(sp_t_s, dtype=float)
+    if len(t) < 3:
+        return (t, *values)
+    dt = float(np.median(np.diff(t)))
+    at = np.flatnonzero(np.diff(t) > MAX_GAP * dt) + 1
+    if not len(at):
+        return (t, *values)
+    return (np.insert(t, at, t[at] - dt),
+            *(np.insert(np.asarray(v), at, np.asarray(v)[at - 1], axis=0) for v in values))
 
 
 def covered(grid: FloatArray, t_s: FloatArray, dt_s: float) -> NDArray[np.bool_]:
@@ -415,8 +443,9 @@ def _windows(s: Series, delay_s: float, gravity_m_s2: float) -> tuple[FloatArray
     xm = np.add.reduceat(per_sample[:k * n], idx, axis=0) / n
     acc = (v[idx + n] - v[idx]) / (s.t_s[idx + n] - s.t_s[idx])[:, None]
     y = acc + np.array([0.0, 0.0, gravity_m_s2])
-    if s.valid is not None:  # a window that spans a radio fade is not data
-        ok = (np.add.reduceat((~s.valid[:k * n]).astype(int), idx) == 0) & s.valid[idx + n]
+    valid = s.valid if s.valid_windows is None else s.valid_windows
+    if valid is not None:  # a window that spans a radio fade is not data
+        ok = (np.add.reduceat((~valid[:k * n]).astype(int), idx) == 0) & valid[idx + n]
         xm, y, idx = xm[ok], y[ok], idx[ok]
     return xm.reshape(-1, 7), y.reshape(-1), s.t_s[idx + n // 2]
 
