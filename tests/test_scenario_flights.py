@@ -16,17 +16,20 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 #: scenario -> (rmse_m bound, max_error_m bound, |z ss error| bound): about 2.5 times what these
-#: flights measure (lockstepped, the same on any machine at any load; helix 25 s, seed 0):
-#: calm 0.0028 / 0.0069 / 0.0002, battery-sag 0.0123 / 0.0142 / 0.0112, motor-degraded
-#: 0.0433 / 0.1571 / 0.0029, ekf-reset 0.0257 / 0.0724 / 0.0166, gusty 0.334 / 0.748 / 0.030,
-#: field-gps 0.422 / 0.967 / 0.111 (a z figure below 0.4 mm is bounded at 1 mm)
+#: flights measure (lockstepped, the same on any machine at any load; helix 25 s, seed 0), on
+#: the world whose turbulence follows its mean wind and whose estimate is the filter's:
+#: calm 0.0028 / 0.0069 / 0.0002, battery-sag 0.0149 / 0.0169 / 0.0131, motor-degraded
+#: 0.0433 / 0.1571 / 0.0029, ekf-reset 0.0194 / 0.0442 / 0.0038, gusty 0.124 / 0.282 / 0.012,
+#: field-gps 0.077 / 0.141 / 0.0053 (a z figure below 0.4 mm is bounded at 1 mm; battery-sag's
+#: bounds were set at 2.5 times its old figures and still hold, at 2 times). storm is not here:
+#: the LQI loses it (tests/test_scenario_flights.py::test_storm_ends_safely, docs/mock_autopilot.md)
 BOUNDS = {
     "calm": (0.007, 0.018, 0.001),
     "battery-sag": (0.03, 0.036, 0.027),
     "motor-degraded": (0.11, 0.39, 0.0072),
-    "ekf-reset": (0.065, 0.18, 0.042),
-    "gusty": (0.84, 1.9, 0.075),
-    "field-gps": (1.07, 2.45, 0.2),
+    "ekf-reset": (0.049, 0.11, 0.0095),
+    "gusty": (0.31, 0.70, 0.031),
+    "field-gps": (0.19, 0.35, 0.013),
 }
 
 
@@ -60,6 +63,22 @@ def test_lqi_flies_every_shipped_scenario(tmp_path: Path, scenario: str) -> None
         assert jumps[0] == pytest.approx([-0.5, 0.8, -0.2], abs=0.05)  # NED (0.8, -0.5, 0.2)
         # one sample of rtk heading noise (0.5 deg) rides on the measured jump
         assert s["estimator_resets"][1]["jump_psi_rad"] == pytest.approx(-0.15, abs=0.03)
+
+
+@pytest.mark.slow
+def test_storm_ends_safely(tmp_path: Path) -> None:
+    """storm (W20 15.4 m/s, moderate turbulence): holding the helix needs more tilt than the
+    app's 35 deg limit, so the LQI loses the track; the app says so, ends the flight and lands
+    the vehicle, before the error runs away (the 5 m tracking-loss guard)."""
+    summary = tmp_path / "s.json"
+    proc = run("offboard", ["--scenario", "storm", "--traj", "helix", "--duration", "25",
+                            "--speed", "max", "--seed", "0", "--summary", str(summary),
+                            "--log", str(tmp_path / "log"), "--no-plot"])
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    s = json.loads(summary.read_text())
+    assert not s["ok"] and s["reason"].startswith("tracking lost: position error")
+    assert s["landed"] and s["max_error_m"] < 5.5
+    assert "flight failed: tracking lost" in proc.stderr
 
 
 def test_the_mock_refuses_a_bad_scenario_naming_the_field(tmp_path: Path) -> None:
