@@ -15,21 +15,24 @@ turbulence_sigma_m_s = { dist = "loguniform", low = 0.1, high = 1.5 }
 link_latency_s = 0.05
 ```
 
-Case i draws parameter k (its place in DISPERSIONS) from ``numpy.random.default_rng([seed, i,
-k])``: a case is the same whatever engine, chunking or order flies it, and adding or removing a
-dispersion leaves the other parameters' draws as they were.
+Case i draws each parameter from a stream of its own, keyed by the parameter's name (stream: the
+campaign's seed, the CRC-32 of the name and i, as a numpy SeedSequence's spawn key): a case is
+the same whatever engine, chunking or order flies it, and adding or removing a dispersion, here
+or in a campaign file, leaves the other parameters' draws as they were. The case's world and
+the MAVLink validation's choice draw from streams of their own names.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import tomllib
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy import stats
 
 from campaign.inprocess import CONTROLLER_KINDS
 from quadmodel.tomlcheck import Kind, check_keys, check_table, is_finite
@@ -52,6 +55,19 @@ DISPERSIONS: dict[str, tuple[str, tuple[float, float]]] = {
     "hover_thrust_error": ("relative error of the app's hover thrust", (-0.5, 0.5)),
 }
 DISTRIBUTIONS = ("uniform", "normal", "loguniform")
+#: the streams a campaign draws from besides its parameters': the wind's direction, each case's
+#: world (turbulence, estimate noise) and the cases the MAVLink validation picks
+STREAMS = ("wind_direction_rad", "world", "validation")
+
+
+def seed_sequence(seed: int, name: str, i: int) -> np.random.SeedSequence:
+    """Stream ``name`` of case i (or of the validation's draw i): the campaign's seed, spawned by
+    the CRC-32 of the name and by i. A stream depends on nothing else drawn."""
+    return np.random.SeedSequence(seed, spawn_key=(zlib.crc32(name.encode("utf-8")), i))
+
+
+def stream(seed: int, name: str, i: int) -> np.random.Generator:
+    return np.random.default_rng(seed_sequence(seed, name, i))
 
 
 class CampaignError(ValueError):
@@ -61,7 +77,7 @@ class CampaignError(ValueError):
 @dataclass(frozen=True, slots=True)
 class Dispersion:
     """One parameter's distribution: uniform/loguniform on [low, high], or normal(mean, std)
-    truncated to [low, high] (redrawn until inside); ``fixed`` when it is a number."""
+    truncated to [low, high] (drawn by its inverse CDF); ``fixed`` when it is a number."""
 
     name: str
     dist: str
@@ -77,11 +93,8 @@ class Dispersion:
             return float(rng.uniform(self.low, self.high))
         if self.dist == "loguniform":
             return float(math.exp(rng.uniform(math.log(self.low), math.log(self.high))))
-        for _ in range(1000):  # truncated normal by rejection (bounds checked to be reachable)
-            v = float(rng.normal(self.mean, self.std))
-            if self.low <= v <= self.high:
-                return v
-        return float(min(max(self.mean, self.low), self.high))
+        a, b = (self.low - self.mean) / self.std, (self.high - self.mean) / self.std
+        return float(stats.truncnorm.ppf(rng.random(), a, b, loc=self.mean, scale=self.std))
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,22 +114,20 @@ class CampaignConfig:
     def case_params(self, i: int) -> dict[str, float]:
         """The parameters of case i (every dispersion; nominal values for the rest)."""
         out = {name: NOMINAL[name] for name in DISPERSIONS}
-        for k, name in enumerate(DISPERSIONS):  # each parameter from a stream of its own
-            if name in self.dispersions:
-                out[name] = self.dispersions[name].sample(np.random.default_rng(
-                    [self.seed, i, k]))
-        out["wind_direction_rad"] = float(np.random.default_rng(
-            [self.seed, i, len(DISPERSIONS)]).uniform(-math.pi, math.pi))
+        for name, d in self.dispersions.items():  # each parameter from a stream of its own
+            out[name] = d.sample(stream(self.seed, name, i))
+        out["wind_direction_rad"] = float(stream(self.seed, "wind_direction_rad", i).uniform(
+            -math.pi, math.pi))
         return out
 
-    def fingerprint(self) -> str:
-        """What a case's results depend on (a rerun may add to DIR only if this matches)."""
-        d = {"controllers": self.controllers, "trajectory": self.trajectory,
-             "duration_s": self.duration_s, "seed": self.seed, "n": self.n,
-             "control_rate_hz": self.control_rate_hz, "chunk": self.chunk,
-             "dispersions": {k: (v.dist, v.low, v.high, v.mean, v.std)
-                             for k, v in sorted(self.dispersions.items())}}
-        return json.dumps(d, sort_keys=True)
+    def fingerprint(self) -> dict[str, Any]:
+        """What a case's results depend on in the config (a rerun may add to DIR only if this
+        matches; the code's part is the engine's), as JSON data."""
+        return {"controllers": list(self.controllers), "trajectory": self.trajectory,
+                "duration_s": self.duration_s, "seed": self.seed, "n": self.n,
+                "control_rate_hz": self.control_rate_hz, "chunk": self.chunk,
+                "dispersions": {k: [v.dist, v.low, v.high, v.mean, v.std]
+                                for k, v in sorted(self.dispersions.items())}}
 
 
 NOMINAL: dict[str, float] = {

@@ -20,10 +20,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from campaign.cases import fly_many
-from campaign.config import CampaignConfig
+from campaign.config import CampaignConfig, seed_sequence
 
 CASES_FILE = "cases.jsonl"
 CONFIG_FILE = "campaign.json"
@@ -34,8 +32,9 @@ class ResumeError(RuntimeError):
 
 
 def case_seed(cfg: CampaignConfig, i: int) -> int:
-    """The seed of case i's world (wind, estimate), independent of its parameter draws."""
-    return int(np.random.SeedSequence([cfg.seed, i, 1_000_001]).generate_state(1)[0])
+    """The seed of case i's world (wind, estimate): its stream "world", independent of its
+    parameter draws."""
+    return int(seed_sequence(cfg.seed, "world", i).generate_state(1)[0])
 
 
 def run_chunk(cfg: CampaignConfig, case_ids: list[int], controller: str | None = None
@@ -95,10 +94,11 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
         cfg = replace(cfg, n=n)
     out.mkdir(parents=True, exist_ok=True)
     stamp = out / CONFIG_FILE
-    if stamp.exists() and stamp.read_text("utf-8").strip() != cfg.fingerprint():
+    fingerprint = json.dumps(cfg.fingerprint(), sort_keys=True)
+    if stamp.exists() and stamp.read_text("utf-8").strip() != fingerprint:
         raise ResumeError(f"{out} holds the results of another campaign (its {CONFIG_FILE} "
                           "differs from this config): give a new --out")
-    stamp.write_text(cfg.fingerprint() + "\n", "utf-8")
+    stamp.write_text(fingerprint + "\n", "utf-8")
     path = out / CASES_FILE
     done = read_done(path)
     n_cases = cfg.n

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from campaign.cases import case_config
-from campaign.config import CampaignConfig
+from campaign.config import CampaignConfig, stream
 from campaign.engine import case_seed
 from mavio import open_endpoint
 from mavio.impair import ImpairmentParams
@@ -62,7 +62,7 @@ def validate(cfg: CampaignConfig, cases: list[dict[str, Any]], k: int,
              seed: int = 0) -> dict[str, Any]:
     """Fly k seeded-random cases (each with every controller) over MAVLink; the agreement."""
     ids = sorted({r["case"] for r in cases})
-    pick = sorted(np.random.default_rng([cfg.seed, seed, 2]).choice(
+    pick = sorted(stream(cfg.seed, "validation", seed).choice(
         ids, size=min(k, len(ids)), replace=False).tolist())
     by_key = {(r["case"], r["controller"]): r for r in cases}
     rows = []

@@ -77,6 +77,52 @@ def test_dispersions_sample_what_the_config_says() -> None:
     assert cfg.case_params(17) != cfg.case_params(18)
 
 
+def test_a_truncated_normal_puts_no_mass_on_its_bounds() -> None:
+    """Bounds that cut deep (the mean 3 std above high): drawn by the inverse CDF, no draw sits
+    on a bound (redrawing 1000 times and then clipping put 26 % there) and the draws are
+    scipy's truncated normal."""
+    import tomllib
+    from scipy import stats
+    data = tomllib.loads(SMALL.format(n=2000, duration=3.0))
+    data["dispersion"] = {"hover_thrust_error": {"dist": "normal", "mean": 0.45, "std": 0.05,
+                                                 "low": 0.1, "high": 0.3}}
+    cfg = parse_campaign(data, "test")
+    h = np.array([cfg.case_params(i)["hover_thrust_error"] for i in range(2000)])
+    assert h.min() > 0.1 and h.max() < 0.3
+    assert np.count_nonzero(h == 0.3) == 0 and len(np.unique(h)) == len(h)
+    ref = stats.truncnorm((0.1 - 0.45) / 0.05, (0.3 - 0.45) / 0.05, loc=0.45, scale=0.05)
+    assert stats.kstest(h, ref.cdf).pvalue > 0.01
+    assert h.mean() == pytest.approx(ref.mean(), abs=0.002)  # 0.2866: most of it near high
+
+
+def test_streams_are_keyed_by_name_not_position(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A parameter added to the code, ahead of the others, leaves their draws (and the wind's
+    direction) as they were; the world's and the validation's streams are none of a case's."""
+    import tomllib
+    import zlib
+
+    import campaign.config as cc
+    cfg = parse_campaign(tomllib.loads(SMALL.format(n=20, duration=3.0)), "test")
+    before = [cfg.case_params(i) for i in range(20)]
+    names = [*cc.DISPERSIONS, *cc.STREAMS]
+    monkeypatch.setattr(cc, "DISPERSIONS", {"added_s": ("a new parameter", (0.0, 1.0)),
+                                            **cc.DISPERSIONS})
+    monkeypatch.setattr(cc, "NOMINAL", {"added_s": 0.5, **cc.NOMINAL})
+    data = tomllib.loads(SMALL.format(n=20, duration=3.0))
+    data["dispersion"] = {"added_s": {"dist": "uniform", "low": 0.0, "high": 1.0},
+                          **data["dispersion"]}
+    more = parse_campaign(data, "test")
+    after = [more.case_params(i) for i in range(20)]
+    for a, b in zip(before, after):
+        assert {k: b[k] for k in a} == a
+    assert len({b["added_s"] for b in after}) == 20
+    assert len({zlib.crc32(x.encode()) for x in names}) == len(names)  # distinct spawn keys
+    seen = {tuple(cc.seed_sequence(7, x, i).generate_state(2)) for x in names[:-1]
+            for i in range(20)}
+    assert not seen & {tuple(cc.seed_sequence(7, "validation", k).generate_state(2))
+                       for k in range(20)}
+
+
 def test_a_chunk_flies_the_single_vehicle_case(tmp_path: Path) -> None:
     import tomllib
     cfg = parse_campaign(tomllib.loads(SMALL.format(n=2, duration=3.0)), "test")
