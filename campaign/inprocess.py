@@ -36,6 +36,9 @@ from quadmodel.params import AeroParams, VehicleFile, VehicleParams
 from trajectories import Trajectory
 
 CONTROLLER_KINDS = ("lqi", "lqr", "position")
+#: a case fails when its true position error passes this (the app's "tracking lost",
+#: offboard.app.FlightConfig.max_error_m, which the app judges on its estimate)
+MAX_ERROR_M = 5.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,7 +55,7 @@ class CaseConfig:
     delay_s: float = 0.0  #: the link's round trip, as whole control periods
     mass_scale: float = 1.0  #: the plant's mass over the file's
     hover_thrust: float | None = None  #: the app's value; None: the plant's true one
-    max_error_m: float = 5.0
+    max_error_m: float = MAX_ERROR_M
     plant_vehicle: VehicleParams | None = None  #: None: the file's (then mass-scaled)
     plant_aero: AeroParams | None = None  #: None: the file's
     autopilot_params: Mapping[str, object] = field(default_factory=dict)  #: PX4 parameters

@@ -209,9 +209,12 @@ def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
     fresh = run_cases(cfg, tmp_path / "fresh", workers=2)
     results = json.loads((out / "results.json").read_text())
     assert metrics(results["cases"]) == metrics(fresh)
-    assert set(results["controllers"]["lqi"]) >= {"success_rate", "rmse_m", "max_error_m",
-                                                  "failures"}
-    assert set(results["controllers"]["lqi"]["rmse_m"]) == {"p50", "p95", "p99"}
+    lqi = results["controllers"]["lqi"]
+    assert set(lqi) >= {"success_rate", "success_rate_ci95", "rmse_m", "max_error_m",
+                        "rmse_est_m", "undetected_failures", "failures"}
+    assert set(lqi["rmse_m"]) == {"p50", "p50_ci95", "p95", "p95_ci95", "p95_note", "p99",
+                                  "p99_ci95", "p99_note"}  # 8 cases resolve the p50 only
+    assert set(results["paired"]) == {"lqi_vs_position"}
     for other in (args + ["--chunk", "3"], args + ["--n", "6"]):  # other blocks: refused
         again = subprocess.run(other, capture_output=True, text=True, env=env, cwd=ROOT,
                                timeout=60)
@@ -219,6 +222,120 @@ def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
     config.write_text(config.read_text().replace("seed = 7", "seed = 8"))
     again = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
     assert again.returncode == 2 and "another campaign" in again.stderr
+
+
+def test_rates_and_percentiles_carry_scipys_intervals() -> None:
+    from scipy import stats
+
+    from campaign.stats import percentiles, rate_ci
+    for k, n in ((7, 8), (996, 1000), (0, 20), (20, 20)):
+        ci = stats.binomtest(k, n).proportion_ci(0.95, method="wilson")
+        assert rate_ci(k, n) == [ci.low, ci.high]
+    assert rate_ci(0, 0) is None
+    x = np.random.default_rng(3).permutation(np.arange(1.0, 101.0))
+    p = percentiles(list(x))
+    assert p["p50"] == 51.0 and p["p50_ci95"] == [40.0, 61.0]  # the 40th and 61st of 100
+    assert p["p95"] == 96.0 and p["p95_ci95"] == [90.0, 100.0]
+    # x(l) <= the quantile <= x(u) holds when l <= B < u cases lie below it, B ~ Bin(n, q)
+    for (lo, hi), q in (((40, 61), 0.5), ((90, 100), 0.95)):
+        assert stats.binom.cdf(hi - 1, 100, q) - stats.binom.cdf(lo - 1, 100, q) >= 0.95
+    for q in (50, 95):
+        ci = stats.quantile_test(x, p=q / 100).confidence_interval(0.95)
+        assert p[f"p{q}_ci95"] == [ci.low, ci.high]
+    assert p["p99"] is None and p["p99_ci95"] is None and p["p99_note"].startswith(
+        "n too small")
+    # failures count as worse than any success: a percentile or bound on them is null
+    y = list(np.arange(1.0, 395.0)) + [None] * 6
+    p = percentiles(y)
+    assert p["p50"] == 201.0 and "p50_note" not in p
+    assert p["p99"] is None and p["p99_note"] == "failed" and p["p99_ci95"][1] is None
+    assert p["p99_ci95"][0] == stats.quantile_test(np.r_[np.arange(1.0, 395.0), [np.inf] * 6],
+                                                   p=0.99).confidence_interval().low < 395
+
+
+def test_a_percentile_that_n_cannot_resolve_has_no_value() -> None:
+    """With 8 cases the p95 and p99 would be the worst case: not resolved, no number."""
+    from campaign.stats import cases_needed, percentiles
+    p = percentiles([0.3, 0.1, 0.5, 0.2, 0.8, 0.4, 0.6, 0.7])
+    assert p["p50"] == 0.5 and p["p50_ci95"] == [0.1, 0.8]  # min and max: 99.2 %
+    for q in (95, 99):
+        assert p[f"p{q}"] is None and p[f"p{q}_ci95"] is None
+        assert p[f"p{q}_note"] == f"n too small (needs n >= {cases_needed(q)})"
+    assert (cases_needed(50), cases_needed(95), cases_needed(99)) == (6, 72, 368)
+    assert percentiles([0.1] * 71)["p95"] is None and percentiles([0.1] * 72)["p95"] == 0.1
+    assert percentiles([])["p50"] is None
+
+
+def _row(case: int, controller: str, rmse: float | None, ok: bool = True,
+         est_max: float = 0.5) -> dict:
+    return {"case": case, "controller": controller, "ok": ok,
+            "reason": "flight complete" if ok else "tracking lost", "params": {},
+            "rmse_m": rmse, "max_error_m": None if rmse is None else 2 * rmse,
+            "rmse_est_m": 0.5 * est_max, "max_error_est_m": est_max}
+
+
+def test_paired_statistics_of_a_controller_always_10_percent_better() -> None:
+    from scipy import stats
+
+    from campaign.stats import paired, rate_ci
+    b = np.random.default_rng(5).uniform(0.2, 2.0, 60)
+    rows_b = {i: _row(i, "b", float(v)) for i, v in enumerate(b)}
+    rows_a = {i: _row(i, "a", 0.9 * float(v)) for i, v in enumerate(b)}
+    p = paired("a", "b", rows_a, rows_b, np.random.default_rng(0))
+    assert p["cases"] == 60 and p["rmse_ratio"]["cases"] == 60
+    assert p["rmse_ratio"]["median"] == pytest.approx(0.9)
+    assert p["rmse_ratio"]["median_ci95"] == pytest.approx([0.9, 0.9])
+    assert p["wins"]["a"]["share"] == 1.0 and p["wins"]["b"]["share"] == 0.0
+    assert p["wins"]["a"]["share_ci95"] == rate_ci(60, 60)
+    w = stats.wilcoxon(0.9 * b, b)
+    assert p["wilcoxon"]["p_value"] == pytest.approx(w.pvalue) and w.pvalue < 1e-6
+    assert p["mcnemar"] == {"a_only_failed": 0, "b_only_failed": 0, "both_failed": 0,
+                            "p_value": 1.0}
+    # failures: b fails 5 cases a finishes, a fails 1, both fail 1 (a win each way, a tie)
+    for i in range(5):
+        rows_b[i] = _row(i, "b", None, ok=False)
+    rows_a[5], rows_a[6], rows_b[6] = (_row(5, "a", None, ok=False),
+                                      _row(6, "a", None, ok=False), _row(6, "b", None, ok=False))
+    del rows_b[59]  # a case b did not fly (an engine error): no pair
+    p = paired("a", "b", rows_a, rows_b, np.random.default_rng(0))
+    assert p["cases"] == 59 and p["rmse_ratio"]["cases"] == 52
+    assert p["mcnemar"] == {"a_only_failed": 1, "b_only_failed": 5, "both_failed": 1,
+                            "p_value": stats.binomtest(1, 6).pvalue}
+    assert p["wins"]["a"]["count"] == 57 and p["wins"]["b"]["count"] == 1
+    assert p["wins"]["ties"] == 1
+    # the bootstrap's interval is scipy's percentile bootstrap of the median
+    r = np.random.default_rng(1).lognormal(0.0, 0.3, 40)
+    rows_a = {i: _row(i, "a", float(v)) for i, v in enumerate(r)}
+    rows_b = {i: _row(i, "b", 1.0) for i in range(40)}
+    got = paired("a", "b", rows_a, rows_b, np.random.default_rng(2))["rmse_ratio"]
+    ci = stats.bootstrap((r,), np.median, method="percentile", n_resamples=9999,
+                         rng=np.random.default_rng(2)).confidence_interval
+    assert got["median_ci95"] == pytest.approx([ci.low, ci.high])
+    assert got["median_ci95"][0] < np.median(r) < got["median_ci95"][1]
+
+
+def test_undetected_failures_and_the_estimates_view(tmp_path: Path) -> None:
+    """The truth failed while the estimate stayed within the app's 5 m: undetected; engine
+    errors are in no rate or percentile."""
+    import tomllib
+
+    from campaign.report import aggregate
+    cfg = parse_campaign(tomllib.loads(SMALL.format(n=10, duration=3.0)), "test")
+    rows = [_row(i, "lqi", 0.1 * (i + 1)) for i in range(7)]
+    rows += [_row(7, "lqi", 2.0, ok=False, est_max=0.4),  # the app saw nothing wrong
+             _row(8, "lqi", 3.0, ok=False, est_max=6.0),  # the app saw it (tracking lost)
+             {"case": 9, "controller": "lqi", "params": {}, "error": "ZeroDivisionError: x"}]
+    s = aggregate(cfg, rows)["lqi"]
+    assert s["cases"] == 9 and s["success_rate"] == pytest.approx(7 / 9)
+    assert s["undetected_failures"]["count"] == 1 and s["undetected_failures"]["cases"] == [7]
+    from campaign.stats import rate_ci
+    assert s["undetected_failures"]["rate_ci95"] == rate_ci(1, 9)
+    assert s["success_rate_ci95"] == rate_ci(7, 9)
+    assert [f["case"] for f in s["failures"]] == [7, 8]
+    assert s["rmse_est_m"]["p50"] == pytest.approx(0.25)  # case 7 counted, case 8 failed
+    from campaign.config import DISPERSIONS
+    from campaign.report import UNITS
+    assert set(UNITS) == set(DISPERSIONS)  # every parameter's axis has its unit
 
 
 @pytest.mark.parametrize("text, needle", [
