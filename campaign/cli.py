@@ -44,10 +44,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"offboard campaign: {exc}", file=sys.stderr)
         return 2
     extra = {"wall_time_s": time.perf_counter() - t0, "engine": engine, "n": n}
+    flown = [r for r in cases if "error" not in r]
     if args.validate:
         from campaign.validate import validate
-        extra["validation"] = validate(cfg, cases, args.validate)
+        extra["validation"] = validate(cfg, flown, args.validate)
     write_results(cfg, cases, args.out, extra, plots=args.plot)
     print((args.out / "report.md").read_text("utf-8"))
     print(f"wrote {args.out / 'results.json'}, report.md and plots", file=sys.stderr)
+    if errors := [r for r in cases if "error" in r]:
+        print(f"offboard campaign: {len(errors)} flight(s) raised an error in the engine (a "
+              "bug, not a failure: in no rate or percentile; results.json errors):",
+              file=sys.stderr)
+        for r in errors[:10]:
+            print(f"  case {r['case']} ({r['controller']}): {r['error']}", file=sys.stderr)
+        return 1
     return 0

@@ -3,17 +3,20 @@
 Cases go out in blocks, one controller each, flown together by the batch simulator
 (campaign.batch); each chunk's results are appended to ``DIR/cases.jsonl`` (one line per case
 and controller, flushed and synced) as it comes back, so a killed campaign loses at most the
-chunks in flight, and a rerun skips what the file already holds. A case's result depends only
-on the config and its index (its parameters and its world's seed are drawn from [seed, index];
-and the blocks flown together are fixed by the config's chunk), so every engine, worker count,
-order and resume gives the same results, bit for bit. Another chunk gives the same results to
-rounding (a vectorized sum's last bit depends on the shapes it runs on).
+chunks in flight, and a rerun skips what the file already holds. A case that breaks the code is
+an error, kept apart from the results (fly_isolating). A case's result depends only on the
+config and its index (its parameters and its world's seed are drawn from streams keyed by the
+seed, their name and the index; and the blocks flown together are fixed by the config's chunk),
+so every engine, worker count, order and resume gives the same results, bit for bit. Another
+chunk gives the same results to rounding (a vectorized sum's last bit depends on the shapes it
+runs on).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import traceback
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
@@ -37,27 +40,47 @@ def case_seed(cfg: CampaignConfig, i: int) -> int:
     return int(seed_sequence(cfg.seed, "world", i).generate_state(1)[0])
 
 
+def error_row(exc: Exception, note: str = "") -> dict[str, Any]:
+    """What a case that broke the code records instead of metrics: an error, never a failure."""
+    return {"error": f"{type(exc).__name__}: {exc}{note}",
+            "traceback": "".join(traceback.format_exception(exc))}
+
+
+def fly_isolating(fly: Callable[[list[int]], list[dict[str, Any]]], idx: list[int]
+                  ) -> list[dict[str, Any]]:
+    """``fly(idx)``, the results of the cases at ``idx`` flown together; a batch that raises
+    (a bug: a bad flight is a result, not an exception) is split in halves, each flown again,
+    down to the cases that raise alone. Those carry an error (error_row), the others what their
+    smaller batch flew; a batch whose halves both fly makes each of its cases an error. A
+    MemoryError belongs to no case: it propagates, as KeyboardInterrupt and SystemExit do."""
+    try:
+        return fly(idx)
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 -- find the cases at fault
+        if len(idx) == 1:
+            return [error_row(exc)]
+        half = len(idx) // 2
+        rows = fly_isolating(fly, idx[:half]) + fly_isolating(fly, idx[half:])
+        if any("error" in r for r in rows):
+            return rows
+        return [error_row(exc, f" (raised by {len(idx)} cases flown together, by none of "
+                               "their halves)") for _ in idx]
+
+
 def run_chunk(cfg: CampaignConfig, case_ids: list[int], controller: str | None = None
               ) -> list[dict[str, Any]]:
     """Fly cases ``case_ids`` together with ``controller`` (None: each of the config's) on the
-    batch simulator (top level: it travels to workers). A chunk that breaks the code is flown
-    again case by case, so that only the case at fault carries the error."""
+    batch simulator (top level: it travels to workers). A case that breaks the code is an
+    error (fly_isolating finds it), not a result."""
     out = []
     params = [cfg.case_params(i) for i in case_ids]
     seeds = [case_seed(cfg, i) for i in case_ids]
     for ctl in [controller] if controller else cfg.controllers:
-        try:
-            rows = fly_many(params, ctl, cfg.trajectory, cfg.duration_s, seeds,
-                            cfg.control_rate_hz)
-        except Exception:  # noqa: BLE001 -- find the case at fault
-            rows = []
-            for p, seed in zip(params, seeds):
-                try:
-                    rows += fly_many([p], ctl, cfg.trajectory, cfg.duration_s, [seed],
-                                     cfg.control_rate_hz)
-                except Exception as exc:  # noqa: BLE001 -- a case that breaks the code
-                    rows.append({"ok": False, "reason": f"internal error: {exc!r}",
-                                 "rmse_m": None, "max_error_m": None})
+        def fly(idx: list[int], ctl: str = ctl) -> list[dict[str, Any]]:
+            return fly_many([params[k] for k in idx], ctl, cfg.trajectory, cfg.duration_s,
+                            [seeds[k] for k in idx], cfg.control_rate_hz)
+        rows = fly_isolating(fly, list(range(len(case_ids))))
         out += [{"case": i, "controller": ctl, "params": p, **m}
                 for i, p, m in zip(case_ids, params, rows)]
     return out
@@ -85,11 +108,13 @@ def _chunks(ids: list[int], size: int) -> Iterator[list[int]]:
 def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
               dask: str | None = None, workers: int | None = None,
               progress: Callable[[int, int], None] | None = None) -> list[dict[str, Any]]:
-    """Fly every case not yet in ``out/cases.jsonl``; returns all results, in case order.
+    """Fly every case not yet in ``out/cases.jsonl``; returns all results, in case order, with
+    this run's engine errors (rows with an ``error`` and no metrics) among them.
 
     A task is a block of cfg.chunk consecutive cases (fixed by the index) and one controller,
     flown together; a block not wholly done is flown again whole, and only what is missing is
-    written, so a resumed campaign flies the batches a fresh one flies."""
+    written, so a resumed campaign flies the batches a fresh one flies. An error is not
+    written: a rerun flies its block again."""
     if n is not None and n != cfg.n:  # --n: the blocks are cut from these n cases
         cfg = replace(cfg, n=n)
     out.mkdir(parents=True, exist_ok=True)
@@ -107,18 +132,22 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
     tasks = [(b, ctl) for ctl in cfg.controllers for b in blocks
              if any((i, ctl) not in done for i in b)]
     total = n_cases * len(cfg.controllers)
+    errors: dict[tuple[int, str], dict[str, Any]] = {}
     with open(path, "a", encoding="utf-8") as f:
         if path.stat().st_size and not path.read_bytes().endswith(b"\n"):
             f.write("\n")  # end a line torn by a kill, so the next record starts clean
         def write(rows: list[dict[str, Any]]) -> None:
             for r in rows:
-                if (r["case"], r["controller"]) not in done:
-                    done[(r["case"], r["controller"])] = r
+                key = (r["case"], r["controller"])
+                if "error" in r:
+                    errors.setdefault(key, r)
+                elif key not in done:
+                    done[key] = r
                     f.write(json.dumps(r) + "\n")
             f.flush()
             os.fsync(f.fileno())
             if progress is not None:
-                progress(len(done), total)
+                progress(len(done) + len(errors), total)
 
         if tasks and dask is not None:
             _run_dask(cfg, tasks, dask, workers, write)
@@ -130,7 +159,8 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
                     write(fut.result())
             finally:  # an interrupt or a dead worker: keep what was written, drop the queue
                 pool.shutdown(wait=True, cancel_futures=True)
-    return [done[(i, c)] for i in range(n_cases) for c in cfg.controllers if (i, c) in done]
+    got = {**errors, **done}
+    return [got[(i, c)] for i in range(n_cases) for c in cfg.controllers if (i, c) in got]
 
 
 def _run_dask(cfg: CampaignConfig, tasks: list[tuple[list[int], str]], address: str,

@@ -73,16 +73,18 @@ def write_results(cfg: CampaignConfig, cases: list[dict[str, Any]], out: Path,
                   extra: dict[str, Any], plots: bool = True) -> dict[str, Any]:
     summary = aggregate(cfg, cases)
     pairs = compare(cfg, cases)
+    errors = [{k: r[k] for k in ("case", "controller", "error", "traceback")}
+              for r in cases if "error" in r]
     data = {"config": {"source": cfg.source, "controllers": list(cfg.controllers),
                        "trajectory": cfg.trajectory, "duration_s": cfg.duration_s,
                        "n": cfg.n, "seed": cfg.seed,
                        "dispersions": {k: {"dist": d.dist, "low": d.low, "high": d.high,
                                            "mean": d.mean, "std": d.std}
                                        for k, d in cfg.dispersions.items()}},
-            "methods": METHODS, "controllers": summary, "paired": pairs, **extra,
-            "cases": [r for r in cases if "error" not in r]}
+            "methods": METHODS, "controllers": summary, "paired": pairs, "errors": errors,
+            **extra, "cases": [r for r in cases if "error" not in r]}
     (out / "results.json").write_text(json.dumps(data, indent=1) + "\n", "utf-8")
-    (out / "report.md").write_text(markdown(cfg, summary, pairs, extra), "utf-8")
+    (out / "report.md").write_text(markdown(cfg, summary, pairs, extra, errors), "utf-8")
     if plots:
         figures(cfg, cases, out)
     return data
@@ -107,21 +109,28 @@ def _share(v: float | None, ci: list[float] | None) -> str:
 
 
 def markdown(cfg: CampaignConfig, summary: dict[str, Any], pairs: dict[str, Any],
-             extra: dict[str, Any]) -> str:
-    n = summary[cfg.controllers[0]]["cases"]
+             extra: dict[str, Any], errors: list[dict[str, Any]] | None = None) -> str:
+    n = max(s["cases"] for s in summary.values())
     lines = [f"# Campaign: {cfg.trajectory}, {cfg.duration_s:g} s of tracking, {n} cases, "
-             f"seed {cfg.seed}", "",
-             "Every figure with its 95 % interval in parentheses: a rate's is Wilson's, a "
-             "percentile's the distribution-free order-statistic interval. The true metrics "
-             "count a failed case as worse than any success (\"failed\": the percentile falls "
-             "on failures); \"not resolved\": too few cases to bound that percentile (the p95 "
-             f"needs {cases_needed(95)}, the p99 {cases_needed(99)}).", "",
-             "| controller | cases | success [%] | undetected failures [%] (count) |",
-             "|---|---|---|---|"]
+             f"seed {cfg.seed}", ""]
+    if errors:
+        lines += [f"**{len(errors)} flight(s) raised an error in the engine** (a bug, not a "
+                  "failure: in no rate or percentile; results.json `errors` has their "
+                  "tracebacks):", ""]
+        lines += [f"- case {e['case']} ({e['controller']}): {e['error']}" for e in errors[:20]]
+        lines += [""]
+    lines += ["Every figure with its 95 % interval in parentheses: a rate's is Wilson's, a "
+              "percentile's the distribution-free order-statistic interval. The true metrics "
+              "count a failed case as worse than any success (\"failed\": the percentile falls "
+              "on failures); \"not resolved\": too few cases to bound that percentile (the "
+              f"p95 needs {cases_needed(95)}, the p99 {cases_needed(99)}).", "",
+              "| controller | cases | success [%] | undetected failures [%] (count) |",
+              "|---|---|---|---|"]
     for c, s in summary.items():
         u = s["undetected_failures"]
-        lines.append(f"| {c} | {s['cases']} | {_share(s['success_rate'], s['success_rate_ci95'])}"
-                     f" | {_share(u['rate'], u['rate_ci95'])} ({u['count']}) |")
+        lines.append(f"| {c} | {s['cases']} | "
+                     f"{_share(s['success_rate'], s['success_rate_ci95'])} | "
+                     f"{_share(u['rate'], u['rate_ci95'])} ({u['count']}) |")
     for key, title in (("rmse_m", "True RMSE [m]"), ("max_error_m", "True max error [m]"),
                        ("rmse_est_m", "Estimate-based RMSE [m] (the app's own view: a case "
                                       "fails when its estimate's error passes "
@@ -178,6 +187,7 @@ def figures(cfg: CampaignConfig, cases: list[dict[str, Any]], out: Path) -> None
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    cases = [r for r in cases if "error" not in r]  # an engine error is no case
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
     for c in cfg.controllers:
         total = sum(1 for r in cases if r["controller"] == c)

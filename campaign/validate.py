@@ -60,11 +60,13 @@ async def _fly_mavlink(cfg: CampaignConfig, i: int, controller: str, log_dir: Pa
 
 def validate(cfg: CampaignConfig, cases: list[dict[str, Any]], k: int,
              seed: int = 0) -> dict[str, Any]:
-    """Fly k seeded-random cases (each with every controller) over MAVLink; the agreement."""
-    ids = sorted({r["case"] for r in cases})
+    """Fly k seeded-random cases (each with every controller) over MAVLink; the agreement.
+    ``cases``: the campaign's results (a case some controller did not fly is not chosen)."""
+    by_key = {(r["case"], r["controller"]): r for r in cases}
+    ids = sorted({r["case"] for r in cases
+                  if all((r["case"], c) in by_key for c in cfg.controllers)})
     pick = sorted(stream(cfg.seed, "validation", seed).choice(
         ids, size=min(k, len(ids)), replace=False).tolist())
-    by_key = {(r["case"], r["controller"]): r for r in cases}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in pick:

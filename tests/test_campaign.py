@@ -338,6 +338,71 @@ def test_undetected_failures_and_the_estimates_view(tmp_path: Path) -> None:
     assert set(UNITS) == set(DISPERSIONS)  # every parameter's axis has its unit
 
 
+def test_the_cases_that_raise_are_found_and_memory_errors_are_no_cases() -> None:
+    from campaign.engine import fly_isolating
+    calls = []
+
+    def fly(idx: list[int]) -> list[dict]:
+        calls.append(len(idx))
+        if 5 in idx:
+            raise ZeroDivisionError("a bug")
+        return [{"ok": True, "case": i} for i in idx]
+    rows = fly_isolating(fly, list(range(8)))
+    assert [("error" in r) for r in rows] == [False] * 5 + [True] + [False] * 2
+    assert rows[5]["error"] == "ZeroDivisionError: a bug" and "fly" in rows[5]["traceback"]
+    assert [r["case"] for r in rows if "error" not in r] == [0, 1, 2, 3, 4, 6, 7]
+    assert calls == [8, 4, 4, 2, 1, 1, 2]  # halves, not one vehicle at a time
+
+    def together(idx: list[int]) -> list[dict]:  # raises only with all four
+        if len(idx) == 4:
+            raise IndexError("shapes")
+        return [{"ok": True} for _ in idx]
+    rows = fly_isolating(together, [0, 1, 2, 3])
+    assert all(r["error"].startswith("IndexError: shapes (raised by 4 cases") for r in rows)
+
+    def no_memory(idx: list[int]) -> list[dict]:
+        raise MemoryError
+    with pytest.raises(MemoryError):
+        fly_isolating(no_memory, [0, 1])
+
+
+def test_an_engine_exception_is_an_error_not_a_failure(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A flight that raises (a bug) is recorded under errors, counts in no rate, is not written
+    as a result (a rerun flies it again), and the campaign exits 1 naming it."""
+    import tomllib
+
+    import campaign.engine as engine
+    config = small(tmp_path, n=4, duration=1.0)
+    cfg = parse_campaign(tomllib.loads(config.read_text()), "test")
+    bad, real = cfg.case_params(2), engine.fly_many
+
+    def flaky(params: list[dict], controller: str, *args: object) -> list[dict]:
+        if controller == "lqi" and bad in params:
+            raise ZeroDivisionError("a bug in the engine")
+        return real(params, controller, *args)
+    monkeypatch.setattr(engine, "fly_many", flaky)  # the pool's forked workers inherit it
+    out = tmp_path / "o"
+    code = cli.main(["campaign", str(config), "--out", str(out), "--workers", "1", "--no-plot"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "case 2 (lqi): ZeroDivisionError: a bug in the engine" in err
+    results = json.loads((out / "results.json").read_text())
+    assert [(e["case"], e["controller"], e["error"]) for e in results["errors"]] == [
+        (2, "lqi", "ZeroDivisionError: a bug in the engine")]
+    assert "flaky" in results["errors"][0]["traceback"]
+    lqi, position = results["controllers"]["lqi"], results["controllers"]["position"]
+    assert lqi["cases"] == 3 and position["cases"] == 4
+    assert all(f["case"] != 2 for f in lqi["failures"])
+    ok = sum(r["ok"] for r in results["cases"] if r["controller"] == "lqi")
+    assert lqi["success_rate"] == ok / 3
+    assert (2, "lqi") not in {(r["case"], r["controller"]) for r in results["cases"]}
+    assert (2, "lqi") not in read_done(out / CASES_FILE) and len(read_done(out / CASES_FILE)) == 7
+    assert results["paired"]["lqi_vs_position"]["cases"] == 3
+    assert "raised an error in the engine" in (out / "report.md").read_text()
+
+
 @pytest.mark.parametrize("text, needle", [
     ("[campaign]\nn = 0\n", "n must be"),
     ("[campaign]\ncontrollers = ['lqi', 'pid']\n", "controllers"),
