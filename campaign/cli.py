@@ -1,5 +1,8 @@
 """``offboard campaign CONFIG.toml --out DIR [--n N] [--dask ADDRESS|local] [--workers W]
-[--chunk C] [--validate K]``: a seeded Monte Carlo robustness campaign (docs/campaign.md)."""
+[--chunk C] [--validate K] [--force]``: a seeded Monte Carlo robustness campaign
+(docs/campaign.md). Exits 0, 1 when a flight raised an error in the engine (its results are
+written), 2 on a bad config or a DIR that holds another campaign (or other code's, without
+--force)."""
 
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from campaign.config import CampaignError, load_campaign
-from campaign.engine import ResumeError, run_cases
+from campaign.engine import ResumeError, read_stamp, run_cases
 from campaign.report import write_results
 
 
@@ -39,11 +42,16 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cases = run_cases(cfg, args.out, n=n, dask=args.dask, workers=args.workers,
-                          progress=progress)
+                          progress=progress, force=args.force)
     except (RuntimeError, ResumeError) as exc:
         print(f"offboard campaign: {exc}", file=sys.stderr)
         return 2
-    extra = {"wall_time_s": time.perf_counter() - t0, "engine": engine, "n": n}
+    stamp = read_stamp(args.out)
+    assert stamp is not None
+    runs = stamp["runs"]  # every run into DIR, this one last: a resumed campaign's whole time
+    extra = {"wall_time_s": runs[-1]["wall_time_s"],
+             "total_wall_time_s": sum(r["wall_time_s"] for r in runs), "engine": engine,
+             "n": n, "forced": any(r["forced"] for r in runs), "runs": runs}
     flown = [r for r in cases if "error" not in r]
     if args.validate:
         from campaign.validate import validate

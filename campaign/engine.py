@@ -14,8 +14,12 @@ runs on).
 
 from __future__ import annotations
 
+import hashlib
+import importlib.metadata
+import importlib.util
 import json
 import os
+import time
 import traceback
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -30,8 +34,73 @@ CASES_FILE = "cases.jsonl"
 CONFIG_FILE = "campaign.json"
 
 
+#: the packages a flight runs (pyproject.toml's packages): their code is part of a campaign's
+#: identity, with the distribution's version
+FLIGHT_PACKAGES = ("campaign", "offboard", "mock_autopilot", "quadmodel", "trajectories",
+                   "mavio")
+DISTRIBUTION = "gslqi-offboard"
+
+
 class ResumeError(RuntimeError):
-    """DIR holds the results of another campaign config."""
+    """DIR holds the results of another campaign config, or of other code (without force)."""
+
+
+def code_identity() -> dict[str, Any]:
+    """The code a campaign's flights run: the distribution's version (None when it is not
+    installed), the SHA-256 of each .py and .toml file (vehicle and scenario files) of the
+    packages that fly, by path, and one SHA-256 over them all."""
+    files: dict[str, str] = {}
+    for pkg in FLIGHT_PACKAGES:
+        spec = importlib.util.find_spec(pkg)
+        assert spec is not None and spec.submodule_search_locations is not None, pkg
+        root = Path(next(iter(spec.submodule_search_locations)))
+        for path in sorted(root.rglob("*")):
+            if path.suffix in (".py", ".toml") and "__pycache__" not in path.parts:
+                files[f"{pkg}/{path.relative_to(root).as_posix()}"] = hashlib.sha256(
+                    path.read_bytes()).hexdigest()
+    total = hashlib.sha256("".join(f"{k} {v}\n" for k, v in sorted(files.items()))
+                           .encode("utf-8")).hexdigest()
+    try:
+        version: str | None = importlib.metadata.version(DISTRIBUTION)
+    except importlib.metadata.PackageNotFoundError:
+        version = None
+    return {"version": version, "source_sha256": total, "files": files}
+
+
+def code_differences(old: dict[str, Any] | None, new: dict[str, Any]) -> list[str]:
+    """What differs between the code that flew a DIR's results and this code (empty: none)."""
+    if old is None:
+        return ["the code that flew them is not recorded (an older campaign.json)"]
+    out = []
+    if old["version"] != new["version"]:
+        out.append(f"the package version ({old['version']} -> {new['version']})")
+    a, b = old["files"], new["files"]
+    for what, names in (("changed", [k for k in sorted(a.keys() & b.keys()) if a[k] != b[k]]),
+                        ("added", sorted(b.keys() - a.keys())),
+                        ("removed", sorted(a.keys() - b.keys()))):
+        if names:
+            more = f" and {len(names) - 8} more" if len(names) > 8 else ""
+            out.append(f"{what} {', '.join(names[:8])}{more}")
+    return out
+
+
+def read_stamp(out: Path) -> dict[str, Any] | None:
+    """``out/campaign.json``: the config, the code of the last run and every run into ``out``
+    (version, source hash, forced and what differed, wall time, flights written); None when
+    there is none. One written before the code was recorded holds the config alone."""
+    path = out / CONFIG_FILE
+    if not path.exists():
+        return None
+    data = json.loads(path.read_text("utf-8"))
+    if "config" not in data:
+        return {"config": data, "code": None, "runs": []}
+    return data  # type: ignore[no-any-return]
+
+
+def _write_stamp(out: Path, stamp: dict[str, Any]) -> None:
+    tmp = out / (CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(stamp, indent=1, sort_keys=True) + "\n", "utf-8")
+    os.replace(tmp, out / CONFIG_FILE)  # a kill leaves the old stamp or the new, whole
 
 
 def case_seed(cfg: CampaignConfig, i: int) -> int:
@@ -107,23 +176,47 @@ def _chunks(ids: list[int], size: int) -> Iterator[list[int]]:
 
 def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
               dask: str | None = None, workers: int | None = None,
-              progress: Callable[[int, int], None] | None = None) -> list[dict[str, Any]]:
+              progress: Callable[[int, int], None] | None = None,
+              force: bool = False) -> list[dict[str, Any]]:
     """Fly every case not yet in ``out/cases.jsonl``; returns all results, in case order, with
     this run's engine errors (rows with an ``error`` and no metrics) among them.
 
     A task is a block of cfg.chunk consecutive cases (fixed by the index) and one controller,
     flown together; a block not wholly done is flown again whole, and only what is missing is
     written, so a resumed campaign flies the batches a fresh one flies. An error is not
-    written: a rerun flies its block again."""
+    written: a rerun flies its block again. ``out`` must hold this config's results, flown by
+    this code (version and source, code_identity), or none: other code is refused unless
+    ``force``, and the run records it (read_stamp)."""
     if n is not None and n != cfg.n:  # --n: the blocks are cut from these n cases
         cfg = replace(cfg, n=n)
+    t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    stamp = out / CONFIG_FILE
-    fingerprint = json.dumps(cfg.fingerprint(), sort_keys=True)
-    if stamp.exists() and stamp.read_text("utf-8").strip() != fingerprint:
-        raise ResumeError(f"{out} holds the results of another campaign (its {CONFIG_FILE} "
-                          "differs from this config): give a new --out")
-    stamp.write_text(fingerprint + "\n", "utf-8")
+    config = json.loads(json.dumps(cfg.fingerprint()))
+    code = code_identity()
+    stamp = read_stamp(out)
+    differs: list[str] = []
+    if stamp is not None:
+        if stamp["config"] != config:
+            keys = sorted(k for k in stamp["config"].keys() | config.keys()
+                          if stamp["config"].get(k) != config.get(k))
+            raise ResumeError(f"{out} holds the results of another campaign (its {CONFIG_FILE} "
+                              f"differs from this config in {', '.join(keys)}): give a new "
+                              "--out")
+        differs = code_differences(stamp["code"], code)
+        if differs and not force:
+            raise ResumeError(f"{out} holds results flown by other code: "
+                              f"{'; '.join(differs)}. Give a new --out, or --force to add to "
+                              "them anyway (recorded in results.json)")
+    run: dict[str, Any] = {"version": code["version"], "source_sha256": code["source_sha256"],
+                           "forced": bool(differs), "differs": differs, "wall_time_s": 0.0,
+                           "flights": 0, "errors": 0}
+    runs = [*(stamp["runs"] if stamp else []), run]
+
+    def save() -> None:
+        run["wall_time_s"] = time.perf_counter() - t0
+        _write_stamp(out, {"config": config, "code": code, "runs": runs})
+
+    save()
     path = out / CASES_FILE
     done = read_done(path)
     n_cases = cfg.n
@@ -144,21 +237,27 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
                 elif key not in done:
                     done[key] = r
                     f.write(json.dumps(r) + "\n")
+                    run["flights"] += 1
             f.flush()
             os.fsync(f.fileno())
+            run["errors"] = len(errors)
+            save()
             if progress is not None:
                 progress(len(done) + len(errors), total)
 
-        if tasks and dask is not None:
-            _run_dask(cfg, tasks, dask, workers, write)
-        elif tasks:
-            pool = ProcessPoolExecutor(max_workers=n_workers)
-            try:
-                futures = [pool.submit(run_chunk, cfg, c, ctl) for c, ctl in tasks]
-                for fut in as_completed(futures):
-                    write(fut.result())
-            finally:  # an interrupt or a dead worker: keep what was written, drop the queue
-                pool.shutdown(wait=True, cancel_futures=True)
+        try:
+            if tasks and dask is not None:
+                _run_dask(cfg, tasks, dask, workers, write)
+            elif tasks:
+                pool = ProcessPoolExecutor(max_workers=n_workers)
+                try:
+                    futures = [pool.submit(run_chunk, cfg, c, ctl) for c, ctl in tasks]
+                    for fut in as_completed(futures):
+                        write(fut.result())
+                finally:  # an interrupt or a dead worker: keep what was written, drop the queue
+                    pool.shutdown(wait=True, cancel_futures=True)
+        finally:
+            save()
     got = {**errors, **done}
     return [got[(i, c)] for i in range(n_cases) for c in cfg.controllers if (i, c) in got]
 

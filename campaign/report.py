@@ -170,7 +170,15 @@ def markdown(cfg: CampaignConfig, summary: dict[str, Any], pairs: dict[str, Any]
             lines += ["", f"Failures of {c} ({len(s['failures'])}):", ""]
             lines += [f"- case {x['case']}: {x['reason']}" for x in s["failures"][:20]]
     if "wall_time_s" in extra:
-        lines += ["", f"Wall time {extra['wall_time_s']:.1f} s on {extra.get('engine', '?')}."]
+        runs = extra.get("runs", [])
+        total = (f"; the campaign's {len(runs)} runs into this DIR (it was resumed) took "
+                 f"{extra['total_wall_time_s']:.1f} s in all" if len(runs) > 1 else "")
+        lines += ["", f"Wall time {extra['wall_time_s']:.1f} s on {extra.get('engine', '?')}"
+                  f"{total}."]
+        for k, r in enumerate(runs):
+            if r["forced"]:
+                lines += ["", f"**Run {k + 1} added to results flown by other code (--force):** "
+                          f"{'; '.join(r['differs'])}."]
     if extra.get("validation"):
         v = extra["validation"]
         lines += ["", f"MAVLink validation of {len(v['cases'])} cases: the RMSE in-process "

@@ -213,6 +213,10 @@ def _parser() -> argparse.ArgumentParser:
                       "kill; part of the campaign's identity")
     camp.add_argument("--validate", type=number(1, 1000, integer=True), metavar="K",
                       help="also fly K random cases over MAVLink and report the agreement")
+    camp.add_argument("--force", action="store_true",
+                      help="add to DIR's results even if other code flew them (another package "
+                      "version or source; recorded in results.json); another config is still "
+                      "refused")
     camp.add_argument("--no-plot", dest="plot", action="store_false",
                       help="skip the PNG figures")
     ident = sub.add_parser(

@@ -215,6 +215,12 @@ def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
     assert set(lqi["rmse_m"]) == {"p50", "p50_ci95", "p95", "p95_ci95", "p95_note", "p99",
                                   "p99_ci95", "p99_note"}  # 8 cases resolve the p50 only
     assert set(results["paired"]) == {"lqi_vs_position"}
+    runs = results["runs"]  # the killed run's time counts: up to its last chunk written
+    assert len(runs) == 2 and runs[0]["flights"] >= 4 and not results["forced"]
+    assert results["total_wall_time_s"] == pytest.approx(runs[0]["wall_time_s"] +
+                                                         runs[1]["wall_time_s"])
+    assert results["total_wall_time_s"] > results["wall_time_s"] == runs[1]["wall_time_s"]
+    assert "runs into this DIR (it was resumed) took" in (out / "report.md").read_text()
     for other in (args + ["--chunk", "3"], args + ["--n", "6"]):  # other blocks: refused
         again = subprocess.run(other, capture_output=True, text=True, env=env, cwd=ROOT,
                                timeout=60)
@@ -401,6 +407,46 @@ def test_an_engine_exception_is_an_error_not_a_failure(
     assert (2, "lqi") not in read_done(out / CASES_FILE) and len(read_done(out / CASES_FILE)) == 7
     assert results["paired"]["lqi_vs_position"]["cases"] == 3
     assert "raised an error in the engine" in (out / "report.md").read_text()
+
+
+def test_a_resume_by_other_code_is_refused_unless_forced(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The package's version and its source's hash are part of a DIR's identity: a resume by
+    other code exits 2 naming what differs, --force adds to the results and says so."""
+    from campaign.engine import CONFIG_FILE, code_identity
+    config = small(tmp_path, n=2, duration=0.5)
+    out = tmp_path / "o"
+    args = ["campaign", str(config), "--out", str(out), "--workers", "1", "--no-plot"]
+    assert cli.main(args) == 0
+    stamp = json.loads((out / CONFIG_FILE).read_text())
+    code = code_identity()
+    assert stamp["code"] == code and "campaign/batch.py" in code["files"]
+    assert "quadmodel/data/default.toml" in code["files"]  # the vehicle a case flies
+    assert "offboard/controller.py" in code["files"] and "mavio/endpoint.py" in code["files"]
+    # as if these results had been flown by an older batch.py of version 0.0.9
+    stamp["code"]["files"]["campaign/batch.py"] = "0" * 64
+    stamp["code"]["version"] = "0.0.9"
+    (out / CONFIG_FILE).write_text(json.dumps(stamp))
+    capsys.readouterr()
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert "other code" in err and "changed campaign/batch.py" in err
+    assert f"0.0.9 -> {code['version']}" in err and "--force" in err
+    assert cli.main(args + ["--force"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["forced"] is True and len(results["runs"]) == 2
+    forced = results["runs"][1]
+    assert forced["forced"] and forced["flights"] == 0
+    assert any("changed campaign/batch.py" in d for d in forced["differs"])
+    assert "added to results flown by other code (--force)" in (out / "report.md").read_text()
+    assert cli.main(args) == 0  # the stamp now holds this code
+    # a stamp from before the code was recorded (the config alone) is other code
+    (out / CONFIG_FILE).write_text(json.dumps(stamp["config"]))
+    assert cli.main(args) == 2 and "not recorded" in capsys.readouterr().err
+    # --force accepts other code, never another config
+    config.write_text(config.read_text().replace("seed = 7", "seed = 8"))
+    assert cli.main(args + ["--force"]) == 2
+    assert "another campaign" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("text, needle", [
