@@ -84,7 +84,8 @@ def write_results(cfg: CampaignConfig, cases: list[dict[str, Any]], out: Path,
             "methods": METHODS, "controllers": summary, "paired": pairs, "errors": errors,
             **extra, "cases": [r for r in cases if "error" not in r]}
     (out / "results.json").write_text(json.dumps(data, indent=1) + "\n", "utf-8")
-    (out / "report.md").write_text(markdown(cfg, summary, pairs, extra, errors), "utf-8")
+    (out / "report.md").write_text(markdown(cfg, summary, pairs, extra, errors, plots),
+                                   "utf-8")
     if plots:
         figures(cfg, cases, out)
     return data
@@ -109,7 +110,8 @@ def _share(v: float | None, ci: list[float] | None) -> str:
 
 
 def markdown(cfg: CampaignConfig, summary: dict[str, Any], pairs: dict[str, Any],
-             extra: dict[str, Any], errors: list[dict[str, Any]] | None = None) -> str:
+             extra: dict[str, Any], errors: list[dict[str, Any]] | None = None,
+             plots: bool = False) -> str:
     n = max(s["cases"] for s in summary.values())
     lines = [f"# Campaign: {cfg.trajectory}, {cfg.duration_s:g} s of tracking, {n} cases, "
              f"seed {cfg.seed}", ""]
@@ -165,6 +167,15 @@ def markdown(cfg: CampaignConfig, summary: dict[str, Any], pairs: dict[str, Any]
                 f"normal({d.mean:g}, {d.std:g}) in [{d.low:g}, {d.high:g}]"
                 if d.dist == "normal" else f"{d.dist} [{d.low:g}, {d.high:g}]")
         lines.append(f"| {name} [{UNITS[name]}] | {dist} | {DISPERSIONS[name][0]} |")
+    if plots:
+        lines += ["", "Figures:", "",
+                  "- `cdf_rmse.png`: the CDF of the RMSE [m] over all cases, true (solid) and "
+                  "the estimate's (dashed); a curve that stops short of 1 has failures;",
+                  "- `rmse_vs_params.png`: the true RMSE [m] against each dispersed parameter "
+                  "(in its unit, as in the table above); crosses are failed cases, at their "
+                  "RMSE up to the failure;",
+                  "- `failures.png`: the failure rate [%] in equal-count bins of each parameter, "
+                  "with Wilson 95 % intervals."]
     for c, s in summary.items():
         if s["failures"]:
             lines += ["", f"Failures of {c} ({len(s['failures'])}):", ""]
@@ -191,18 +202,53 @@ def markdown(cfg: CampaignConfig, summary: dict[str, Any], pairs: dict[str, Any]
     return "\n".join(lines) + "\n"
 
 
+def failure_bins(values: list[float], failed: list[bool], n_bins: int
+                 ) -> list[dict[str, Any]]:
+    """The failure rate in each of n_bins equal-count bins of a parameter's values (fewer when
+    values repeat), with Wilson's interval: [{low, high, cases, failures, rate, rate_ci95}]."""
+    v = np.asarray(values, dtype=float)
+    bad = np.asarray(failed, dtype=bool)
+    edges = np.unique(np.quantile(v, np.linspace(0.0, 1.0, n_bins + 1)))
+    if len(edges) < 2:  # one value: one bin
+        edges = np.array([v.min(), v.max()])
+    k = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, len(edges) - 2)
+    out = []
+    for b in range(len(edges) - 1):
+        m, f = int(np.sum(k == b)), int(np.sum(bad[k == b]))
+        if m:
+            out.append({"low": float(edges[b]), "high": float(edges[b + 1]), "cases": m,
+                        "failures": f, "rate": f / m, "rate_ci95": rate_ci(f, m)})
+    return out
+
+
+def rmse_points(cases: list[dict[str, Any]], controller: str, name: str, top: float
+                ) -> tuple[list[tuple[float, float]], list[tuple[float, float]]]:
+    """rmse_vs_params.png's points: (parameter, true RMSE) of the cases ``controller``
+    finished, and of those it failed (the RMSE up to the failure; ``top`` without one)."""
+    rs = [r for r in cases if r["controller"] == controller and "error" not in r]
+    return ([(r["params"][name], r["rmse_m"]) for r in rs if r["ok"]],
+            [(r["params"][name], top if r["rmse_m"] is None else r["rmse_m"])
+             for r in rs if not r["ok"]])
+
+
 def figures(cfg: CampaignConfig, cases: list[dict[str, Any]], out: Path) -> None:
+    """cdf_rmse.png, rmse_vs_params.png and failures.png (units on every axis)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     cases = [r for r in cases if "error" not in r]  # an engine error is no case
+    colors = {c: f"C{k}" for k, c in enumerate(cfg.controllers)}
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
     for c in cfg.controllers:
-        total = sum(1 for r in cases if r["controller"] == c)
-        v = np.sort([r["rmse_m"] for r in cases if r["controller"] == c and r["ok"]])
-        if len(v):  # over all cases: a curve that stops short of 1 has failures
-            ax.step(v, np.arange(1, len(v) + 1) / total, where="post", label=c)
-    ax.set(xscale="log", xlabel="RMSE [m]", ylabel="fraction of cases", title="CDF of RMSE")
+        rows = [r for r in cases if r["controller"] == c]
+        for key, style, label in (("rmse_m", "-", c), ("rmse_est_m", "--", f"{c} (estimate)")):
+            v = np.sort([r[key] for r in rows if (r["ok"] if key == "rmse_m" else
+                                                  not estimate_failed(r))])
+            if len(v):  # over all cases: a curve that stops short of 1 has failures
+                ax.step(v, np.arange(1, len(v) + 1) / len(rows), style, where="post",
+                        color=colors[c], label=label)
+    ax.set(xscale="log", xlabel="RMSE [m]", ylabel="fraction of cases [-]",
+           title="CDF of the RMSE: true (solid), the estimate's (dashed)")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.savefig(out / "cdf_rmse.png", dpi=110)
@@ -211,35 +257,58 @@ def figures(cfg: CampaignConfig, cases: list[dict[str, Any]], out: Path) -> None
     if not names:
         return
     cols = min(3, len(names))
-    rows = math.ceil(len(names) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False,
+    rows_n = math.ceil(len(names) / cols)
+    finite = [r["rmse_m"] for r in cases if r["rmse_m"] is not None]
+    top = 1.5 * max(finite) if finite else 1.0  # where a failure without metrics is drawn
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False,
                              constrained_layout=True)
     for ax, name in zip(axes.ravel(), names):
         for c in cfg.controllers:
-            pts = [(r["params"][name], r["rmse_m"]) for r in cases
-                   if r["controller"] == c and r["ok"]]
-            if pts:
-                ax.scatter(*zip(*pts), s=6, alpha=0.5, label=c)
-        ax.set(xlabel=name, ylabel="RMSE [m]", yscale="log")
+            ok, bad = rmse_points(cases, c, name, top)
+            if ok:
+                ax.scatter(*zip(*ok), s=6, alpha=0.5, color=colors[c], label=c)
+            if bad:
+                ax.scatter(*zip(*bad), s=28, marker="x", color=colors[c],
+                           label=f"{c} failed")
+        ax.set(xlabel=f"{name} [{UNITS[name]}]", ylabel="true RMSE [m]", yscale="log")
+        if cfg.dispersions[name].dist == "loguniform":
+            ax.set_xscale("log")
         ax.grid(alpha=0.3)
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=8)
-    fig.suptitle("RMSE against each dispersed parameter")
+    fig.suptitle("True RMSE against each dispersed parameter (x: failed, its RMSE up to the "
+                 f"failure; at {top:.2g} m: failed without metrics)")
     fig.savefig(out / "rmse_vs_params.png", dpi=100)
     plt.close(fig)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.6 * rows), squeeze=False,
+    n_bins = max(2, min(10, cfg.n // 30))
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.0 * rows_n), squeeze=False,
                              constrained_layout=True)
     for ax, name in zip(axes.ravel(), names):
-        for k, c in enumerate(cfg.controllers):
+        for j, c in enumerate(cfg.controllers):
             rs = [r for r in cases if r["controller"] == c]
-            ax.scatter([r["params"][name] for r in rs], np.full(len(rs), k), s=5, color="0.7")
-            bad = [r["params"][name] for r in rs if not r["ok"]]
-            ax.scatter(bad, np.full(len(bad), k), s=14, color="tab:red", marker="x")
-        ax.set(xlabel=name, yticks=range(len(cfg.controllers)),
-               yticklabels=list(cfg.controllers))
+            if not rs:
+                continue
+            bins = failure_bins([r["params"][name] for r in rs], [not r["ok"] for r in rs],
+                                n_bins)
+            frac = (j + 1) / (len(cfg.controllers) + 1)  # the controllers side by side
+            x = [b["low"] + frac * (b["high"] - b["low"]) for b in bins]
+            y = np.array([100 * b["rate"] for b in bins])
+            ci = np.array([[100 * b["rate_ci95"][0], 100 * b["rate_ci95"][1]] for b in bins])
+            ax.errorbar(x, y, yerr=[y - ci[:, 0], ci[:, 1] - y], fmt="o", ms=4, capsize=3,
+                        color=colors[c], label=c)
+            if j == 0:  # the bins, shaded in turn
+                for b in bins[::2]:
+                    ax.axvspan(b["low"], b["high"], color="0.93", lw=0, zorder=0)
+        ax.set(xlabel=f"{name} [{UNITS[name]}]", ylabel="failure rate [%]")
+        ax.set_ylim(bottom=0.0)
+        if cfg.dispersions[name].dist == "loguniform":
+            ax.set_xscale("log")
+        ax.grid(alpha=0.3, axis="y")
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
-    fig.suptitle("Where the failures lie (red: failed; grey: all cases)")
+    axes.ravel()[0].legend(fontsize=8)
+    fig.suptitle(f"Failure rate in up to {n_bins} equal-count bins (shaded in turn) of each "
+                 "parameter, with Wilson 95 % intervals")
     fig.savefig(out / "failures.png", dpi=100)
     plt.close(fig)

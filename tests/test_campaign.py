@@ -449,6 +449,38 @@ def test_a_resume_by_other_code_is_refused_unless_forced(
     assert "another campaign" in capsys.readouterr().err
 
 
+def test_the_figures_show_failures_with_units_and_binned_rates(tmp_path: Path) -> None:
+    import tomllib
+
+    from campaign.report import failure_bins, rmse_points, write_results
+    from campaign.stats import rate_ci
+    cfg = parse_campaign(tomllib.loads(SMALL.format(n=60, duration=3.0)), "test")
+    rows = []
+    for i in range(60):
+        p = cfg.case_params(i)
+        for c in cfg.controllers:  # fails above 2 m/s of wind; case 5 has no metrics
+            ok = p["wind_mean_m_s"] < 2.0
+            r = _row(i, c, None if i == 5 else 0.1 + p["wind_mean_m_s"], ok=ok and i != 5)
+            rows.append({**r, "params": p})
+    ok, bad = rmse_points(rows, "lqi", "wind_mean_m_s", top=9.0)
+    failed = [r for r in rows if r["controller"] == "lqi" and not r["ok"]]
+    assert len(ok) + len(bad) == 60 and len(bad) == len(failed) > 5  # failed cases included
+    assert (cfg.case_params(5)["wind_mean_m_s"], 9.0) in bad
+    wind = [r["params"]["wind_mean_m_s"] for r in rows if r["controller"] == "lqi"]
+    bins = failure_bins(wind, [not r["ok"] for r in rows if r["controller"] == "lqi"], 3)
+    assert [b["cases"] for b in bins] == [20, 20, 20]  # equal-count
+    assert bins[0]["failures"] <= 1 and bins[-1]["rate"] == 1.0
+    for b in bins:
+        assert b["rate_ci95"] == rate_ci(b["failures"], b["cases"])  # Wilson per bin
+    write_results(cfg, rows, tmp_path, {"wall_time_s": 1.0, "engine": "test"})
+    for name in ("cdf_rmse.png", "rmse_vs_params.png", "failures.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG", name
+    report = (tmp_path / "report.md").read_text()
+    assert "wind_mean_m_s [m/s]" in report and "True RMSE [m]" in report
+    assert "failure rate [%] in equal-count bins" in report
+    assert "| lqi vs position | 60 |" in report
+
+
 @pytest.mark.parametrize("text, needle", [
     ("[campaign]\nn = 0\n", "n must be"),
     ("[campaign]\ncontrollers = ['lqi', 'pid']\n", "controllers"),
