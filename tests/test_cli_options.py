@@ -145,6 +145,8 @@ COVERAGE: dict[tuple[str, str], tuple[str, ...]] = {
                    "--no-plot")},
     ("offboard campaign", "--validate"): (
         "test_validation_flies_cases_over_mavlink_and_they_agree",),
+    ("offboard campaign", "--force"): (
+        "test_a_resume_by_other_code_is_refused_unless_forced",),
     # offboard identify
     **{("offboard identify", opt): ("test_identify_options",)
        for opt in ("LOG.tlog", "--out", "--vehicle", "--report", "--no-plot")},
@@ -1459,7 +1461,8 @@ def test_campaign_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     first = json.loads((out / "results.json").read_text("utf-8"))
     assert first["engine"] == "dask local"
     assert first["n"] == 1 and [r["case"] for r in first["cases"]] == [0]  # --n 1 of 5
-    assert json.loads((out / "campaign.json").read_text("utf-8"))["chunk"] == 1  # --chunk
+    stamp = json.loads((out / "campaign.json").read_text("utf-8"))
+    assert stamp["config"]["chunk"] == 1  # --chunk
     assert not list(out.glob("*.png"))  # --no-plot
     assert offboard_cli.main([*args, "--workers", "1"]) == 0
     again = json.loads((out / "results.json").read_text("utf-8"))
