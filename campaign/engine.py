@@ -18,7 +18,11 @@ import hashlib
 import importlib.metadata
 import importlib.util
 import json
+import multiprocessing
 import os
+import signal
+import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -155,6 +159,44 @@ def run_chunk(cfg: CampaignConfig, case_ids: list[int], controller: str | None =
     return out
 
 
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _watch_parent(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
+
+
+def die_with_parent(parent: int | None) -> None:
+    """A pool worker's initializer: the worker dies with the process that started it, so that
+    no worker outlives a campaign killed by SIGKILL (which gives the pool no chance to stop
+    them). On Linux the kernel sends it SIGKILL when its parent dies (prctl PR_SET_PDEATHSIG);
+    elsewhere a daemon thread polls os.getppid() once a second. ``parent``: the pid the
+    worker's parent must have (None: not checked); a parent that died before the call (the
+    worker then has another) ends the worker at once."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG)")
+        if parent is not None and os.getppid() != parent:
+            os._exit(1)
+    else:
+        if parent is None:
+            parent = os.getppid()
+        elif os.getppid() != parent:
+            os._exit(1)
+        threading.Thread(target=_watch_parent, args=(parent,), daemon=True,
+                         name="die-with-parent").start()
+
+
+def _pool_parent() -> int | None:
+    """The pid a pool worker's parent has: this process's, unless the workers come from a
+    forkserver (their parent is then the server, which exits when this process dies)."""
+    return None if multiprocessing.get_start_method() == "forkserver" else os.getpid()
+
+
 def read_done(path: Path) -> dict[tuple[int, str], dict[str, Any]]:
     """The results already in ``path`` (a torn last line, from a kill, is ignored)."""
     done: dict[tuple[int, str], dict[str, Any]] = {}
@@ -249,7 +291,9 @@ def run_cases(cfg: CampaignConfig, out: Path, *, n: int | None = None,
             if tasks and dask is not None:
                 _run_dask(cfg, tasks, dask, workers, write)
             elif tasks:
-                pool = ProcessPoolExecutor(max_workers=n_workers)
+                # the workers die with this process, even by SIGKILL (die_with_parent)
+                pool = ProcessPoolExecutor(max_workers=n_workers, initializer=die_with_parent,
+                                           initargs=(_pool_parent(),))
                 try:
                     futures = [pool.submit(run_chunk, cfg, c, ctl) for c, ctl in tasks]
                     for fut in as_completed(futures):

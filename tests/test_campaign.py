@@ -230,6 +230,67 @@ def test_a_killed_campaign_resumes_and_loses_nothing(tmp_path: Path) -> None:
     assert again.returncode == 2 and "another campaign" in again.stderr
 
 
+def _children(pid: int) -> dict[int, str]:
+    """The live child processes of ``pid``, each with its start time (/proc/PID/stat)."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue  # gone meanwhile
+            if int(fields[1]) == pid:  # fields[0] is the state, [1] the ppid, [19] the start
+                out[int(entry.name)] = fields[19]
+    return out
+
+
+def _alive(pid: int, start: str) -> bool:
+    """Whether the process ``pid`` that started at ``start`` still runs (a zombie does not)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return False
+    return fields[19] == start and fields[0] not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_the_pool_workers_die_with_a_killed_campaign(tmp_path: Path) -> None:
+    import asyncio
+    config = small(tmp_path, n=4, duration=60.0)  # two tasks of 4 x 60 s: busy for a while
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "offboard", "campaign", str(config), "--out",
+                             str(tmp_path / "out"), "--workers", "2", "--no-plot"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                            cwd=ROOT, start_new_session=True)
+    workers: dict[int, str] = {}
+    try:
+        async def until(condition: object, timeout: float) -> None:
+            async with asyncio.timeout(timeout):
+                while not condition():  # type: ignore[operator]
+                    await asyncio.sleep(0.05)  # polling processes another process starts
+
+        def pool_started() -> bool:
+            workers.update(_children(proc.pid))
+            return len(workers) >= 2
+        asyncio.run(until(pool_started, 120.0))
+        assert proc.poll() is None  # still flying: the workers are busy
+        proc.kill()  # the campaign alone, by SIGKILL: no chance to stop its workers
+        proc.wait(timeout=30)
+        try:
+            asyncio.run(until(lambda: not any(_alive(p, s) for p, s in workers.items()), 20.0))
+        except TimeoutError:
+            pass
+        survivors = [p for p, s in workers.items() if _alive(p, s)]
+        assert not survivors, f"pool workers {survivors} outlived the campaign"
+    finally:
+        for pid, start in workers.items():
+            if _alive(pid, start):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+
+
 def test_rates_and_percentiles_carry_scipys_intervals() -> None:
     from scipy import stats
 
