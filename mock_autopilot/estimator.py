@@ -484,18 +484,18 @@ class _Fusion:
         self.k_block = _BLOCK
         # sensor schedules (filter samples; all vehicles of one _Fusion share them)
         p0 = params[0]
-        self.every = {name: _every(rate_hz, getattr(p0, name), name) for name in _RATES}
-        for p in params[1:]:
-            if {name: _every(rate_hz, getattr(p, name), name) for name in _RATES} != self.every:
-                raise ValueError("estimators fused together need the same sensor rates")
-        horizon_s = max(p0.gps_delay_s if self.every["gps_rate_hz"] else 0.0,
-                        p0.ev_delay_s if self.every["ev_rate_hz"] else 0.0)
-        self.lag = round(horizon_s * rate_hz)  # the nearest sample
-        for p in params[1:]:
-            hs = max(p.gps_delay_s if self.every["gps_rate_hz"] else 0.0,
-                     p.ev_delay_s if self.every["ev_rate_hz"] else 0.0)
-            if round(hs * rate_hz) != self.lag:
-                raise ValueError("estimators fused together need the same sensor delays")
+
+        def schedule(p: EstimatorParams) -> tuple[dict[str, int], int]:
+            """The sensors' periods and the delayed horizon (the largest delay of a sensor
+            present), in filter samples, the nearest."""
+            every = {name: _every(rate_hz, getattr(p, name), name) for name in _RATES}
+            horizon_s = max(p.gps_delay_s if every["gps_rate_hz"] else 0.0,
+                            p.ev_delay_s if every["ev_rate_hz"] else 0.0)
+            return every, round(horizon_s * rate_hz)
+
+        self.every, self.lag = schedule(p0)
+        if any(schedule(p) != (self.every, self.lag) for p in params[1:]):
+            raise ValueError("estimators fused together need the same sensor rates and delays")
         big_t = self.lag * h
         self.gps_lag_s = round(p0.gps_delay_s * rate_hz) * h  # a fix's age when it arrives
         # the covariance prediction's columns (F = [[1, h, c], [0, 1, d], [0, 0, 1]], c = -h^2/2,
@@ -787,9 +787,7 @@ class Estimator:
         if not all(isinstance(e, EstimatorEvent) for e in events):
             raise ValueError(f"estimator events must be EstimatorEvents, got {events!r}")
         self.params = params
-        self._truth = params.is_truth
-        self._rng = rng
-        self._fusion = None if self._truth else _Fusion([params], [rng], rate_hz)
+        self._fusion = None if params.is_truth else _Fusion([params], [rng], rate_hz)
         self._truth_gps_every = _every(rate_hz, TRUTH_GPS_HZ, "gps_rate_hz")
         self._truth_gps = params.has_gps
         self._tilt_var = params.tilt_noise_rad ** 2 + params.tilt_bias_rad ** 2
