@@ -214,6 +214,10 @@ def test_estimator_status_ratios_are_small_in_a_healthy_flight() -> None:
         ratios = np.array([(e.status.vel_ratio, e.status.pos_horiz_ratio,
                             e.status.pos_vert_ratio, e.status.mag_ratio) for e in out[500:]])
         assert np.all(ratios >= 0.0) and np.percentile(ratios, 99) < 1.0, name
+        if name == "gps":  # PX4's scale, |y| / (gate sqrt(S)): a 6 cm/s velocity innovation
+            # against sqrt(S) ~ 0.3 m/s (EKF2_GPS_V_NOISE) at gate 5 reads ~0.04 (its square
+            # would read ~0.002)
+            assert 0.02 < np.sqrt(np.mean(ratios[:, 0] ** 2)) < 0.2
 
 
 def test_the_estimate_never_equals_the_truth_with_sensors() -> None:
